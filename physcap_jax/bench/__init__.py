@@ -1,0 +1,1 @@
+"""Throughput benchmarks of the simulator and of the peer engines it is compared with."""

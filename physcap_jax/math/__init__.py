@@ -1,0 +1,1 @@
+"""Rotations and safe numerics shared by every layer."""

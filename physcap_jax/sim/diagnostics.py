@@ -1,0 +1,46 @@
+"""Constraint-quality measurements of simulated trajectories (used by tests and benches)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from physcap_jax.math.rotations import quat_to_mat
+from physcap_jax.sim.model import joint_angles
+
+
+def joint_gaps(model, xpos, xquat):
+    """Anchor separation (nj,) of every joint for one state."""
+    t = model.topo
+    mats = jnp.concatenate([quat_to_mat(xquat), jnp.eye(3, dtype=xquat.dtype)[None]], 0)
+    xpos = jnp.concatenate([xpos, jnp.zeros((1, 3), xpos.dtype)], 0)
+    c = np.asarray(t.jnt_child, int)
+    p = np.asarray(t.jnt_parent, int)
+    pc = xpos[c] + jnp.einsum("jab,jb->ja", mats[c], model.jnt_anchor_c)
+    pp = xpos[p] + jnp.einsum("jab,jb->ja", mats[p], model.jnt_anchor_p)
+    return jnp.linalg.norm(pc - pp, axis=-1)
+
+
+def axis_errors(model, xquat):
+    """Misalignment (radians) of hinge axes and of saddle axis perpendicularity (nj,);
+    0 for ball joints."""
+    t = model.topo
+    mats = jnp.concatenate([quat_to_mat(xquat), jnp.eye(3, dtype=xquat.dtype)[None]], 0)
+    out = []
+    for j in range(t.njnt):
+        ux = mats[t.jnt_child[j]] @ model.jnt_axis_c[j]
+        uy = mats[t.jnt_parent[j]] @ model.jnt_axis_p[j]
+        if t.jnt_type[j] == "hinge":
+            out.append(jnp.arccos(jnp.clip(jnp.dot(ux, uy), -1.0, 1.0)))
+        elif t.jnt_type[j] == "saddle":
+            out.append(jnp.abs(jnp.arcsin(jnp.clip(jnp.dot(ux, uy), -1.0, 1.0))))
+        else:
+            out.append(jnp.zeros((), xquat.dtype))
+    return jnp.stack(out)
+
+
+def limit_overshoot(model, state):
+    """Largest violation (radians, >= 0) of the joint-angle limits for one state."""
+    a = joint_angles(model, state)
+    lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
+    return jnp.max(jnp.maximum(jnp.maximum(lo - a, a - hi), 0.0))

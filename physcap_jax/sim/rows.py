@@ -1,0 +1,207 @@
+"""Constraint rows: one uniform representation for joints, limits, motors and contacts.
+
+A row acts on two bodies (bx, by; index nbody = the static world), has a 1x6 Jacobian per
+body ([linear, angular], world frame), a right-hand side `rhs` (the requested value of
+J v after the step, thesis eqs. 3.103 and 3.105 with stabilisation), a softness `cfm`
+(thesis 3.2.2.6: the diagonal of A^s = A + S, eq. 3.75) and bounds lo <= lambda <= hi on
+the impulse; friction rows get their bounds +-mu lambda_n from their normal row during the
+solve (3.4.4). All rows are velocity-level (impulses), the thesis' preferred formulation
+(footnote 5 of 3.7): the solver never special-cases a kind of row.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from physcap_jax.math.rotations import quat_to_mat, safe_normalize
+from physcap_jax.sim.collision import collide
+from physcap_jax.sim.model import dof_axes, joint_angles
+
+INF = 1e10
+
+
+class Rows(eqx.Module):
+    """Flat constraint rows (R = topo.nrows)."""
+
+    jx: jax.Array  # (R, 6)
+    jy: jax.Array  # (R, 6)
+    rhs: jax.Array  # (R,)
+    cfm: jax.Array  # (R,)
+    lo: jax.Array  # (R,)
+    hi: jax.Array  # (R,)
+    mu: jax.Array  # (R,) friction coefficient of friction rows (0 elsewhere)
+
+
+def _point_row(n, rx, ry):
+    """Row for n . (p_y - p_x) with p = x + r (eqs. 3.109-3.110, 3.135-3.136)."""
+    jx = jnp.concatenate([-n, -jnp.cross(rx, n)], -1)
+    jy = jnp.concatenate([n, jnp.cross(ry, n)], -1)
+    return jx, jy
+
+
+def _ang_row(w):
+    """Row for w . (omega_y - omega_x)."""
+    z = jnp.zeros_like(w)
+    return jnp.concatenate([z, -w], -1), jnp.concatenate([z, w], -1)
+
+
+def _orthonormal(n):
+    """Two unit vectors completing n (..., 3) to a right-handed basis."""
+    a = jnp.where(jnp.abs(n[..., :1]) < 0.57, jnp.array([1.0, 0.0, 0.0], n.dtype),
+                  jnp.array([0.0, 1.0, 0.0], n.dtype))
+    t1 = safe_normalize(jnp.cross(n, a), a)
+    t2 = jnp.cross(n, t1)
+    return t1, t2
+
+
+def joint_rows(model, mats, xpos):
+    """Articulation rows of every joint (thesis 3.3.2), stabilised with joint_erp."""
+    t = model.topo
+    dt = model.dt
+    beta = model.joint_erp / dt
+    jx, jy, rhs = [], [], []
+    eye = jnp.eye(3, dtype=xpos.dtype)
+    mats = jnp.concatenate([mats, eye[None]], 0)  # the static world body, at the origin
+    xpos = jnp.concatenate([xpos, jnp.zeros((1, 3), xpos.dtype)], 0)
+    for j in range(t.njnt):
+        c, p = t.jnt_child[j], t.jnt_parent[j]
+        # thesis: X = child (first), Y = parent (second)
+        rx = mats[c] @ model.jnt_anchor_c[j]
+        ry = mats[p] @ model.jnt_anchor_p[j]
+        err = (xpos[p] + ry) - (xpos[c] + rx)  # C_p = p_Y - p_X (eq. 3.107)
+        for k in range(3):
+            a, b = _point_row(eye[k], rx, ry)
+            jx.append(a)
+            jy.append(b)
+            rhs.append(-beta * err[k])
+        kind = t.jnt_type[j]
+        if kind == "saddle":
+            ux = mats[c] @ model.jnt_axis_c[j]
+            uy = mats[p] @ model.jnt_axis_p[j]
+            w = jnp.cross(ux, uy)  # eq. 3.117-3.118
+            a, b = _ang_row(w)
+            jx.append(a)
+            jy.append(b)
+            rhs.append(-beta * (-jnp.dot(ux, uy)))
+        elif kind == "hinge":
+            ux = mats[c] @ model.jnt_axis_c[j]
+            uy = mats[p] @ model.jnt_axis_p[j]
+            g, h = _orthonormal(ux)
+            cr = jnp.cross(ux, uy)
+            for v in (g, h):  # eqs. 3.121-3.127
+                a, b = _ang_row(v)
+                jx.append(a)
+                jy.append(b)
+                rhs.append(-beta * jnp.dot(v, cr))
+    if not jx:
+        z = jnp.zeros((0, 6), xpos.dtype)
+        return z, z, jnp.zeros((0,), xpos.dtype)
+    return jnp.stack(jx), jnp.stack(jy), jnp.stack(rhs)
+
+
+def _dof_rows(model, state):
+    """Angles, dual axes and body masses of the angular DOFs."""
+    t = model.topo
+    angles = joint_angles(model, state)
+    axes = dof_axes(model, state, angles)
+    dj = t.dof_joints
+    par = np.array([t.jnt_parent[j] for j in dj for _ in range(t.jnt_ndof[j])], int)
+    chi = np.array([t.jnt_child[j] for j in dj for _ in range(t.jnt_ndof[j])], int)
+    return angles, axes, par, chi
+
+
+def limit_rows(model, angles, axes):
+    """Joint-angle limit rows (thesis 3.5.2): one one-sided row per DOF, on the side of the
+    nearer limit. Speculative: far from the limit the row allows the approach that just
+    reaches it in this step (so it is inactive), at or past it the error is stabilised."""
+    dt = model.dt
+    lo_lim, hi_lim = model.dof_limits[:, 0], model.dof_limits[:, 1]
+    c_lo = angles - lo_lim  # eq. 3.164
+    c_hi = hi_lim - angles  # eq. 3.165
+    use_lo = c_lo < c_hi
+    c = jnp.where(use_lo, c_lo, c_hi)
+    sign = jnp.where(use_lo, 1.0, -1.0)[:, None]
+    # rows act on (child, parent): qdot = w . (omega_child - omega_parent)
+    jy = jnp.concatenate([jnp.zeros_like(axes), -sign * axes], -1)  # parent
+    jx = jnp.concatenate([jnp.zeros_like(axes), sign * axes], -1)  # child
+    rhs = jnp.where(c > 0, -c / dt, -model.limit_erp / dt * c)
+    return jx, jy, rhs
+
+
+def motor_rows(model, angles, axes, ctrl, par, chi):
+    """Actuation rows (thesis 3.6.1, eqs. 3.178-3.188)."""
+    dt = model.dt
+    c = angles - ctrl.target  # eq. 3.178
+    jx = jnp.concatenate([jnp.zeros_like(axes), axes], -1)  # child
+    jy = jnp.concatenate([jnp.zeros_like(axes), -axes], -1)  # parent
+    rhs = -ctrl.alpha / dt * c
+    bound = ctrl.active * ctrl.gamma * 0.5 * (model.body_mass[chi] + model.body_mass[par]) * dt
+    return jx, jy, rhs, ctrl.softness / dt, bound
+
+
+def contact_rows(model, state, vel, angvel, mats):
+    """Contact rows (thesis 3.4.2-3.4.4): normal with restitution, two friction rows.
+
+    The first friction direction follows the tangential sliding velocity when there is one
+    (so sliding friction opposes the motion exactly, as Coulomb's law asks), otherwise a
+    fixed basis of the normal.
+    """
+    t = model.topo
+    dt = model.dt
+    cpb = np.asarray(t.cp_body, int)
+    centres = state.xpos[cpb] + jnp.einsum("nij,nj->ni", mats[cpb], model.cp_local)
+    con = collide(model, centres)
+    n = con.normal
+    r = con.point - state.xpos[cpb]
+    vp = vel[cpb] + jnp.cross(angvel[cpb], r)
+    vn = jnp.sum(vp * n, -1)
+    vt = vp - vn[:, None] * n
+    t1a, _ = _orthonormal(n)
+    t1 = safe_normalize(vt, t1a, eps=1e-8)
+    t2 = jnp.cross(n, t1)
+    rows = []
+    for d in (n, t1, t2):
+        rows.append(jnp.concatenate([d, jnp.cross(r, d)], -1))
+    dist = con.dist
+    spec = jnp.where(dist > 0, -dist / dt, -model.contact_erp / dt * dist)
+    # restitution (eq. 3.141): reverse the approach speed on touching contacts
+    touching = dist < jnp.maximum(-vn, 0.0) * dt + 1e-3
+    bounce = jnp.where(touching & (vn < -0.1), -con.restitution * vn, -INF)
+    rhs_n = jnp.maximum(spec, bounce)
+    jx = jnp.stack(rows, 1)  # (ncp, 3, 6)
+    z = jnp.zeros_like(vn)
+    rhs = jnp.stack([rhs_n, z, z], 1)
+    return jx, rhs, con, vn
+
+
+def build_rows(model, state, vel, angvel, ctrl):
+    """All rows of the current state in the flat layout of `model.topo`.
+
+    Returns the rows plus contact data needed for reporting.
+    """
+    t = model.topo
+    mats = quat_to_mat(state.xquat)
+    jjx, jjy, jrhs = joint_rows(model, mats, state.xpos)
+    angles, axes, par, chi = _dof_rows(model, state)
+    ljx, ljy, lrhs = limit_rows(model, angles, axes)
+    mjx_, mjy, mrhs, mcfm, mb = motor_rows(model, angles, axes, ctrl, par, chi)
+    cjx, crhs, con, vn = contact_rows(model, state, vel, angvel, mats)
+    ncp = t.ncp
+    dtype = state.xpos.dtype
+    jx = jnp.concatenate([jjx, ljx, mjx_, cjx.reshape(3 * ncp, 6)], 0)
+    jy = jnp.concatenate([jjy, ljy, mjy, jnp.zeros((3 * ncp, 6), dtype)], 0)
+    rhs = jnp.concatenate([jrhs, lrhs, mrhs, crhs.reshape(-1)])
+    jcfm = jnp.full(jrhs.shape, 1.0, dtype) * model.joint_cfm / model.dt
+    ccfm = jnp.full((3 * ncp,), 1.0, dtype) * model.contact_cfm / model.dt
+    cfm = jnp.concatenate([jcfm, jnp.zeros_like(lrhs), mcfm, ccfm])
+    big = jnp.full(jrhs.shape, INF, dtype)
+    lo = jnp.concatenate([-big, jnp.zeros_like(lrhs), -mb,
+                          jnp.zeros(3 * ncp, dtype)])
+    hi = jnp.concatenate([big, jnp.full(lrhs.shape, INF, dtype), mb,
+                          jnp.tile(jnp.array([INF, 0.0, 0.0], dtype), ncp)])
+    mu = jnp.concatenate([jnp.zeros(jrhs.shape[0] + 2 * t.nang, dtype),
+                          (con.friction[:, None] * jnp.array([0.0, 1.0, 1.0], dtype)).reshape(-1)])
+    return Rows(jx, jy, rhs, cfm, lo, hi, mu), con, vn

@@ -1,0 +1,183 @@
+"""OpenCV preview renderer: projection and mp4 output."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from physcap_jax.sim.scene import Environment, FreeObject, Ground, StaticBox
+from physcap_jax.viz.preview import (
+    BOX,
+    CAPSULE,
+    SPHERE,
+    default_camera,
+    geoms_from_objects,
+    look_at,
+    project_points,
+    quat_to_matrix,
+    render_frame,
+    render_preview,
+)
+
+ENV = Environment(Ground(), (StaticBox(center=(1.0, 0.5, 0.1), size=(0.3, 1.0, 0.2),
+                                       rpy=(0.0, 0.0, 0.4)),))
+
+
+def stick_figure(T: int = 6):
+    """Three bodies (pelvis sphere, torso capsule, a box foot) swaying along x."""
+    geoms = {
+        "type": np.array([SPHERE, CAPSULE, BOX]),
+        "size": np.array([[0.12, 0, 0], [0.1, 0.25, 0], [0.1, 0.05, 0.03]]),
+        "body": np.array([0, 1, 2]),
+        "pos": np.zeros((3, 3)),
+        "quat": np.tile([1.0, 0, 0, 0], (3, 1)),
+    }
+    base = np.array([[0.0, 0, 0.9], [0.0, 0, 1.25], [0.05, 0, 0.03]])
+    pos = np.repeat(base[None], T, 0)
+    pos[:, :2, 0] += np.linspace(0, 0.3, T)[:, None]
+    quat = np.tile([1.0, 0, 0, 0], (T, 3, 1))
+    return pos, quat, geoms
+
+
+def test_project_points_hand_computed():
+    cam = {"K": [[100, 0, 50], [0, 100, 40], [0, 0, 1]],
+           "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [0, 0, 2], "width": 100, "height": 80}
+    uv, depth = project_points(cam, [[1.0, 2.0, 3.0], [0.0, 0.0, -3.0]])
+    # (1, 2, 3) -> camera (1, 2, 5) -> (50 + 100 * 1/5, 40 + 100 * 2/5)
+    np.testing.assert_allclose(uv[0], [70.0, 80.0])
+    np.testing.assert_allclose(depth, [5.0, -1.0])
+    assert np.isnan(uv[1]).all()  # behind the camera
+
+
+def test_default_camera_geometry():
+    # Camera 4 m along -y from (0, 0, 1), looking along +y: right = +x, down = -z.
+    cam = default_camera((0.0, 0.0, 1.0), 640, 360, direction=(0, -1, 0))
+    f = 320 / math.tan(math.radians(30))
+    np.testing.assert_allclose(cam["K"], [[f, 0, 320], [0, f, 180], [0, 0, 1]])
+    np.testing.assert_allclose(cam["R"], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+    np.testing.assert_allclose(cam["t"], [0, 1, 4], atol=1e-12)  # t = -R @ eye
+    uv, depth = project_points(cam, np.array([[1.0, 0.0, 1.5], [0.0, 0.0, 1.0]]))
+    np.testing.assert_allclose(depth, [4.0, 4.0])
+    np.testing.assert_allclose(uv[0], [320 + f / 4, 180 - 0.5 * f / 4])
+    np.testing.assert_allclose(uv[1], [320, 180])  # the centre is on the optical axis
+
+
+def test_default_view_looks_at_center_from_distance():
+    c = np.array([0.3, -0.2, 1.0])
+    cam = default_camera(c, 320, 180)
+    R = np.asarray(cam["R"])
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    eye = -R.T @ cam["t"]
+    assert np.linalg.norm(eye - c) == pytest.approx(4.0)
+    assert eye[1] < c[1] and eye[2] > c[2]  # from -y, above
+    # World up projects to image up (negative v).
+    uv, _ = project_points(cam, np.stack([c, c + [0, 0, 0.5]]))
+    assert uv[1, 1] < uv[0, 1]
+    np.testing.assert_allclose(uv[0], [160, 90])
+
+
+def test_look_at_straight_down():
+    cam = look_at((0, 0, 5), (0, 0, 0))
+    _, depth = project_points(cam, [[0, 0, 0]])
+    assert depth[0] == pytest.approx(5.0)
+
+
+def test_quat_to_matrix():
+    q = [math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)]  # 90 degrees about z
+    np.testing.assert_allclose(quat_to_matrix(q) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    assert quat_to_matrix(np.tile([1.0, 0, 0, 0], (2, 5, 1))).shape == (2, 5, 3, 3)
+
+
+def test_render_frame_draws_something():
+    pos, quat, geoms = stick_figure(1)
+    img = render_frame(pos[0], quat[0], geoms, ENV, size=(160, 90))
+    assert img.shape == (90, 160, 3) and img.dtype == np.uint8
+    empty = render_frame(np.zeros((0, 3)), np.zeros((0, 4)), None, None, size=(160, 90))
+    assert len(np.unique(empty.reshape(-1, 3), axis=0)) == 1  # background only
+    # The sphere at frame 0's mean position is near the image centre: not background.
+    cam = default_camera(pos[0].mean(0), 160, 90)
+    uv, _ = project_points(cam, pos[0, 0])
+    u, v = np.round(uv).astype(int)
+    assert not np.array_equal(img[v, u], empty[v, u])
+
+
+def test_camera_K_scaled_to_output_size():
+    pos, quat, geoms = stick_figure(1)
+    cam_small = default_camera(pos[0].mean(0), 160, 90)
+    cam_big = default_camera(pos[0].mean(0), 320, 180)
+    a = render_frame(pos[0], quat[0], geoms, ENV, camera=cam_small, size=(320, 180))
+    b = render_frame(pos[0], quat[0], geoms, ENV, camera=cam_big, size=(320, 180))
+    assert np.mean(np.abs(a.astype(int) - b.astype(int))) < 1.0
+
+
+def test_render_preview_frame_count(tmp_path):
+    T = 7
+    pos, quat, geoms = stick_figure(T)
+    objs = (FreeObject("sphere", (0.1,), pos=(0.5, -0.5, 0.3)),
+            FreeObject("capsule", (0.05, 0.3), pos=(-0.4, 0.2, 0.2)),
+            FreeObject("box", (0.2, 0.2, 0.2), pos=(0.0, 0.6, 0.1)))
+    objects = {"pos": np.tile(np.array([o.pos for o in objs]), (T, 1, 1)),
+               "quat": np.tile(np.array([o.quat for o in objs]), (T, 1, 1)),
+               "geoms": geoms_from_objects(objs)}
+    contact = np.zeros((T, 3), bool)
+    contact[:, 2] = True
+    calls = []
+    out = tmp_path / "sub" / "preview.mp4"
+    got = render_preview(out, pos, quat, geoms, ENV, fps=30.0, size=(160, 96), objects=objects,
+                         contact=contact, title="test", progress=lambda i, n: calls.append(i))
+    assert got == out and out.stat().st_size > 0
+    assert calls == list(range(1, T + 1))
+    assert os.listdir(out.parent) == ["preview.mp4"]  # temp file renamed away
+    cap = cv2.VideoCapture(str(out))
+    try:
+        assert cap.isOpened()
+        assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == T
+        assert int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 160
+        assert int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == 96
+    finally:
+        cap.release()
+
+
+def test_render_preview_specs_and_nan(tmp_path):
+    # A diverged simulation (NaN frames) still gives a preview; objects from scene specs.
+    T = 3
+    pos, quat, geoms = stick_figure(T)
+    pos[1] = np.nan
+    objs = (FreeObject("box", (0.2, 0.2, 0.2), pos=(0.0, 0.6, 0.1)),)
+    objects = {"pos": np.zeros((T, 1, 3)) + objs[0].pos, "quat": np.tile([1.0, 0, 0, 0],
+               (T, 1, 1)), "specs": objs}
+    out = tmp_path / "p.mp4"
+    render_preview(out, pos, quat, geoms, Environment(ground=None), 10.0, objects=objects,
+                   size=(64, 48))
+    cap = cv2.VideoCapture(str(out))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == T
+    cap.release()
+
+
+def test_writer_failure_raises_and_leaves_nothing(tmp_path):
+    pos, quat, geoms = stick_figure(2)
+    # OpenCV cannot pick a container for an unknown extension, so the writer fails to open.
+    with pytest.raises(RuntimeError, match="cannot open"):
+        render_preview(tmp_path / "out.notavideo", pos, quat, geoms, ENV, 30.0, size=(64, 48))
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"fps": 0.0}, "fps"),
+    ({"body_quat": np.zeros((2, 3, 3))}, "quaternions"),
+    ({"geoms": {"type": [0], "size": [[0.1, 0, 0]], "body": [5], "pos": [[0, 0, 0]],
+                "quat": [[1, 0, 0, 0]]}}, r"geoms\.body"),
+    ({"geoms": {"type": [0]}}, "missing key"),
+])
+def test_bad_input(tmp_path, kwargs, match):
+    pos, quat, geoms = stick_figure(2)
+    args = {"body_pos": pos, "body_quat": quat, "geoms": geoms, "env": ENV, "fps": 30.0}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        render_preview(tmp_path / "x.mp4", size=(64, 48), **args)
+    assert os.listdir(tmp_path) == []
