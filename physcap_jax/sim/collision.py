@@ -9,21 +9,22 @@ so the number of contact rows is fixed by the body, not by the scene.
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from physcap_jax.math.rotations import safe_norm, safe_normalize
 
 
-class Contacts:
+class Contacts(eqx.Module):
     """Per candidate: signed distance, world normal (from the surface to the body), world
     contact point on the body surface, combined friction and restitution."""
 
-    def __init__(self, dist, normal, point, friction, restitution):
-        self.dist = dist
-        self.normal = normal
-        self.point = point
-        self.friction = friction
-        self.restitution = restitution
+    dist: jax.Array
+    normal: jax.Array
+    point: jax.Array
+    friction: jax.Array
+    restitution: jax.Array
 
 
 def _box_distance(centres, box_center, box_rot, box_half):

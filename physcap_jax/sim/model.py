@@ -508,7 +508,7 @@ def build_model(
     for k, pu in enumerate(pushes):
         bi = body.part_index(pu.body) if body is not None else int(pu.body)
         onehot[k, bi] = 1.0
-    box_rot = [np.asarray(rpy_to_mat(jnp.asarray(b.rpy, jnp.float64)), float) for b in boxes]
+    box_rot = [np.asarray(rpy_to_mat(jnp.asarray(b.rpy, dtype)), float) for b in boxes]
     model = Model(
         topo=topo,
         body_mass=arr(masses), body_inertia=arr(inertias, (nbody, 3)),

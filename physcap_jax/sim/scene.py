@@ -211,6 +211,10 @@ class ControllerSpec:
         gamma: Balance/feedback gain (>= 0).
         file: Path of controller.json for type "file" (resolved against the
             scene file's directory), else None.
+        passive_after: Time (s, >= 0) from which the motors are switched off and
+            the character moves passively (a ragdoll), or None (default) to keep
+            the controller on for the whole run. A step that starts at time
+            ``t >= passive_after`` is unactuated.
     """
 
     type: str = "hold"
@@ -218,6 +222,7 @@ class ControllerSpec:
     softness: float = 1e-4
     gamma: float = 120.0
     file: str | None = None
+    passive_after: float | None = None
 
 
 @dataclass(frozen=True)
@@ -272,8 +277,9 @@ class Scene:
         else:
             init["pose"] = self.initial.pose
         ctrl = _plain(asdict(self.controller))
-        if ctrl["file"] is None:
-            del ctrl["file"]
+        for k in ("file", "passive_after"):
+            if ctrl[k] is None:
+                del ctrl[k]
         return {
             "body": self.body,
             "height": self.height,
@@ -604,12 +610,12 @@ _CONTROLLER_TYPES = ("passive", "hold", "file")
 
 def _parse_controller(value: Any, ctx: _Ctx, base_dir: str | None) -> ControllerSpec:
     # Accepted forms: `controller: passive|hold`, `controller: {file: c.json}` and the full
-    # mapping `{type, alpha, softness, gamma, file}`.
+    # mapping `{type, alpha, softness, gamma, file, passive_after}`.
     if isinstance(value, str):
         if value not in ("passive", "hold"):
             raise ctx.error(f"must be passive, hold or {{file: ...}}, got {value!r}")
         value = {"type": value}
-    d = _mapping(value, ctx, ("type", "alpha", "softness", "gamma", "file"))
+    d = _mapping(value, ctx, ("type", "alpha", "softness", "gamma", "file", "passive_after"))
     default_type = "file" if "file" in d else "hold"
     ctype = _get_choice(d, "type", default_type, _CONTROLLER_TYPES, ctx)
     file = None
@@ -624,6 +630,9 @@ def _parse_controller(value: Any, ctx: _Ctx, base_dir: str | None) -> Controller
         softness=_get_number(d, "softness", 1e-4, ctx, lo=0.0),
         gamma=_get_number(d, "gamma", 120.0, ctx, lo=0.0),
         file=file,
+        # null (the default) keeps the motors on for the whole run
+        passive_after=(None if d.get("passive_after") is None
+                       else _get_number(d, "passive_after", 0.0, ctx, lo=0.0)),
     )
 
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physcap_jax.math.rotations import quat_mul, quat_to_mat, rotate
+from physcap_jax.math.rotations import quat_mul, quat_to_mat
 from physcap_jax.sim.model import Control, Model, State
 from physcap_jax.sim.rows import build_rows
 from physcap_jax.sim.solver import solve
@@ -54,8 +54,8 @@ def external_wrench(model: Model, state: State, ctrl: Control, mats):
     return force, torque
 
 
-def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
-    """Advance one step of model.dt. Pure; jit once, vmap over worlds."""
+def _pre_solve(model: Model, state: State, ctrl: Control):
+    """Forces, velocity prediction and the rows of the current state (one world)."""
     topo = model.topo
     dt = model.dt
     mats = quat_to_mat(state.xquat)
@@ -67,12 +67,20 @@ def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
         torque = torque - jnp.cross(state.angvel, jnp.einsum("bij,bj->bi", iw, state.angvel))
     vel = state.vel + dt * force / model.body_mass[:, None]
     angvel = state.angvel + dt * jnp.einsum("bij,bj->bi", iinv, torque)
-
     rows, con, vn = build_rows(model, state, vel, angvel, ctrl)
-    lam0 = state.lam * model.warm_factor * jnp.asarray(topo.row_warm, dt.dtype) \
-        if topo.warmstart else jnp.zeros_like(state.lam)
-    v, lam, rmax, rrms = solve(topo, rows, jnp.concatenate([vel, angvel], -1),
-                               1.0 / model.body_mass, iinv, lam0, model.omega)
+    if topo.warmstart:
+        lam0 = state.lam * model.warm_factor * jnp.asarray(topo.row_warm, dt.dtype)
+    else:
+        lam0 = jnp.zeros_like(state.lam)
+    v = jnp.concatenate([vel, angvel], -1)
+    return v, iinv, rows, lam0, (con, vn), (1.0 / model.body_mass, model.omega)
+
+
+def _post_solve(model: Model, state: State, v, lam, rmax, rrms, contact):
+    """Integrate positions with the new velocities and report contacts (one world)."""
+    topo = model.topo
+    dt = model.dt
+    con, vn = contact
     vel, angvel = v[:, :3], v[:, 3:]
     xpos = state.xpos + dt * vel
     wq = jnp.concatenate([jnp.zeros_like(angvel[:, :1]), angvel], -1)
@@ -83,15 +91,128 @@ def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
     c0 = topo.contact_row_start
     lam_n = lam[c0::3][: topo.ncp] if topo.ncp else jnp.zeros((0,), dt.dtype)
     cpb = np.asarray(topo.cp_body, int)
-    pressed = lam_n > 1e-6 * model.body_mass[cpb] * 9.81 * dt
-    supported = jnp.zeros(topo.nbody, bool).at[cpb].max(pressed) if topo.ncp else \
-        jnp.zeros(topo.nbody, bool)
-    impact = jnp.max(jnp.where(pressed, -vn, 0.0), initial=0.0)
+    supported = jnp.zeros(topo.nbody, bool)
+    impact = jnp.zeros((), dt.dtype)
+    if topo.ncp:
+        pressed = lam_n > 1e-6 * model.body_mass[cpb] * 9.81 * dt
+        supported = supported.at[cpb].max(pressed)
+        impact = jnp.max(jnp.where(pressed, -vn, 0.0))
     finite = jnp.array(True)
     for a in (xpos, xquat, vel, angvel):
         finite = finite & jnp.all(jnp.isfinite(a))
     info = StepInfo(con.point, lam_n / dt, con.normal, supported, impact, rmax, rrms, ~finite)
     return new, info
+
+
+def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
+    """Advance one world by model.dt. Pure; jit once, vmap over worlds (or use
+    `step_batch`, which solves a batch in the faster batch-last layout)."""
+    v, iinv, rows, lam0, contact, (minv, omega) = _pre_solve(model, state, ctrl)
+    v, lam, rmax, rrms = solve(model.topo, rows, v, minv, iinv, lam0, omega)
+    return _post_solve(model, state, v, lam, rmax, rrms, contact)
+
+
+def _last(x):
+    return jnp.moveaxis(x, 0, -1)
+
+
+def _first(x):
+    return jnp.moveaxis(x, -1, 0)
+
+
+def step_batch(model: Model, states: State, ctrls: Control, model_axes=None, ctrl_axes=0):
+    """`step` for a batch of worlds (leading axis B of `states`).
+
+    model_axes / ctrl_axes: `jax.vmap` in_axes for the model and the controls (None:
+    shared by all worlds; see `batch_axes` for a model with some per-world fields). The
+    constraint solve runs batch-last so each row update is one vector operation over B.
+    """
+    pre = jax.vmap(_pre_solve, in_axes=(model_axes, 0, ctrl_axes))
+    v, iinv, rows, lam0, contact, (minv, omega) = pre(model, states, ctrls)
+    rows = jax.tree_util.tree_map(_last, rows)
+    v, lam, rmax, rrms = solve(model.topo, rows, _last(v), _last(minv), _last(iinv),
+                               _last(lam0), omega)
+    post = jax.vmap(_post_solve, in_axes=(model_axes, 0, 0, 0, 0, 0, 0))
+    return post(model, states, _first(v), _first(lam), rmax, rrms, contact)
+
+
+def batch_axes(model: Model, batched=()):
+    """vmap in_axes for `model`: 0 for the field names in `batched`, None elsewhere."""
+    axes = jax.tree_util.tree_map(lambda _: None, model)
+    for name in batched:
+        object.__setattr__(axes, name, 0)
+    return axes
+
+
+def rollout_batch(model: Model, states: State, ctrl: Control, nsteps: int, model_axes=None,
+                  ctrl_axes=None, chunk: int | None = None, collect: bool = False):
+    """`nsteps` steps of a batch of worlds, optionally in chunks of `chunk` worlds (each
+    chunk runs its whole rollout while its working set stays in cache).
+
+    Returns (final states, infos (T, B, ...)) if collect else (final states, nonfinite
+    flags (T, B)).
+    """
+    def run(m, s, c):
+        def body(st, _):
+            st2, info = step_batch(m, st, c, model_axes, ctrl_axes)
+            return st2, (info if collect else info.nonfinite)
+        return jax.lax.scan(body, s, None, length=nsteps)
+
+    nb = jax.tree_util.tree_leaves(states)[0].shape[0]
+    if chunk is None or chunk >= nb:
+        return run(model, states, ctrl)
+    if nb % chunk:
+        raise ValueError(f"batch {nb} is not a multiple of chunk {chunk}")
+    k = nb // chunk
+
+    def split(tree, axes):
+        if axes is None:
+            return None, tree
+        return jax.tree_util.tree_map(
+            lambda x, a: None if a is None else x.reshape((k, chunk) + x.shape[1:]), tree, axes,
+            is_leaf=lambda x: x is None), tree
+
+    sp = lambda x: x.reshape((k, chunk) + x.shape[1:])
+    s_chunks = jax.tree_util.tree_map(sp, states)
+    m_b = jax.tree_util.tree_map(lambda a: a is not None, model_axes) if model_axes else None
+    m_chunks = _split_axes(model, model_axes, k, chunk)
+    c_chunks = _split_axes(ctrl, ctrl_axes, k, chunk)
+    del split, m_b
+
+    def one(args):
+        mc, sc, cc = args
+        return run(_merge(model, mc, model_axes), sc, _merge(ctrl, cc, ctrl_axes))
+
+    final, out = jax.lax.map(one, (m_chunks, s_chunks, c_chunks))
+    join = lambda x: x.reshape((nb,) + x.shape[2:])
+    final = jax.tree_util.tree_map(join, final)
+    # (k, T, chunk, ...) -> (T, B, ...)
+    out = jax.tree_util.tree_map(
+        lambda x: jnp.moveaxis(x, 0, 1).reshape((x.shape[1], nb) + x.shape[3:]), out)
+    return final, out
+
+
+def _split_axes(tree, axes, k, chunk):
+    """The per-world leaves of `tree` (axes 0) reshaped to (k, chunk, ...); others None."""
+    if axes is None:
+        return None
+    if axes == 0:
+        return jax.tree_util.tree_map(lambda x: x.reshape((k, chunk) + x.shape[1:]), tree)
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    ax = treedef.flatten_up_to(axes)
+    return [None if a is None else x.reshape((k, chunk) + x.shape[1:])
+            for x, a in zip(leaves, ax)]
+
+
+def _merge(tree, chunked, axes):
+    """Rebuild `tree` with the chunk's per-world leaves."""
+    if axes is None:
+        return tree
+    if axes == 0:
+        return chunked
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return jax.tree_util.tree_unflatten(
+        treedef, [x if c is None else c for x, c in zip(leaves, chunked)])
 
 
 def rollout(model: Model, state: State, ctrl: Control, nsteps: int, controls=None,
@@ -130,4 +251,3 @@ def check_finite(nonfinite, what: str = "simulation"):
                                  f"{hit[1]}")
 
 
-_ = rotate

@@ -1,0 +1,363 @@
+"""Run a scene file end to end: `physcap simulate SCENE.yaml --out DIR`.
+
+Host-side orchestration of the simulator: validate the scene, build the world, choose the
+initial state and the controller, step the world in jit-compiled chunks with a progress
+bar, and write ``DIR/motion.npz`` (SPEC.md keys) and ``DIR/preview.mp4``.
+
+Output conventions (beyond SPEC.md's table):
+
+- Frame 0 is the initial state at t = 0; frame i is the state at t = i / fps, the
+  simulation state at the step nearest to that time (the simulation runs at 1/dt, the
+  output rate ``fps`` must not exceed it). The last frame is at or before ``duration``.
+- ``contact`` (T, B): the part is pushed by the environment during the step that led to
+  the frame's state (frame 0: during the first step).
+- ``grf`` (T, 3): total force of the environment (ground and static boxes; normal and
+  friction) on the character during that step, from the momentum balance
+  ``sum_b m_b dv_b / dt - (gravity + pushes)``; exact for the semi-implicit step because
+  joint impulses cancel in pairs. ``grf_normal`` (extra key) is the sum of the normal
+  contact forces times their normals only.
+- ``torque`` (T, nang): the motor torques (N m) of the angular DOFs (motor impulse / dt);
+  zero where the motors are off.
+- extra keys: ``time`` (T,) seconds, ``grf_normal`` (T, 3), ``penetration`` (T,) deepest
+  penetration (m) of a character contact point into the environment.
+- objects-only scenes (``body: none``): B = 0, ``joints`` (T, 0, 3), ``q`` (T, 0), ``com``
+  is the free objects' centre of mass and ``grf``/``torque`` are left out.
+
+Nothing is written when validation fails: every check runs before DIR is created, and
+``motion.npz`` only appears (atomically) once the preview is rendered as well.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import warnings
+from functools import partial
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from physcap_jax.sim.scene import Scene
+
+__all__ = ["CHUNK_STEPS", "MAX_PREVIEW_FPS", "simulate_scene"]
+
+CHUNK_STEPS = 120  # steps per compiled chunk (1 s at the default dt)
+MAX_PREVIEW_FPS = 60.0  # the preview video is subsampled by an integer factor above this
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_fps(scene: Scene, fps) -> float:
+    sim_rate = 1.0 / scene.dt
+    if fps is None:
+        return sim_rate
+    if isinstance(fps, bool) or not isinstance(fps, (int, float, np.number)):
+        raise ValueError(f"--fps: must be a number, got {fps!r}")
+    fps = float(fps)
+    if not (math.isfinite(fps) and 0.0 < fps <= sim_rate * (1 + 1e-6)):
+        raise ValueError(f"--fps: must be in (0, {sim_rate:g}] (the simulation rate 1/dt of "
+                         f"{scene.source}), got {fps:g}")
+    return fps
+
+
+def _validate(scene: Scene, out_dir, fps):
+    """All checks that need no JAX work; returns (fps, body model or None)."""
+    src = scene.source
+    fps = _check_fps(scene, fps)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ValueError(f"{out_dir}: --out exists and is not a directory")
+    ctl = scene.controller
+    if ctl.type == "file":
+        raise ValueError(f"{src}: controller.file: controller files are not supported until "
+                         "controller capture lands (use type: passive or hold)")
+    if scene.initial.joints_file is not None:
+        raise ValueError(f"{src}: initial.joints_file: initial poses from a joints file are not "
+                         "supported yet (use pose: stand or {q: [...]})")
+    body = None
+    if scene.body != "none":
+        from physcap_jax.body.models import get_body_model
+
+        body = get_body_model(scene.body, scene.height, scene.mass)
+        if scene.initial.q is not None and len(scene.initial.q) != body.ndof:
+            raise ValueError(f"{src}: initial.q: {scene.body} needs {body.ndof} values (root "
+                             f"position 3, root rotation 3, {body.nang} joint angles), got "
+                             f"{len(scene.initial.q)}")
+    elif not scene.objects:
+        raise ValueError(f"{src}: objects: body is none, so the scene needs at least one object")
+    if scene.initial.q is not None and body is None:
+        raise ValueError(f"{src}: initial.q: no body model (body is none)")
+    return fps, body
+
+
+# --------------------------------------------------------------------------- simulation
+
+
+def _make_chunk(nsteps: int):
+    """Jitted function running `nsteps` steps and returning what motion.npz needs."""
+    from physcap_jax.math.rotations import quat_to_mat
+    from physcap_jax.sim.collision import collide
+    from physcap_jax.sim.step import external_wrench, step
+
+    @jax.jit
+    def chunk(model, state, ctrl, start_step, off_step):
+        t = model.topo
+        nchar = t.nchar
+        cpb = np.asarray(t.cp_body, int)
+        char_cp = cpb < nchar
+        m0 = t.motor_row_start
+        mass = model.body_mass[:nchar, None]
+
+        def body(s, k):
+            on = (start_step + k < off_step).astype(ctrl.active.dtype)
+            c = eqx.tree_at(lambda c: c.active, ctrl, ctrl.active * on)
+            mats = quat_to_mat(s.xquat)
+            force, _ = external_wrench(model, s, c, mats)
+            s2, info = step(model, s, c)
+            # environment force on the character: momentum change minus applied forces
+            grf = jnp.sum(mass * (s2.vel[:nchar] - s.vel[:nchar]) / model.dt - force[:nchar], 0)
+            fn = info.contact_force[:, None] * info.contact_normal
+            grf_n = jnp.sum(jnp.where(char_cp[:, None], fn, 0.0), 0)
+            mats2 = quat_to_mat(s2.xquat)
+            centres = s2.xpos[cpb] + jnp.einsum("nij,nj->ni", mats2[cpb], model.cp_local)
+            dist = collide(model, centres).dist
+            pen = jnp.max(jnp.where(char_cp, -dist, 0.0), initial=0.0)
+            out = {
+                "xpos": s2.xpos, "xquat": s2.xquat, "supported": info.supported[:nchar],
+                "grf": grf, "grf_normal": grf_n, "torque": s2.lam[m0:m0 + t.nang] / model.dt,
+                "penetration": jnp.maximum(pen, 0.0), "impact": info.impact_speed,
+                "residual": info.residual_max, "nonfinite": info.nonfinite,
+            }
+            return s2, out
+
+        return jax.lax.scan(body, state, jnp.arange(nsteps))
+
+    return chunk
+
+
+def _frame_steps(n_steps: int, dt: float, fps: float) -> np.ndarray:
+    """Indices into the n_steps + 1 states (0 = initial) of the frames at t = i / fps."""
+    n_frames = int(math.floor(n_steps * dt * fps + 1e-6)) + 1
+    idx = np.rint(np.arange(n_frames) / (fps * dt)).astype(int)
+    return np.clip(idx, 0, n_steps)
+
+
+def _camera_for(body_pos: np.ndarray, obj_pos: np.ndarray, com: np.ndarray, size):
+    """A camera that keeps the whole motion in view, looking across the main direction of
+    travel (so a fall or a push reads as motion in the image plane)."""
+    from physcap_jax.viz.preview import default_camera
+
+    pts = np.concatenate([body_pos.reshape(-1, 3), obj_pos.reshape(-1, 3)])
+    pts = pts[np.isfinite(pts).all(-1)]
+    lo, hi = pts.min(0), pts.max(0)
+    center = 0.5 * (lo + hi)
+    center[2] = max(center[2], 0.5 * (hi[2] + max(lo[2], 0.0)))
+    extent = float(np.max(hi - lo))
+    direction = np.array([0.8, -1.0, 0.4])
+    travel = com[-1, :2] - com[0, :2]
+    if np.linalg.norm(travel) > 0.25:
+        perp = np.array([-travel[1], travel[0]]) / np.linalg.norm(travel)
+        # of the two perpendiculars, the one nearer the default three-quarter view
+        if perp @ direction[:2] < 0:
+            perp = -perp
+        direction = np.array([perp[0], perp[1], 0.45])
+    distance = max(3.5, 1.3 * extent / math.tan(math.radians(30.0)))
+    return default_camera(center, int(size[0]), int(size[1]), distance=distance,
+                          direction=direction)
+
+
+def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bool = True,
+                   preview: bool = True, preview_size=(640, 360)) -> dict:
+    """Simulate a scene and write DIR/motion.npz (and DIR/preview.mp4).
+
+    Args:
+        scene: A validated scene (:func:`physcap_jax.sim.scene.load_scene`).
+        out_dir: Output directory (created if needed; existing files of the same name
+            are replaced atomically).
+        fps: Output frame rate, in (0, 1/dt]; None = 1/dt (every simulation step).
+        progress: Show tqdm progress bars (stderr).
+        preview: Also render preview.mp4.
+        preview_size: (width, height) of the preview video.
+
+    Returns:
+        A summary dict: out_dir, motion, preview (paths or None), frames, fps, steps,
+        sim_s (wall seconds stepping, without compilation), compile_s, steps_per_s,
+        max_penetration_m, max_impact_speed, max_residual, final_com.
+
+    Raises:
+        ValueError: Invalid scene or arguments ("<file>: <field>: <problem>"); nothing is
+            written.
+        FloatingPointError: The simulation became non-finite (names world and step);
+            nothing is written.
+    """
+    from tqdm import tqdm
+
+    from physcap_jax.io.atomic import atomic_path
+    from physcap_jax.io.motion import save_motion
+    from physcap_jax.sim.model import (
+        build_model,
+        hold_control,
+        initial_state,
+        joint_angles,
+        passive_control,
+        stand_on_ground,
+    )
+    from physcap_jax.sim.step import check_finite
+
+    out_dir = Path(out_dir)
+    fps, body = _validate(scene, out_dir, fps)
+    src = scene.source
+    try:
+        with warnings.catch_warnings():
+            # build_model asks for float64 box rotations without x64; harmless truncation
+            warnings.filterwarnings("ignore", message="Explicitly requested dtype float64")
+            model, info = build_model(body, scene.environment, scene.objects, scene.pushes,
+                                      dt=scene.dt)
+    except ValueError as e:
+        raise ValueError(f"{src}: {e}") from None
+    topo = model.topo
+    nchar = topo.nchar
+    if body is None:
+        s0 = initial_state(model, info)
+    else:
+        q0 = (stand_on_ground(model, info) if scene.initial.q is None
+              else jnp.asarray(scene.initial.q, model.dt.dtype))
+        try:
+            s0 = initial_state(model, info, q0)
+        except ValueError as e:
+            raise ValueError(f"{src}: initial: {e}") from None
+    ctl = scene.controller
+    if ctl.type == "hold" and nchar:
+        ctrl = hold_control(model, joint_angles(model, s0), ctl.alpha, ctl.softness, ctl.gamma)
+    else:
+        ctrl = passive_control(model)
+    n_steps = scene.n_steps
+    off_step = n_steps + 1
+    if ctl.passive_after is not None:
+        off_step = int(math.ceil(ctl.passive_after / scene.dt - 1e-6))
+
+    # ---- simulate in compiled chunks
+    chunk_len = min(CHUNK_STEPS, n_steps)
+    chunk = _make_chunk(chunk_len)
+    t0 = time.perf_counter()
+    start_arg = jnp.asarray(0, jnp.int32)
+    compiled = chunk.lower(model, s0, ctrl, start_arg, start_arg).compile()
+    compile_s = time.perf_counter() - t0
+    pieces: list[dict] = []
+    state = s0
+    t0 = time.perf_counter()
+    with tqdm(total=n_steps, desc="simulate", unit="step", disable=not progress,
+              leave=False) as bar:
+        done = 0
+        while done < n_steps:
+            state, out = compiled(model, state, ctrl, jnp.asarray(done, jnp.int32),
+                                  jnp.asarray(off_step, jnp.int32))
+            out = jax.device_get(out)
+            take = min(chunk_len, n_steps - done)
+            out = {k: v[:take] for k, v in out.items()}
+            flags = np.concatenate([np.zeros(done, bool), out["nonfinite"]])
+            check_finite(flags, f"{src}: simulation")
+            pieces.append(out)
+            done += take
+            bar.update(take)
+    sim_s = time.perf_counter() - t0
+    steps = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
+
+    # ---- per-state arrays (index 0 = initial state), subsampled to the output rate
+    xpos = np.concatenate([np.asarray(s0.xpos)[None], steps["xpos"]]).astype(np.float64)
+    xquat = np.concatenate([np.asarray(s0.xquat)[None], steps["xquat"]]).astype(np.float64)
+
+    def per_state(a):  # step k's report belongs to state k + 1; state 0 takes step 0's
+        return np.concatenate([a[:1], a])
+
+    idx = _frame_steps(n_steps, scene.dt, fps)
+    T = len(idx)
+    pos, quat = xpos[idx], xquat[idx]
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    masses = np.asarray(model.body_mass, np.float64)
+    body_pos, body_quat = pos[:, :nchar], quat[:, :nchar]
+    obj_pos, obj_quat = pos[:, nchar:], quat[:, nchar:]
+    arrays = {"fps": fps, "body_model": scene.body, "time": idx * scene.dt,
+              "body_pos": body_pos, "body_quat": body_quat, "objects_pos": obj_pos,
+              "objects_quat": obj_quat,
+              "contact": per_state(steps["supported"])[idx].astype(bool),
+              "penetration": per_state(steps["penetration"])[idx].astype(np.float64)}
+    if body is not None:
+        kin = info.kin
+        fx = jnp.asarray(body_pos, jnp.float32)
+        fq = jnp.asarray(body_quat, jnp.float32)
+        arrays["joints"] = np.asarray(jax.jit(jax.vmap(kin.markers))(fx, fq), np.float64)
+        arrays["q"] = np.asarray(jax.jit(jax.vmap(kin.inverse))(fx, fq), np.float64)
+        m = masses[:nchar]
+        arrays["com"] = np.einsum("b,tbi->ti", m, body_pos) / m.sum()
+        arrays["grf"] = per_state(steps["grf"])[idx].astype(np.float64)
+        arrays["grf_normal"] = per_state(steps["grf_normal"])[idx].astype(np.float64)
+        arrays["torque"] = per_state(steps["torque"])[idx].astype(np.float64)
+    else:
+        arrays["joints"] = np.zeros((T, 0, 3))
+        arrays["q"] = np.zeros((T, 0))
+        m = masses[nchar:]
+        arrays["com"] = np.einsum("b,tbi->ti", m, obj_pos) / m.sum()
+
+    # ---- write: preview first (atomic), motion.npz renamed into place only after it
+    motion_path = out_dir / "motion.npz"
+    preview_path = out_dir / "preview.mp4" if preview else None
+    created = not out_dir.exists()
+    try:
+        with atomic_path(motion_path) as tmp:
+            save_motion(tmp, **arrays)
+            if preview:
+                _render(preview_path, scene, info, arrays, fps, preview_size, progress)
+    except BaseException:
+        if created:
+            try:
+                out_dir.rmdir()  # only if we made it and nothing else is in it
+            except OSError:
+                pass
+        raise
+    return {
+        "out_dir": str(out_dir), "motion": str(motion_path),
+        "preview": None if preview_path is None else str(preview_path),
+        "body_model": scene.body, "frames": T, "fps": fps, "steps": n_steps,
+        "duration_s": n_steps * scene.dt, "sim_s": sim_s, "compile_s": compile_s,
+        "steps_per_s": n_steps / max(sim_s, 1e-9),
+        "max_penetration_m": float(np.max(steps["penetration"])),
+        "max_impact_speed": float(np.max(steps["impact"])),
+        "max_residual": float(np.max(steps["residual"])),
+        "final_com": [float(v) for v in arrays["com"][-1]],
+    }
+
+
+def _render(path, scene, info, arrays, fps, size, progress):
+    from tqdm import tqdm
+
+    from physcap_jax.viz.preview import render_preview
+
+    nchar = arrays["body_pos"].shape[1]
+    stride = max(1, int(math.ceil(fps / MAX_PREVIEW_FPS - 1e-6)))
+    sl = slice(None, None, stride)
+    g = info.geoms
+    char = g["body"] < nchar
+    geoms = {k: v[char] for k, v in g.items()}
+    objects = None
+    if arrays["objects_pos"].shape[1]:
+        og = {k: v[~char] for k, v in g.items()}
+        og["body"] = og["body"] - nchar
+        objects = {"pos": arrays["objects_pos"][sl], "quat": arrays["objects_quat"][sl],
+                   "geoms": og}
+    camera = _camera_for(arrays["body_pos"], arrays["objects_pos"], arrays["com"], size)
+    n = len(arrays["body_pos"][sl])
+    with tqdm(total=n, desc="preview", unit="frame", disable=not progress, leave=False) as bar:
+        render_preview(path, arrays["body_pos"][sl], arrays["body_quat"][sl], geoms,
+                       scene.environment, fps / stride, camera=camera, size=size,
+                       objects=objects, contact=arrays["contact"][sl],
+                       title=f"{Path(scene.source).name}",
+                       progress=partial(_bar_to, bar))
+
+
+def _bar_to(bar, done, total):
+    bar.update(done - bar.n)
