@@ -253,13 +253,16 @@ def mujoco_xml(scn: Scenario, masses, inertias, cone: str = "elliptic",
 
 
 def run_mujoco(scn: Scenario, masses, inertias, cone: str = "elliptic",
-               integrator: str = "Euler", substeps: int = 1) -> Traj:
+               integrator: str = "Euler", substeps: int = 1, lead: int = 0) -> Traj:
     """MuJoCo's trajectory of a scenario (float64) with our mass properties, sampled every
-    DT (every `substeps` MuJoCo steps of DT / substeps)."""
+    DT (every `substeps` MuJoCo steps of DT / substeps), after `lead` extra first steps
+    (lead = substeps / 2 samples the times (k + 1.5) DT)."""
     m = mujoco.MjModel.from_xml_string(
         mujoco_xml(scn, masses, inertias, cone, integrator, substeps))
     d = mujoco.MjData(m)
     scn.mj_init(m, d)
+    for _ in range(lead):
+        mujoco.mj_step(m, d)
     mujoco.mj_forward(m, d)
     nb = m.nbody - 1
     T = scn.nsteps
@@ -340,3 +343,272 @@ def rot_angle(a: Traj, b: Traj) -> np.ndarray:
 def times(n: int) -> np.ndarray:
     """Times of the n recorded states (state k is after k + 1 steps)."""
     return DT * np.arange(1, n + 1)
+
+
+def rotation_from(tr: Traj, quat0) -> np.ndarray:
+    """(T, nb) angle of each body's rotation away from the orientation quat0 (rad)."""
+    r0 = _quat_to_mat(np.asarray(quat0, float))
+    tr_ = np.einsum("ij,tbij->tb", r0, tr.rot)
+    return np.arccos(np.clip(0.5 * (tr_ - 1.0), -1.0, 1.0))
+
+
+def first_time(t: np.ndarray, cond: np.ndarray) -> float:
+    """First time where cond holds (nan if never)."""
+    return float(t[np.argmax(cond)]) if np.any(cond) else math.nan
+
+
+def slide_metrics(scn: Scenario, tr: Traj) -> dict[str, float]:
+    """Box scenes: displacement along the downhill direction x(t), its velocity, the height
+    of the centre above the plane minus half the box, rotation and spin."""
+    d, n = scn.extra["downhill"], scn.extra["normal"]
+    t = times(scn.nsteps)
+    x = (tr.pos[:, 0] - np.asarray(scn.objects[0].pos)) @ d
+    v = tr.vel[:, 0] @ d
+    h = tr.pos[:, 0] @ n - 0.5 * scn.extra["size"]
+    return dict(
+        distance=float(x[-1]),
+        stop_time=first_time(t, np.abs(v) < 0.01),
+        accel=float(2.0 * np.polyfit(t, x, 2)[0]),  # quadratic fit of x(t) over the run
+        h_min=float(h.min()), h_max=float(h.max()),
+        rot_max=float(rotation_from(tr, scn.objects[0].quat).max()),
+        spin_max=float(np.abs(tr.angvel).max()),
+        lateral=float(np.abs(tr.pos[:, 0, 1] - scn.objects[0].pos[1]).max()),
+        x=x,
+    )
+
+
+# --------------------------------------------------------------------------- runs
+
+# The converged reference of the articulated scenes: MuJoCo's RK4 with DT / FINE_SUBSTEPS.
+# Semi-implicit Euler (ours and MuJoCo's Euler) follows the exact flow half a step ahead
+# (its first step applies a full step of gravity to the position: x_1 = x_0 + dt v_0 +
+# dt^2 a_0 instead of dt^2 a_0 / 2), so state k (time (k + 1) DT) is compared with the
+# reference at (k + 1.5) DT; this is second-order accurate, unshifted it is first-order.
+FINE_SUBSTEPS = 10
+
+
+class Runs:
+    """Lazily computed, cached trajectories of every scenario (one compile per topology)."""
+
+    def __init__(self, dtype=jnp.float32, options: SolverOptions = DEFAULT_OPTIONS):
+        self.dtype = dtype
+        self.options = options
+        self.scn = scenarios()
+        self._cache: dict = {}
+
+    def __getitem__(self, name: str) -> dict:
+        if name not in self._cache:
+            scn = self.scn[name]
+            ours = run_ours(scn, self.dtype, self.options)
+            out = dict(scn=scn, ours=ours, euler=run_mujoco(scn, ours.mass, ours.inertia))
+            if not scn.contact:
+                out["fine"] = run_mujoco(scn, ours.mass, ours.inertia, integrator="RK4",
+                                         substeps=FINE_SUBSTEPS, lead=FINE_SUBSTEPS // 2)
+            self._cache[name] = out
+        return self._cache[name]
+
+
+def window(scn: Scenario, tmax: float) -> np.ndarray:
+    """Mask of the recorded states with time <= tmax."""
+    return times(scn.nsteps) <= tmax + 1e-9
+
+
+def chain_errors(r: dict, ref: str, tmax: float) -> dict[str, float]:
+    """Max and RMS tip distance (m) and max body rotation difference (rad) of ours against
+    a reference trajectory ("euler" or "fine") up to time tmax."""
+    scn = r["scn"]
+    k = window(scn, tmax)
+    length = scn.extra["length"]
+    dtip = np.linalg.norm(tip(r["ours"], length) - tip(r[ref], length), axis=-1)[k]
+    drot = rot_angle(r["ours"], r[ref])[k]
+    dpos = np.linalg.norm(r["ours"].pos - r[ref].pos, axis=-1)[k]
+    return dict(tip_max=float(dtip.max()), tip_rms=float(np.sqrt(np.mean(dtip ** 2))),
+                rot_max=float(drot.max()), rot_rms=float(np.sqrt(np.mean(drot ** 2))),
+                com_max=float(dpos.max()))
+
+
+def energy_scale(scn: Scenario, tr: Traj) -> float:
+    """Energy scale of an articulated scene: total m g times the chain length (J)."""
+    return float(np.sum(tr.mass) * G * scn.extra["length"] * scn.extra["n"])
+
+
+# --------------------------------------------------------------------------- tests
+
+
+@pytest.fixture(scope="module")
+def runs() -> Runs:
+    return Runs(jnp.float32)
+
+
+def test_mujoco_reference_is_converged(runs):
+    """Sanity of the references: the fine MuJoCo run conserves energy (and so can judge
+    ours), and the mass properties in the MJCF are ours."""
+    for name in ("pendulum", "hinge_chain", "ball_chain"):
+        r = runs[name]
+        e = r["fine"].energy()
+        assert np.ptp(e) < 1e-6 * energy_scale(r["scn"], r["fine"]), name
+    m = mujoco.MjModel.from_xml_string(
+        mujoco_xml(runs.scn["hinge_chain"], runs["hinge_chain"]["ours"].mass,
+                   runs["hinge_chain"]["ours"].inertia))
+    np.testing.assert_allclose(m.body_inertia[1:], runs["hinge_chain"]["ours"].inertia)
+    np.testing.assert_allclose(m.body_mass[1:], runs["hinge_chain"]["ours"].mass)
+
+
+def test_pendulum_angle_and_period(runs):
+    """Capsule pendulum released at 60 deg, 3 s.
+
+    Tolerances: swing angle within 0.5 deg of MuJoCo's Euler at the same dt and of the
+    converged reference over the whole 3 s (measured ~0.22 deg and ~0.21 deg); period
+    within 0.2 % of the exact physical-pendulum period (measured 0.04 %; 1 % less gravity
+    gives 0.5 %, 10 % more inertia 1.3 %); amplitude within 0.2 deg of 60 deg; the pivot
+    holds to 2 mm.
+    """
+    r = runs["pendulum"]
+    scn, ours = r["scn"], r["ours"]
+    th = swing_angles(ours)[:, 0]
+    for ref in ("euler", "fine"):
+        diff = np.degrees(np.abs(th - swing_angles(r[ref])[:, 0]))
+        assert diff.max() < 0.5, (ref, diff.max())
+    t = times(scn.nsteps)
+    cross = zero_crossings(t, th)
+    assert len(cross) >= 3
+    period = 2.0 * float(np.mean(np.diff(cross)))
+    exact = pendulum_period(float(ours.mass[0]), float(ours.inertia[0, 0]),
+                            0.5 * scn.extra["length"], math.radians(60.0))
+    assert abs(period / exact - 1.0) < 2e-3, (period, exact)
+    # half-swings alternate sides with the initial amplitude (no energy gain or loss)
+    assert abs(np.degrees(th.max()) - 60.0) < 0.2
+    assert abs(np.degrees(-th.min()) - 60.0) < 0.2
+    assert joint_gaps(ours, scn.extra["pivot"], scn.extra["length"]).max() < 2e-3
+    assert np.abs(ours.pos[..., 1]).max() < 1e-5  # stays in its plane
+
+
+def test_hinge_chain_matches(runs):
+    """Planar triple pendulum released from horizontal, 1 s (chaotic).
+
+    Tolerances: against the converged reference over 1 s the tip stays within 2 cm and
+    every link's orientation within 2 deg (measured ~1.0 cm, ~1.1 deg; the tip falls
+    ~1 m); against MuJoCo's Euler at the same dt within 1 cm and 1 deg over the first
+    0.3 s (measured ~0.3 cm, 0.4 deg). After that MuJoCo's Euler drifts off itself: it
+    gains ~3 % energy in 1 s (generalised-coordinate semi-implicit Euler is not
+    symplectic with a configuration-dependent mass matrix), ours stays within 1.5 % of
+    m g L (measured ~0.6 %) of its initial energy; the motion stays in the plane.
+    """
+    r = runs["hinge_chain"]
+    scn, ours = r["scn"], r["ours"]
+    fine = chain_errors(r, "fine", 1.0)
+    assert fine["tip_max"] < 0.02, fine
+    assert np.degrees(fine["rot_max"]) < 2.0, fine
+    early = chain_errors(r, "euler", 0.3)
+    assert early["tip_max"] < 0.01, early
+    assert np.degrees(early["rot_max"]) < 1.0, early
+    # the scene is not trivial: the tip falls and the links fold
+    drop = scn.extra["pivot"][2] - tip(r["fine"], scn.extra["length"])[:, 2]
+    assert drop.max() > 0.8
+    e = ours.energy()
+    assert np.abs(e - e[0]).max() < 0.015 * energy_scale(scn, ours)
+    assert np.abs(ours.pos[..., 1]).max() < 1e-4
+    assert np.abs(ours.angvel[..., [0, 2]]).max() < 1e-3
+    assert joint_gaps(ours, scn.extra["pivot"], scn.extra["length"]).max() < 1e-2
+
+
+def test_ball_chain_matches(runs):
+    """3D chain of ball joints, horizontal, spinning about the vertical (3 rad/s) and
+    about its axis (0.5 rad/s), 1 s.
+
+    Tolerances: against the converged reference over 1 s tip within 4 cm and link
+    orientations within 3 deg (measured ~2.4 cm, ~1.7 deg; without the gyroscopic term
+    3.9 deg); against MuJoCo's Euler at the same dt within 1.5 cm and 1.5 deg over the
+    first 0.3 s (measured 0.8 cm, 0.7 deg). The vertical angular momentum about the pivot
+    is conserved exactly by the continuous dynamics: ours keeps it to 0.1 % (measured
+    0.05 %; no gyroscopic term 0.3 %, 4 PGS sweeps 0.25 %). Energy within 1.5 % of m g L.
+    """
+    r = runs["ball_chain"]
+    scn, ours = r["scn"], r["ours"]
+    fine = chain_errors(r, "fine", 1.0)
+    assert fine["tip_max"] < 0.04, fine
+    assert np.degrees(fine["rot_max"]) < 3.0, fine
+    early = chain_errors(r, "euler", 0.3)
+    assert early["tip_max"] < 0.015, early
+    assert np.degrees(early["rot_max"]) < 1.5, early
+    # it really moves out of the x-z plane
+    assert np.abs(r["fine"].pos[..., 1]).max() > 0.5
+    assert np.abs(ours.pos[..., 1]).max() > 0.5
+    lz = angular_momentum(ours, scn.extra["pivot"])[:, 2]
+    lz_ref = angular_momentum(r["fine"], scn.extra["pivot"])[:, 2]
+    assert np.ptp(lz_ref) < 1e-6 * abs(lz_ref[0])
+    assert abs(lz[0] / lz_ref[0] - 1.0) < 1e-3
+    assert np.abs(lz - lz[0]).max() < 1e-3 * abs(lz[0])
+    e = ours.energy()
+    assert np.abs(e - e[0]).max() < 0.015 * energy_scale(scn, ours)
+    assert joint_gaps(ours, scn.extra["pivot"], scn.extra["length"]).max() < 1e-2
+
+
+def test_box_slide_stops(runs):
+    """Cube sliding at 2 m/s on level ground, mu 0.5.
+
+    Tolerances: stopping distance within v0 dt of the continuous v0^2 / (2 mu g) = 0.408 m
+    (a first-order integrator's bias: measured 0.399 m, exactly the semi-implicit Euler
+    value, 0.5 v0 dt short) and within 2 mm of MuJoCo at the same dt (measured 0.03 mm);
+    deceleration within 0.5 % of mu g; stopping time (speed < 1 cm/s) within 1.5 dt of
+    v0 / (mu g) and 3 dt of MuJoCo (whose soft contact launches the cube ~3 cm on the
+    first sliding step and rocks it, measured 3 dt); no rotation (< 0.05 deg), no
+    penetration or lift (< 0.5 mm), no sideways drift; the trajectory x(t) within 2.5 cm
+    of MuJoCo's (measured 1.7 cm, all from MuJoCo's hop; 10 % less friction: ~4 cm).
+    """
+    r = runs["box_slide"]
+    scn = r["scn"]
+    mu, v0 = scn.extra["mu"], 2.0
+    ours, mj = slide_metrics(scn, r["ours"]), slide_metrics(scn, r["euler"])
+    exact = v0 ** 2 / (2 * mu * G)
+    assert abs(ours["distance"] - exact) < v0 * DT, ours["distance"]
+    assert abs(ours["distance"] - mj["distance"]) < 2e-3, (ours["distance"], mj["distance"])
+    t = times(scn.nsteps)
+    k = (t > 0.05) & (t < 0.35)
+    decel = -np.polyfit(t[k], r["ours"].vel[k, 0, 0], 1)[0]
+    assert abs(decel / (mu * G) - 1.0) < 5e-3, decel
+    assert abs(ours["stop_time"] - v0 / (mu * G)) < 1.5 * DT, ours["stop_time"]
+    assert abs(ours["stop_time"] - mj["stop_time"]) < 3.01 * DT, (ours["stop_time"],
+                                                                 mj["stop_time"])
+    assert math.degrees(ours["rot_max"]) < 0.05
+    assert -5e-4 < ours["h_min"] and ours["h_max"] < 5e-4, (ours["h_min"], ours["h_max"])
+    assert ours["lateral"] < 1e-4
+    assert np.abs(ours["x"] - mj["x"]).max() < 0.025
+
+
+def test_incline_sticks(runs):
+    """Cube at rest on a 30 deg incline with mu 0.8 > tan 30: both engines hold it.
+
+    Tolerances: ours moves < 0.5 mm in 1 s, MuJoCo < 2 mm (its soft friction creeps,
+    measured 0.85 mm), the two within 2 mm; no rotation (< 0.05 deg) or sinking (< 0.5 mm)
+    in ours.
+    """
+    r = runs["incline_stick"]
+    scn = r["scn"]
+    ours, mj = slide_metrics(scn, r["ours"]), slide_metrics(scn, r["euler"])
+    assert np.abs(ours["x"]).max() < 5e-4
+    assert np.abs(mj["x"]).max() < 2e-3
+    assert np.abs(ours["x"] - mj["x"]).max() < 2e-3
+    assert math.degrees(ours["rot_max"]) < 0.05
+    assert -5e-4 < ours["h_min"] and ours["h_max"] < 5e-4
+
+
+def test_incline_slides(runs):
+    """Cube released on a 30 deg incline with mu 0.3 < tan 30 slides with
+    a = g (sin 30 - mu cos 30) = 2.356 m/s^2.
+
+    Tolerances: ours within 0.5 % of the analytic acceleration (measured 0.005 %), MuJoCo
+    within 3 % (measured 0.8 %; its soft contact rocks the cube); the displacement x(t)
+    of the two within 1 cm over 1 s (measured 3.5 mm); ours does not rotate (< 0.05 deg)
+    or sink or lift (< 0.5 mm).
+    """
+    r = runs["incline_slide"]
+    scn = r["scn"]
+    th, mu = scn.extra["tilt"], scn.extra["mu"]
+    exact = G * (math.sin(th) - mu * math.cos(th))
+    ours, mj = slide_metrics(scn, r["ours"]), slide_metrics(scn, r["euler"])
+    assert abs(ours["accel"] / exact - 1.0) < 5e-3, ours["accel"]
+    assert abs(mj["accel"] / exact - 1.0) < 3e-2, mj["accel"]
+    assert np.abs(ours["x"] - mj["x"]).max() < 0.01
+    assert math.degrees(ours["rot_max"]) < 0.05
+    assert -5e-4 < ours["h_min"] and ours["h_max"] < 5e-4

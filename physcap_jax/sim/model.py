@@ -53,6 +53,7 @@ class Topology:
     nsweeps: int = 20
     warmstart: bool = True
     gyroscopic: bool = True
+    split_impulse: bool = False
 
     @property
     def njnt(self) -> int:
@@ -181,11 +182,20 @@ def hold_control(model: Model, target, alpha=0.1, softness=1e-4, gamma=120.0) ->
 
 @dataclass(frozen=True)
 class SolverOptions:
-    """Solver settings. Static: nsweeps, warmstart, gyroscopic. Traced: the rest."""
+    """Solver settings. Static: nsweeps, warmstart, gyroscopic, split_impulse. Traced: the
+    rest (erp: fraction of a position error corrected per step; cfm: softness).
+
+    split_impulse: position errors of joints, limits and contacts are corrected by pseudo
+    velocities that move the bodies but are not kept (Bullet's split impulse, Box2D's
+    relax pass), so stabilisation adds no energy; False (the default) gives Baumgarte
+    stabilisation (thesis eq. 3.103) in the real velocities. Measured: split impulse
+    holds joint limits worse in a 5 s humanoid drop (README), so it is off by default.
+    """
 
     nsweeps: int = 20
     warmstart: bool = True
     gyroscopic: bool = True
+    split_impulse: bool = False
     omega: float = 1.0
     warm_factor: float = 0.8
     joint_erp: float = 0.5
@@ -497,7 +507,8 @@ def build_model(
         nplane=len(planes), nbox=len(boxes), nrows=nrows, row_bx=tuple(row_bx),
         row_by=tuple(row_by), row_friction_of=tuple(row_fr), row_warm=tuple(row_warm),
         colours=tuple(colours), nsweeps=int(options.nsweeps), warmstart=bool(options.warmstart),
-        gyroscopic=bool(options.gyroscopic))
+        gyroscopic=bool(options.gyroscopic),
+        split_impulse=bool(options.split_impulse))
 
     def arr(x, shape=None):
         a = jnp.asarray(np.asarray(x, float), dtype)

@@ -28,7 +28,10 @@ class Rows(eqx.Module):
 
     jx: jax.Array  # (R, 6)
     jy: jax.Array  # (R, 6)
-    rhs: jax.Array  # (R,)
+    rhs: jax.Array  # (R,) velocity target of the real velocities
+    prhs: jax.Array  # (R,) position-error correction (split impulse, pseudo velocities)
+    plo: jax.Array  # (R,) bounds of the pseudo impulses
+    phi: jax.Array  # (R,)
     cfm: jax.Array  # (R,)
     lo: jax.Array  # (R,)
     hi: jax.Array  # (R,)
@@ -58,7 +61,8 @@ def _orthonormal(n):
 
 
 def joint_rows(model, mats, xpos):
-    """Articulation rows of every joint (thesis 3.3.2), stabilised with joint_erp."""
+    """Articulation rows of every joint (thesis 3.3.2), stabilised with joint_erp.
+    """
     t = model.topo
     dt = model.dt
     beta = model.joint_erp / dt
@@ -127,8 +131,9 @@ def limit_rows(model, angles, axes):
     # rows act on (child, parent): qdot = w . (omega_child - omega_parent)
     jy = jnp.concatenate([jnp.zeros_like(axes), -sign * axes], -1)  # parent
     jx = jnp.concatenate([jnp.zeros_like(axes), sign * axes], -1)  # child
-    rhs = jnp.where(c > 0, -c / dt, -model.limit_erp / dt * c)
-    return jx, jy, rhs
+    rhs = jnp.where(c > 0, -c / dt, 0.0)
+    prhs = jnp.where(c > 0, 0.0, -model.limit_erp / dt * c)
+    return jx, jy, rhs, prhs
 
 
 def motor_rows(model, angles, axes, ctrl, par, chi):
@@ -166,7 +171,8 @@ def contact_rows(model, state, vel, angvel, mats):
     for d in (n, t1, t2):
         rows.append(jnp.concatenate([d, jnp.cross(r, d)], -1))
     dist = con.dist
-    spec = jnp.where(dist > 0, -dist / dt, -model.contact_erp / dt * dist)
+    spec = jnp.where(dist > 0, -dist / dt, 0.0)
+    prhs_n = jnp.where(dist > 0, 0.0, -model.contact_erp / dt * dist)
     # restitution (eq. 3.141): reverse the approach speed on touching contacts
     touching = dist < jnp.maximum(-vn, 0.0) * dt + 1e-3
     bounce = jnp.where(touching & (vn < -0.1), -con.restitution * vn, -INF)
@@ -174,7 +180,8 @@ def contact_rows(model, state, vel, angvel, mats):
     jx = jnp.stack(rows, 1)  # (ncp, 3, 6)
     z = jnp.zeros_like(vn)
     rhs = jnp.stack([rhs_n, z, z], 1)
-    return jx, rhs, con, vn
+    prhs = jnp.stack([prhs_n, z, z], 1)
+    return jx, rhs, prhs, con, vn
 
 
 def build_rows(model, state, vel, angvel, ctrl):
@@ -186,14 +193,16 @@ def build_rows(model, state, vel, angvel, ctrl):
     mats = quat_to_mat(state.xquat)
     jjx, jjy, jrhs = joint_rows(model, mats, state.xpos)
     angles, axes, par, chi = _dof_rows(model, state)
-    ljx, ljy, lrhs = limit_rows(model, angles, axes)
+    ljx, ljy, lrhs, lprhs = limit_rows(model, angles, axes)
     mjx_, mjy, mrhs, mcfm, mb = motor_rows(model, angles, axes, ctrl, par, chi)
-    cjx, crhs, con, vn = contact_rows(model, state, vel, angvel, mats)
+    cjx, crhs, cprhs, con, vn = contact_rows(model, state, vel, angvel, mats)
     ncp = t.ncp
     dtype = state.xpos.dtype
     jx = jnp.concatenate([jjx, ljx, mjx_, cjx.reshape(3 * ncp, 6)], 0)
     jy = jnp.concatenate([jjy, ljy, mjy, jnp.zeros((3 * ncp, 6), dtype)], 0)
-    rhs = jnp.concatenate([jrhs, lrhs, mrhs, crhs.reshape(-1)])
+    # joint rows: the stabilisation (eq. 3.103) is a position correction
+    prhs = jnp.concatenate([jrhs, lprhs, jnp.zeros_like(mrhs), cprhs.reshape(-1)])
+    rhs = jnp.concatenate([jnp.zeros_like(jrhs), lrhs, mrhs, crhs.reshape(-1)])
     jcfm = jnp.full(jrhs.shape, 1.0, dtype) * model.joint_cfm / model.dt
     ccfm = jnp.full((3 * ncp,), 1.0, dtype) * model.contact_cfm / model.dt
     cfm = jnp.concatenate([jcfm, jnp.zeros_like(lrhs), mcfm, ccfm])
@@ -204,4 +213,11 @@ def build_rows(model, state, vel, angvel, ctrl):
                           jnp.tile(jnp.array([INF, 0.0, 0.0], dtype), ncp)])
     mu = jnp.concatenate([jnp.zeros(jrhs.shape[0] + 2 * t.nang, dtype),
                           (con.friction[:, None] * jnp.array([0.0, 1.0, 1.0], dtype)).reshape(-1)])
-    return Rows(jx, jy, rhs, cfm, lo, hi, mu), con, vn
+    zl = jnp.zeros_like(lrhs)
+    plo = jnp.concatenate([-big, zl, zl, jnp.zeros(3 * ncp, dtype)])
+    phi = jnp.concatenate([big, zl + INF, zl,
+                           jnp.tile(jnp.array([INF, 0.0, 0.0], dtype), ncp)])
+    if not t.split_impulse:  # Baumgarte: the correction goes into the real velocities
+        rhs = rhs + prhs
+        prhs = jnp.zeros_like(prhs)
+    return Rows(jx, jy, rhs, prhs, plo, phi, cfm, lo, hi, mu), con, vn

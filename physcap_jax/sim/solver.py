@@ -38,7 +38,8 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
         omega: over-relaxation factor, () or (*bs).
 
     Returns:
-        (v_new (nb, 6, *bs), lam (R, *bs), residual_max (*bs), residual_rms (*bs))
+        (v_new (nb, 6, *bs), pseudo velocities (nb, 6, *bs) (zero without split impulse),
+         lam (R, *bs), residual_max (*bs), residual_rms (*bs))
     """
     nb = v.shape[0]
     bs = v.shape[2:]
@@ -69,16 +70,20 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
         return jnp.concatenate([a, jnp.zeros((1,) + a.shape[1:], a.dtype)], 0)
 
     omega = jnp.asarray(omega, dtype)
+    split = topo.split_impulse
     flat = {k: pad(a) for k, a in dict(jx=rows.jx, jy=rows.jy, mx=mx, my=my, rhs=rows.rhs,
                                        cfm=rows.cfm, lo=rows.lo, hi=rows.hi, mu=rows.mu,
-                                       dinv=dinv, lam=lam0).items()}
+                                       dinv=dinv, lam=lam0, prhs=rows.prhs, plo=rows.plo,
+                                       phi=rows.phi).items()}
+    # rows whose pseudo impulse is always 0 (motors, friction) need no pseudo update
+    pkind = np.concatenate([np.asarray(_static_pseudo(topo), bool), [False]])
     cols = []
     for cbx, cby, idx, floc in topo.colours:
         idx = np.asarray(idx, int)
         floc = np.asarray(floc, int)
         # blocks against the static world need no second body
         world_only = bool(np.all(np.asarray(cby) == nb))
-        keys = ["jx", "mx", "rhs", "cfm", "lo", "hi", "mu", "dinv"]
+        keys = ["jx", "mx", "rhs", "cfm", "lo", "hi", "mu", "dinv", "prhs", "plo", "phi"]
         if not world_only:
             keys += ["jy", "my"]
         fcol = []
@@ -93,17 +98,34 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
             ks = [k for k in keys if not (fcol[j] >= 0 and k in ("lo", "hi"))]
             if fcol[j] < 0:
                 ks = [k for k in ks if k != "mu"]
+            if not (split and pkind[idx[:, j]].any()):
+                ks = [k for k in ks if k not in ("prhs", "plo", "phi")]
             per_col.append({k: flat[k][idx[:, j]] for k in ks})
         cols.append((np.asarray(cbx, int), np.asarray(cby, int), per_col, fcol, world_only))
 
     def sweep(_, carry):
-        v_c, lams = carry
-        new_lams = []
-        for (cbx, cby, per_col, fcol, world_only), lcols in zip(cols, lams):
+        v_c, p_c, lams, plams = carry
+        new_lams, new_plams = [], []
+        for (cbx, cby, per_col, fcol, world_only), lcols, pcols in zip(cols, lams, plams):
             vx = v_c[cbx]
             vy = None if world_only else v_c[cby]
+            px = p_c[cbx]
+            py = None if world_only else p_c[cby]
             lcols = list(lcols)
+            pcols = list(pcols)
             for j, g in enumerate(per_col):
+                if "prhs" in g:  # split impulse: the same row on the pseudo velocities
+                    pl = pcols[j]
+                    pv = jnp.sum(g["jx"] * px, 1)
+                    if not world_only:
+                        pv = pv + jnp.sum(g["jy"] * py, 1)
+                    pn = jnp.clip(pl + omega * (g["prhs"] - pv - g["cfm"] * pl) * g["dinv"],
+                                  g["plo"], g["phi"])
+                    dp = (pn - pl)[:, None]
+                    px = px + g["mx"] * dp
+                    if not world_only:
+                        py = py + g["my"] * dp
+                    pcols[j] = pn
                 l = lcols[j]
                 jv = jnp.sum(g["jx"] * vx, 1)
                 if not world_only:
@@ -121,14 +143,20 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
                     vy = vy + g["my"] * d
                 lcols[j] = ln
             v_c = v_c.at[cbx].set(vx)
+            p_c = p_c.at[cbx].set(px)
             if not world_only:
                 v_c = v_c.at[cby].set(vy)
+                p_c = p_c.at[cby].set(py)
             new_lams.append(tuple(lcols))
-        return v_c.at[nb].set(0.0), new_lams
+            new_plams.append(tuple(pcols))
+        return v_c.at[nb].set(0.0), p_c.at[nb].set(0.0), new_lams, new_plams
 
     lams = [tuple(flat["lam"][np.asarray(idx, int)[:, j]] for j in range(len(per_col)))
             for (_, _, per_col, _, _), (_, _, idx, _) in zip(cols, topo.colours)]
-    v_ext, lams = jax.lax.fori_loop(0, topo.nsweeps, sweep, (v_ext, lams))
+    plams = [tuple(jnp.zeros_like(c) for c in lc) for lc in lams]
+    p_ext = jnp.zeros_like(v_ext)
+    v_ext, p_ext, lams, _ = jax.lax.fori_loop(0, topo.nsweeps, sweep,
+                                              (v_ext, p_ext, lams, plams))
 
     lam = jnp.zeros((nrow + 1,) + bs, dtype)
     for (_, _, idx, _), lc in zip(topo.colours, lams):
@@ -149,4 +177,17 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
     at_hi = lam >= hi - tol
     viol = jnp.where(at_lo & at_hi, 0.0, jnp.where(at_lo, jnp.minimum(res, 0.0),
                                                    jnp.where(at_hi, jnp.maximum(res, 0.0), res)))
-    return v_ext[:nb], lam, jnp.max(jnp.abs(viol), 0), jnp.sqrt(jnp.mean(viol * viol, 0))
+    return (v_ext[:nb], p_ext[:nb], lam, jnp.max(jnp.abs(viol), 0),
+            jnp.sqrt(jnp.mean(viol * viol, 0)))
+
+
+def _static_pseudo(topo):
+    """Per flat row: True where the split-impulse pseudo row can be non-zero (joints,
+    limits, contact normals), False for motors and friction rows."""
+    out = [True] * topo.nrows
+    for r in range(topo.motor_row_start, topo.contact_row_start):
+        out[r] = False
+    for r, f in enumerate(topo.row_friction_of):
+        if f >= 0:
+            out[r] = False
+    return out

@@ -76,14 +76,14 @@ def _pre_solve(model: Model, state: State, ctrl: Control):
     return v, iinv, rows, lam0, (con, vn), (1.0 / model.body_mass, model.omega)
 
 
-def _post_solve(model: Model, state: State, v, lam, rmax, rrms, contact):
+def _post_solve(model: Model, state: State, v, vp, lam, rmax, rrms, contact):
     """Integrate positions with the new velocities and report contacts (one world)."""
     topo = model.topo
     dt = model.dt
     con, vn = contact
     vel, angvel = v[:, :3], v[:, 3:]
-    xpos = state.xpos + dt * vel
-    wq = jnp.concatenate([jnp.zeros_like(angvel[:, :1]), angvel], -1)
+    xpos = state.xpos + dt * (vel + vp[:, :3])
+    wq = jnp.concatenate([jnp.zeros_like(angvel[:, :1]), angvel + vp[:, 3:]], -1)
     xquat = state.xquat + 0.5 * dt * quat_mul(wq, state.xquat)
     xquat = xquat / jnp.linalg.norm(xquat, axis=-1, keepdims=True)
     new = State(xpos, xquat, vel, angvel, state.time + dt, lam)
@@ -108,8 +108,8 @@ def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
     """Advance one world by model.dt. Pure; jit once, vmap over worlds (or use
     `step_batch`, which solves a batch in the faster batch-last layout)."""
     v, iinv, rows, lam0, contact, (minv, omega) = _pre_solve(model, state, ctrl)
-    v, lam, rmax, rrms = solve(model.topo, rows, v, minv, iinv, lam0, omega)
-    return _post_solve(model, state, v, lam, rmax, rrms, contact)
+    v, vp, lam, rmax, rrms = solve(model.topo, rows, v, minv, iinv, lam0, omega)
+    return _post_solve(model, state, v, vp, lam, rmax, rrms, contact)
 
 
 def _last(x):
@@ -130,10 +130,10 @@ def step_batch(model: Model, states: State, ctrls: Control, model_axes=None, ctr
     pre = jax.vmap(_pre_solve, in_axes=(model_axes, 0, ctrl_axes))
     v, iinv, rows, lam0, contact, (minv, omega) = pre(model, states, ctrls)
     rows = jax.tree_util.tree_map(_last, rows)
-    v, lam, rmax, rrms = solve(model.topo, rows, _last(v), _last(minv), _last(iinv),
-                               _last(lam0), omega)
-    post = jax.vmap(_post_solve, in_axes=(model_axes, 0, 0, 0, 0, 0, 0))
-    return post(model, states, _first(v), _first(lam), rmax, rrms, contact)
+    v, vp, lam, rmax, rrms = solve(model.topo, rows, _last(v), _last(minv), _last(iinv),
+                                   _last(lam0), omega)
+    post = jax.vmap(_post_solve, in_axes=(model_axes, 0, 0, 0, 0, 0, 0, 0))
+    return post(model, states, _first(v), _first(vp), _first(lam), rmax, rrms, contact)
 
 
 def batch_axes(model: Model, batched=()):

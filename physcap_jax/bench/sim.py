@@ -1,0 +1,366 @@
+"""`physcap bench sim`: batched simulation throughput of vondrak18, with peer engines.
+
+Two workloads of the 18-part body at dt = 1/120 s on the ground plane:
+
+- ``passive_fall``: the rest pose 0.3 m above the ground, no motors;
+- ``motor_stand``: standing on the ground, hold motors on every DOF.
+
+A batch of worlds that differ (each world its own ground friction, uniform in
+[0.8, 1.2], and its own small random initial pose velocity qdot ~ N(0, 0.02)) runs
+``steps`` steps per call of ``jax.jit(jax.vmap(rollout))``. Only the friction leaf of the
+Model carries a batch axis (the rest is broadcast: ``in_axes=None``). Compilation is timed
+on its own (``lower().compile()``); the compiled call then runs once untimed and is timed
+on the next calls (continuing from the state the previous call reached, repeated until at
+least ``min_time`` seconds), so ``per_s = batch * steps * calls / seconds``. ``peak_rss_mb``
+is the process's peak resident set so far (it includes the earlier measurements). The
+simulator's cost per step does not depend on the state (fixed PGS sweeps, all rows
+always solved), so the few steps measured are representative of a long run.
+
+Large batches: a full ``vmap`` of 1024 worlds was slower on the 2-core CPU machine than
+``jax.lax.map(..., batch_size=256)`` over the same worlds (motor_stand on this project's
+2-core VM, jax 0.10.2: vmap 1.9-2.0k steps/s, map(256) 3.5k, map(512) 3.8k, map(128)
+2.7k, map(64) 1.9k; chunks whose working set fits the cache win). The bench measures both
+at batch 1024 (two rows) and uses the faster method for larger batches.
+
+References (same run, ``ratio = per_s / reference_per_s``), measured on MuJoCo's
+``humanoid_floorall.xml`` (the closest MuJoCo analogue: every body geom collides with the
+floor, no self collision) at that model's own time step (the cost of a step hardly depends
+on dt, and the MJX-tuned model diverges at 1/120 s):
+
+- our batch-1 rows against MuJoCo C on one thread (``mj_step``);
+- our batch >= 64 rows against MuJoCo C stepping 1024 worlds on all cores;
+- a second row set (name suffix `` vs mjx``) for our batch >= 1024 rows against MJX on CPU
+  at batch 1024: both saturate the cores, which makes that comparison meaningful;
+  smaller batches are not compared with MJX.
+
+The peers themselves appear as rows with ``reference: null``. Without mujoco (it is only
+in the ``dev`` extra) or the reference model, the peer rows are left out and every
+``reference``/``reference_per_s``/``ratio`` is null.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from functools import partial
+
+__all__ = ["DEFAULT_BATCHES", "SCENARIOS", "add_arguments", "bench_sim", "format_table",
+           "run_from_args"]
+
+SCENARIOS = ("passive_fall", "motor_stand")
+DEFAULT_BATCHES = (1, 64, 1024, 4096)
+DEFAULT_STEPS = 10
+MAP_BATCH = 256  # lax.map chunk for large batches (see the module docstring)
+COMPARE_BATCH = 1024  # batch at which vmap and lax.map are compared
+PEER_BATCH = 1024
+FALL_HEIGHT = 0.3  # m
+FRICTION_RANGE = (0.8, 1.2)
+QDOT_NOISE = 0.02
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far, in MiB (Linux: ru_maxrss is KiB)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
+
+
+def _world(scenario: str):
+    import jax.numpy as jnp
+
+    from physcap_jax.body.models import get_body_model
+    from physcap_jax.sim.model import (
+        build_model,
+        hold_control,
+        initial_state,
+        joint_angles,
+        passive_control,
+        stand_on_ground,
+    )
+
+    body = get_body_model("vondrak18", 1.75, 75.0)
+    model, info = build_model(body, None, (), (), dt=1.0 / 120.0)
+    q = stand_on_ground(model, info)
+    if scenario == "passive_fall":
+        q = q.at[2].add(FALL_HEIGHT)
+        ctrl = passive_control(model)
+    elif scenario == "motor_stand":
+        ctrl = None
+    else:
+        raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(SCENARIOS)})")
+    s0 = initial_state(model, info, q)
+    if ctrl is None:
+        ctrl = hold_control(model, joint_angles(model, s0))
+    return model, info, jnp.asarray(q), s0, ctrl
+
+
+def _batched_inputs(model, info, q, s0, batch: int, seed: int):
+    """Per-world ground friction (batch, nplane) and initial states (batch leading axis)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    lo, hi = FRICTION_RANGE
+    friction = model.plane_friction[None] * jnp.asarray(
+        rng.uniform(lo, hi, (batch, 1)), model.dt.dtype)
+    qdot = jnp.asarray(QDOT_NOISE * rng.standard_normal((batch, q.shape[0])), model.dt.dtype)
+    lin, ang = jax.vmap(lambda qd: info.kin.forward_velocity(q, qd))(qdot)
+    states = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), s0)
+    states = type(s0)(states.xpos, states.xquat, lin, ang, states.time, states.lam)
+    return friction, states
+
+
+def _rollout_final(model, friction, state, ctrl, nsteps: int):
+    """`nsteps` steps of one world with its own ground friction; returns the final state and
+    whether any step was non-finite (no per-step outputs, unlike sim.step.rollout)."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from physcap_jax.sim.step import step
+
+    m = eqx.tree_at(lambda m: m.plane_friction, model, friction)
+
+    def body(carry, _):
+        s, bad = carry
+        s2, info = step(m, s, ctrl)
+        return (s2, bad | info.nonfinite), None
+
+    (s, bad), _ = jax.lax.scan(body, (state, jnp.array(False)), None, length=nsteps)
+    return s, bad
+
+
+def _batched_fn(nsteps: int, method: str):
+    import jax
+
+    one = partial(_rollout_final, nsteps=nsteps)
+    if method == "vmap":
+        return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))
+    size = int(method.split("=")[1].rstrip(")"))
+
+    def mapped(model, friction, states, ctrl):
+        return jax.lax.map(lambda a: one(model, a[0], a[1], ctrl), (friction, states),
+                           batch_size=size)
+
+    return jax.jit(mapped)
+
+
+def _map_method(size: int) -> str:
+    return f"lax.map(batch_size={size})"
+
+
+def _measure(compiled, model, friction, states, ctrl, batch, nsteps, min_time):
+    import jax
+    import numpy as np
+
+    out = jax.block_until_ready(compiled(model, friction, states, ctrl))  # untimed
+    calls, elapsed, bad = 0, 0.0, np.asarray(out[1])
+    state = out[0]
+    while calls == 0 or elapsed < min_time:
+        t0 = time.perf_counter()
+        state, b = jax.block_until_ready(compiled(model, friction, state, ctrl))
+        elapsed += time.perf_counter() - t0
+        calls += 1
+        bad = bad | np.asarray(b)
+    return batch * nsteps * calls / elapsed, int(bad.sum())
+
+
+def _peers(steps: int, log) -> dict:
+    """Peer throughputs keyed 'single', 'batch', 'mjx' (missing keys: not measured)."""
+    try:
+        from physcap_jax.bench import peers
+    except ImportError as e:  # mujoco is only in the dev extra
+        log(f"bench sim: peers skipped ({e}); install the dev extra for MuJoCo references")
+        return {}
+    try:
+        xml = str(peers.reference_model_path())
+    except FileNotFoundError as e:
+        log(f"bench sim: peers skipped: {e}")
+        return {}
+    out = {}
+    peer_steps = max(steps, 20)
+    log("bench sim: MuJoCo C, one thread")
+    out["single"] = (peers.mujoco_single_thread(xml, steps=5000), 1)
+    log(f"bench sim: MuJoCo C, {PEER_BATCH} worlds on all cores")
+    out["batch"] = (peers.mujoco_batch(xml, nworld=PEER_BATCH, steps=max(peer_steps, 50)),
+                    PEER_BATCH)
+    log(f"bench sim: MJX (CPU), batch {PEER_BATCH}")
+    try:
+        out["mjx"] = (peers.mjx_batch(xml, batch=PEER_BATCH, steps=peer_steps), PEER_BATCH)
+    except ImportError as e:
+        log(f"bench sim: MJX skipped ({e})")
+    for v in out.values():
+        v[0]["peak_rss_mb"] = peak_rss_mb()
+    return out
+
+
+def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: bool = True,
+              seed: int = 0, min_time: float = 0.3, log=None) -> list[dict]:
+    """Measure the simulator (and the peers) and return the SPEC benchmark rows.
+
+    Args:
+        batches: Batch sizes (worlds per call), each >= 1.
+        steps: Steps per compiled call, >= 1.
+        with_peers: Also measure MuJoCo C / MJX and fill the reference fields.
+        seed: Seed of the per-world friction and velocity perturbations.
+        min_time: Minimum timed seconds per configuration (calls are repeated).
+        log: Callable for progress lines (default: print to stderr).
+
+    Returns:
+        A list of dicts with the SPEC keys (name, batch, per_s, unit, compile_s,
+        peak_rss_mb, reference, reference_per_s, ratio) plus method, steps and
+        nonfinite_worlds.
+
+    Raises:
+        ValueError: On a batch or steps below 1.
+    """
+    import jax
+
+    if log is None:
+        log = partial(print, file=sys.stderr, flush=True)
+    batches = [int(b) for b in batches]
+    if not batches or min(batches) < 1:
+        raise ValueError(f"--batches: must be integers >= 1, got {batches}")
+    if steps < 1:
+        raise ValueError(f"--steps: must be >= 1, got {steps}")
+    worlds = {s: _world(s) for s in SCENARIOS}
+    rows: list[dict] = []
+    best_large = "vmap"
+    compare = {}
+    for batch in sorted(set(batches)):
+        if batch == COMPARE_BATCH:
+            methods = ["vmap", _map_method(MAP_BATCH)]
+        elif batch > COMPARE_BATCH:
+            methods = [best_large if COMPARE_BATCH in batches else _map_method(MAP_BATCH)]
+        else:
+            methods = ["vmap"]
+        for method in methods:
+            fn = _batched_fn(steps, method)
+            compiled, compile_s, sig = None, 0.0, None
+            for scenario in SCENARIOS:
+                model, info, q, s0, ctrl = worlds[scenario]
+                friction, states = _batched_inputs(model, info, q, s0, batch, seed)
+                args = (model, friction, states, ctrl)
+                new_sig = str(jax.tree.map(lambda x: (x.shape, str(x.dtype)), args))
+                if compiled is None or new_sig != sig:  # scenarios share one executable
+                    log(f"bench sim: compiling batch {batch} ({method})")
+                    t0 = time.perf_counter()
+                    compiled = fn.lower(*args).compile()
+                    compile_s = time.perf_counter() - t0
+                    sig = new_sig
+                log(f"bench sim: vondrak18 {scenario} batch {batch} ({method})")
+                per_s, bad = _measure(compiled, *args, batch, steps, min_time)
+                if bad:
+                    log(f"bench sim: warning: {bad} of {batch} worlds became non-finite")
+                rows.append({
+                    "name": f"vondrak18 {scenario}", "batch": batch, "per_s": per_s,
+                    "unit": "steps", "compile_s": compile_s, "peak_rss_mb": peak_rss_mb(),
+                    "reference": None, "reference_per_s": None, "ratio": None,
+                    "method": method, "steps": steps, "nonfinite_worlds": bad,
+                })
+                if batch == COMPARE_BATCH:
+                    compare.setdefault(method, []).append(per_s)
+            del compiled
+        if batch == COMPARE_BATCH:
+            best_large = max(compare, key=lambda m: sum(compare[m]))
+            log(f"bench sim: at batch {batch}: " + ", ".join(
+                f"{m} {sum(v) / len(v):.0f} steps/s" for m, v in compare.items())
+                + f"; using {best_large} for larger batches")
+
+    peer = _peers(steps, log) if with_peers else {}
+    peer_rows = []
+    for key, method in (("single", "mj_step"), ("batch", None), ("mjx", "jax.vmap")):
+        if key in peer:
+            res, b = peer[key]
+            peer_rows.append({
+                "name": res["reference"], "batch": b, "per_s": res["per_s"], "unit": "steps",
+                "compile_s": res["compile_s"], "peak_rss_mb": res["peak_rss_mb"],
+                "reference": None, "reference_per_s": None, "ratio": None,
+                "method": method or res.get("method"), "steps": None, "nonfinite_worlds": None,
+            })
+
+    def ref(row, key):
+        if key not in peer:
+            return row
+        res = peer[key][0]
+        return dict(row, reference=res["reference"], reference_per_s=res["per_s"],
+                    ratio=row["per_s"] / res["per_s"])
+
+    out = []
+    for row in rows:
+        out.append(ref(row, "single" if row["batch"] == 1 else "batch" if row["batch"] >= 64
+                       else None))
+    for row in rows:
+        if row["batch"] >= PEER_BATCH and "mjx" in peer:
+            out.append(ref(dict(row, name=row["name"] + " vs mjx"), "mjx"))
+    return out + peer_rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """A readable table of the benchmark rows."""
+    head = ("name", "batch", "method", "steps/s", "compile s", "RSS MB", "ratio", "reference")
+    lines = []
+    for r in rows:
+        ratio = "-" if r["ratio"] is None else f"{r['ratio']:.3g}"
+        lines.append((r["name"], str(r["batch"]), str(r.get("method") or "-"),
+                      f"{r['per_s']:.0f}", f"{r['compile_s']:.1f}", f"{r['peak_rss_mb']:.0f}",
+                      ratio, r["reference"] or "-"))
+    widths = [max(len(h), *(len(x[i]) for x in lines)) if lines else len(h)
+              for i, h in enumerate(head)]
+    fmt = lambda cells: "  ".join(c.ljust(w) if i in (0, 2, 7) else c.rjust(w)
+                                  for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
+    return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(x) for x in lines])
+
+
+def _batches_arg(text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be comma-separated integers, e.g. 1,64,1024, got {text!r}") from None
+    if not vals or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"must be integers >= 1, got {text!r}")
+    return vals
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `physcap bench sim` (shared with scripts/bench_sim.py)."""
+    parser.add_argument("--json", action="store_true",
+                        help="print the SPEC JSON list of rows on stdout (name, batch, per_s, "
+                             "unit, compile_s, peak_rss_mb, reference, reference_per_s, ratio)"
+                             "; default: a readable table")
+    parser.add_argument("--batches", type=_batches_arg, default=list(DEFAULT_BATCHES),
+                        metavar="B1,B2,...",
+                        help="comma-separated batch sizes (default: "
+                             f"{','.join(str(b) for b in DEFAULT_BATCHES)})")
+    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, metavar="N",
+                        help="simulation steps per compiled call (default: %(default)s)")
+    parser.add_argument("--no-peers", action="store_true",
+                        help="skip MuJoCo C / MJX on humanoid_floorall.xml (references null)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the per-world perturbations (default: %(default)s)")
+
+
+def run_from_args(args) -> tuple[list[dict], str]:
+    """Run the bench for parsed arguments; print the rows; return them and a summary line."""
+    t0 = time.perf_counter()
+    rows = bench_sim(args.batches, args.steps, with_peers=not args.no_peers, seed=args.seed)
+    if args.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        print(format_table(rows))
+    ours = [r for r in rows if r["name"].startswith("vondrak18") and "vs mjx" not in r["name"]]
+    best = max(ours, key=lambda r: r["per_s"])
+    ratio = "" if best["ratio"] is None else f", {best['ratio']:.3g}x {best['reference']}"
+    summary = (f"bench sim: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; best "
+               f"{best['per_s']:.0f} steps/s ({best['name']}, batch {best['batch']}{ratio})")
+    return rows, summary
+
+
+if __name__ == "__main__":  # pragma: no cover
+    p = argparse.ArgumentParser(description="physcap bench sim")
+    add_arguments(p)
+    print(run_from_args(p.parse_args())[1], file=sys.stderr)

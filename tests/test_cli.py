@@ -1,0 +1,185 @@
+"""Tests of the `physcap` command line: simulate, demo, bench sim (run in-process)."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from physcap_jax.cli import demo_scene_path, main
+from physcap_jax.io.motion import load_motion
+from physcap_jax.sim.scene import PART_NAMES, load_scene
+
+SPEC_BENCH_KEYS = {"name", "batch", "per_s", "unit", "compile_s", "peak_rss_mb", "reference",
+                   "reference_per_s", "ratio"}
+
+# vondrak13 standing with hold motors, pushed at the torso, with a free sphere falling
+TINY = """
+body: vondrak13
+duration: 0.1
+objects:
+  - {shape: sphere, size: [0.1], mass: 2.0, pos: [1.0, 0.0, 0.5]}
+controller: {type: hold, passive_after: 0.05}
+pushes:
+  - {body: torso, force: [0, 100, 0], start: 0.0, duration: 0.05}
+"""
+
+
+def _write(tmp_path, text, name="scene.yaml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """One simulate run shared by the tests that inspect its output."""
+    tmp = tmp_path_factory.mktemp("tiny")
+    scene = _write(tmp, TINY)
+    out = tmp / "out"
+    rc = main(["simulate", str(scene), "--out", str(out), "--no-progress"])
+    return rc, out
+
+
+def test_simulate_writes_spec_motion(tiny_run, capsys):
+    rc, out = tiny_run
+    assert rc == 0
+    m = load_motion(out / "motion.npz")  # validates the SPEC keys and shapes
+    T = 13  # 12 steps of 1/120 s plus the initial state
+    B = len(PART_NAMES["vondrak13"])
+    assert m["fps"] == pytest.approx(120.0)
+    assert m["body_model"] == "vondrak13"
+    assert m["joints"].shape == (T, 15, 3)
+    assert m["q"].shape == (T, 31)
+    assert m["body_pos"].shape == (T, B, 3) and m["body_quat"].shape == (T, B, 4)
+    assert m["contact"].shape == (T, B) and m["contact"].dtype == bool
+    assert m["com"].shape == (T, 3) and m["grf"].shape == (T, 3)
+    assert m["objects_pos"].shape == (T, 1, 3) and m["objects_quat"].shape == (T, 1, 4)
+    np.testing.assert_allclose(m["time"], np.arange(T) / 120.0, atol=1e-9)
+    # standing: the feet (shins: the lowest parts of vondrak13) touch the ground
+    names = PART_NAMES["vondrak13"]
+    assert m["contact"][0, names.index("r_shin")] and m["contact"][0, names.index("l_shin")]
+    assert not m["contact"][:, names.index("head")].any()
+    # the free sphere falls freely: z(t) = z0 - g t^2 / 2 (semi-implicit Euler: + g dt t / 2)
+    t = m["time"]
+    z = 0.5 - 0.5 * 9.81 * t * (t + 1 / 120.0)
+    np.testing.assert_allclose(m["objects_pos"][:, 0, 2], z, atol=2e-4)
+    # the character's CoM starts at rest above the feet and the push moves it towards +y
+    assert 0.8 < m["com"][0, 2] < 1.1
+    assert m["com"][-1, 1] > m["com"][0, 1]
+    # q is consistent with the part poses (root position = pelvis CoM)
+    np.testing.assert_allclose(m["q"][:, :3], m["body_pos"][:, 0], atol=1e-5)
+    # weight is carried by the ground once the body has settled on it
+    assert m["grf"][-1, 2] == pytest.approx(75.0 * 9.81, rel=0.3)
+    assert (out / "preview.mp4").stat().st_size > 1000
+
+
+def test_simulate_fps_subsamples(tmp_path):
+    scene = _write(tmp_path, "body: none\nduration: 0.1\nobjects:\n"
+                             "  - {shape: box, size: [0.2, 0.2, 0.2], pos: [0, 0, 0.1]}\n")
+    out = tmp_path / "o"
+    assert main(["simulate", str(scene), "--out", str(out), "--fps", "30", "--no-preview",
+                 "--no-progress"]) == 0
+    m = load_motion(out / "motion.npz")
+    assert m["fps"] == 30.0
+    assert m["joints"].shape == (4, 0, 3) and m["body_pos"].shape == (4, 0, 3)
+    np.testing.assert_allclose(m["time"], [0, 1 / 30, 2 / 30, 3 / 30], atol=1e-9)
+    # a box resting on the ground stays there
+    np.testing.assert_allclose(m["objects_pos"][:, 0, 2], 0.1, atol=2e-3)
+    assert not (out / "preview.mp4").exists()
+
+
+@pytest.mark.parametrize("text, field", [
+    ("body: vondrak13\ninitial: {q: [0, 0, 1]}\n", "initial.q"),
+    ("body: vondrak13\nmass: -3\n", "mass"),
+    ("controller: {file: c.json}\n", "controller.file"),
+    ("body: vondrak13\nduration: 0.1\nbogus: 1\n", "bogus"),
+    ("body: none\n", "objects"),
+])
+def test_bad_scene_exit_2_and_no_output(tmp_path, capsys, text, field):
+    scene = _write(tmp_path, text)
+    out = tmp_path / "never"
+    assert main(["simulate", str(scene), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert str(scene) in err and field in err
+    assert not out.exists()
+
+
+def test_missing_scene_and_bad_fps(tmp_path, capsys):
+    out = tmp_path / "never"
+    assert main(["simulate", str(tmp_path / "missing.yaml"), "--out", str(out)]) == 2
+    assert "missing.yaml" in capsys.readouterr().err
+    scene = _write(tmp_path, "body: none\nduration: 0.1\nobjects: [{shape: sphere}]\n")
+    assert main(["simulate", str(scene), "--out", str(out), "--fps", "500"]) == 2
+    assert "--fps" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", str(scene), "--fps", "-1"])
+    assert e.value.code == 2
+
+
+def test_help_names_formats_and_defaults(capsys):
+    for argv in (["--help"], ["simulate", "--help"], ["demo", "--help"],
+                 ["bench", "sim", "--help"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 0
+    text = capsys.readouterr().out
+    for word in ("simulate", "demo", "bench", "motion.npz", "preview.mp4", "runs/demo",
+                 "1,64,1024,4096", "--json", "passive_after"):
+        assert word in text
+    # commands of SPEC that are not implemented yet are not offered
+    for cmd in ("render", "track", "capture", "replay", "retarget", "evaluate", "export"):
+        assert f"    {cmd} " not in text
+
+
+def test_demo_scene_is_bundled_and_valid():
+    path = demo_scene_path()
+    assert path.is_file()
+    scene = load_scene(path)
+    assert scene.body == "vondrak18" and scene.controller.type == "hold"
+    assert scene.controller.passive_after is not None
+    assert scene.pushes and scene.pushes[0].body == "thorax"
+    assert len(scene.environment.boxes) >= 2
+    top = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+    assert yaml.safe_load(top.read_text()) == yaml.safe_load(path.read_text())
+
+
+def test_passive_after_parsed_and_round_trips(tmp_path):
+    scene = load_scene(_write(tmp_path, "controller: {type: hold, passive_after: 0.5}\n"))
+    assert scene.controller.passive_after == 0.5
+    assert scene.to_dict()["controller"]["passive_after"] == 0.5
+    assert "passive_after" not in load_scene(_write(tmp_path, "{}\n", "b.yaml")).to_dict()[
+        "controller"]
+    with pytest.raises(ValueError, match="controller.passive_after"):
+        load_scene(_write(tmp_path, "controller: {passive_after: -1}\n", "c.yaml"))
+
+
+def test_bench_sim_json(capsys):
+    rc = main(["bench", "sim", "--batches", "1", "--steps", "5", "--no-peers", "--json"])
+    assert rc == 0
+    cap = capsys.readouterr()
+    rows = json.loads(cap.out)
+    assert {r["name"] for r in rows} == {"vondrak18 passive_fall", "vondrak18 motor_stand"}
+    for r in rows:
+        assert SPEC_BENCH_KEYS <= set(r)
+        assert r["batch"] == 1 and r["unit"] == "steps"
+        assert math.isfinite(r["per_s"]) and r["per_s"] > 0
+        assert r["compile_s"] > 0 and r["peak_rss_mb"] > 0
+        assert r["reference"] is None and r["ratio"] is None
+        assert r["nonfinite_worlds"] == 0
+    assert "bench sim:" in cap.err  # the summary goes to stderr when stdout is JSON
+
+
+@pytest.mark.slow
+def test_demo_quick(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--quick", "--no-progress"]) == 0
+    m = load_motion(out / "motion.npz")
+    assert m["body_model"] == "vondrak18" and m["joints"].shape[1:] == (15, 3)
+    assert (out / "preview.mp4").is_file() and (out / "scene.yaml").is_file()
+    # pushed towards +y, motors off: it has fallen sideways towards the stairs
+    assert m["com"][-1, 1] > 0.3 and m["com"][-1, 2] < 0.8
