@@ -147,7 +147,8 @@ def box_on_plane(name: str, mu: float, tilt: float = 0.0, vel=(0.0, 0.0, 0.0),
     def mj_bodies(masses, inertias):
         return (f'<geom type="plane" size="0 0 1" zaxis="{_fmt(n)}" friction="{mu!r} 0 0"/>'
                 f'<body name="b0" pos="{_fmt(pos)}" quat="{_fmt(q0)}"><freejoint/>'
-                f'<inertial pos="0 0 0" mass="{float(masses[0])!r}" diaginertia="{_fmt(inertias[0])}"/>'
+                f'<inertial pos="0 0 0" mass="{float(masses[0])!r}" '
+                f'diaginertia="{_fmt(inertias[0])}"/>'
                 f'<geom type="box" size="{_fmt([0.5 * size] * 3)}" friction="{mu!r} 0 0"/>'
                 f'</body>')
 
@@ -230,11 +231,15 @@ def build_ours(scn: Scenario, dtype=jnp.float32, options: SolverOptions = DEFAUL
     return model, info
 
 
-def run_ours(scn: Scenario, dtype=jnp.float32, options: SolverOptions = DEFAULT_OPTIONS) -> Traj:
-    """Our engine's trajectory of a scenario."""
+def run_ours(scn: Scenario, dtype=jnp.float32, options: SolverOptions = DEFAULT_OPTIONS,
+             patch=None) -> Traj:
+    """Our engine's trajectory of a scenario. `patch(model) -> model` (optional) alters
+    the simulated model only (e.g. to check that a broken engine fails the tolerances);
+    the returned mass properties, which the MuJoCo model copies, are the unpatched ones."""
     model, info = build_ours(scn, dtype, options)
-    state = initial_state(model, info)
-    _, (states, _) = _ROLLOUT(model, state, passive_control(model), scn.nsteps)
+    sim = model if patch is None else patch(model)
+    state = initial_state(sim, info)
+    _, (states, _) = _ROLLOUT(sim, state, passive_control(sim), scn.nsteps)
     f = lambda a: np.asarray(a, np.float64)
     return Traj(f(states.xpos), f(states.xquat), f(states.vel), f(states.angvel),
                 f(model.body_mass), f(model.body_inertia))
@@ -383,23 +388,30 @@ def slide_metrics(scn: Scenario, tr: Traj) -> dict[str, float]:
 # Semi-implicit Euler (ours and MuJoCo's Euler) follows the exact flow half a step ahead
 # (its first step applies a full step of gravity to the position: x_1 = x_0 + dt v_0 +
 # dt^2 a_0 instead of dt^2 a_0 / 2), so state k (time (k + 1) DT) is compared with the
-# reference at (k + 1.5) DT; this is second-order accurate, unshifted it is first-order.
+# reference at (k + 1.5) DT; this is second-order accurate, unshifted it is first-order
+# (a constant ~dt/2 phase lead: ~0.9 deg on the pendulum).
 FINE_SUBSTEPS = 10
+ARTICULATED = ("pendulum", "hinge_chain", "ball_chain")
+CONTACT = ("box_slide", "incline_stick", "incline_slide")
 
 
 class Runs:
-    """Lazily computed, cached trajectories of every scenario (one compile per topology)."""
+    """Lazily computed, cached trajectories of every scenario: ours, MuJoCo's Euler at the
+    same dt ("euler") and, for the articulated scenes, the converged reference ("fine").
+    One compile per topology (the three box scenes share theirs)."""
 
-    def __init__(self, dtype=jnp.float32, options: SolverOptions = DEFAULT_OPTIONS):
+    def __init__(self, dtype=jnp.float32, options: SolverOptions = DEFAULT_OPTIONS,
+                 patch=None):
         self.dtype = dtype
         self.options = options
+        self.patch = patch
         self.scn = scenarios()
         self._cache: dict = {}
 
     def __getitem__(self, name: str) -> dict:
         if name not in self._cache:
             scn = self.scn[name]
-            ours = run_ours(scn, self.dtype, self.options)
+            ours = run_ours(scn, self.dtype, self.options, self.patch)
             out = dict(scn=scn, ours=ours, euler=run_mujoco(scn, ours.mass, ours.inertia))
             if not scn.contact:
                 out["fine"] = run_mujoco(scn, ours.mass, ours.inertia, integrator="RK4",
@@ -413,23 +425,173 @@ def window(scn: Scenario, tmax: float) -> np.ndarray:
     return times(scn.nsteps) <= tmax + 1e-9
 
 
-def chain_errors(r: dict, ref: str, tmax: float) -> dict[str, float]:
-    """Max and RMS tip distance (m) and max body rotation difference (rad) of ours against
-    a reference trajectory ("euler" or "fine") up to time tmax."""
+def _max_rms(x) -> tuple[float, float]:
+    x = np.abs(np.asarray(x, float))
+    return float(x.max()), float(np.sqrt(np.mean(x ** 2)))
+
+
+def chain_errors(r: dict, ref: str, tmax: float) -> dict[str, tuple[float, float]]:
+    """(max, RMS) over time <= tmax of the tip distance (m) and of the largest link
+    orientation difference (deg), ours against a reference ("euler" or "fine")."""
     scn = r["scn"]
     k = window(scn, tmax)
     length = scn.extra["length"]
     dtip = np.linalg.norm(tip(r["ours"], length) - tip(r[ref], length), axis=-1)[k]
-    drot = rot_angle(r["ours"], r[ref])[k]
-    dpos = np.linalg.norm(r["ours"].pos - r[ref].pos, axis=-1)[k]
-    return dict(tip_max=float(dtip.max()), tip_rms=float(np.sqrt(np.mean(dtip ** 2))),
-                rot_max=float(drot.max()), rot_rms=float(np.sqrt(np.mean(drot ** 2))),
-                com_max=float(dpos.max()))
+    drot = np.degrees(rot_angle(r["ours"], r[ref])).max(1)[k]
+    return dict(tip=_max_rms(dtip), rot=_max_rms(drot))
 
 
-def energy_scale(scn: Scenario, tr: Traj) -> float:
-    """Energy scale of an articulated scene: total m g times the chain length (J)."""
-    return float(np.sum(tr.mass) * G * scn.extra["length"] * scn.extra["n"])
+def energy_drift(scn: Scenario, tr: Traj) -> float:
+    """max |E(t) - E(0)| over the run, relative to the scene's energy scale: the total
+    m g times the chain length."""
+    e = tr.energy()
+    scale = float(np.sum(tr.mass) * G * scn.extra["length"] * scn.extra["n"])
+    return float(np.abs(e - e[0]).max() / scale)
+
+
+def metrics(r: dict) -> dict[str, tuple[float, float | None]]:
+    """Named comparisons of one scenario: (max or value, RMS over time or None).
+
+    Error metrics are absolute errors; the entries named ``*_info`` and ``mujoco_*`` are
+    reported by scripts/compare_mujoco.py but not asserted (they describe the reference).
+    """
+    scn, ours, eul = r["scn"], r["ours"], r["euler"]
+    out: dict[str, tuple[float, float | None]] = {}
+    if not scn.contact:
+        length, pivot = scn.extra["length"], scn.extra["pivot"]
+        out["energy_drift"] = (energy_drift(scn, ours), None)
+        out["mujoco_euler_energy_drift"] = (energy_drift(scn, eul), None)
+        out["joint_gap_m"] = (float(joint_gaps(ours, pivot, length).max()), None)
+    if scn.name == "pendulum":
+        th = swing_angles(ours)[:, 0]
+        out["swing_vs_euler_deg"] = _max_rms(np.degrees(th - swing_angles(eul)[:, 0]))
+        out["swing_vs_fine_deg"] = _max_rms(np.degrees(th - swing_angles(r["fine"])[:, 0]))
+        out["tip_vs_fine_m"] = chain_errors(r, "fine", 3.0)["tip"]
+        cross = zero_crossings(times(scn.nsteps), th)
+        period = 2.0 * float(np.mean(np.diff(cross))) if len(cross) >= 3 else math.nan
+        exact = pendulum_period(float(ours.mass[0]), float(ours.inertia[0, 0]),
+                                0.5 * length, math.radians(60.0))
+        out["period_rel_err"] = (abs(period / exact - 1.0), None)
+        amp = max(abs(np.degrees(th.max()) - 60.0), abs(np.degrees(-th.min()) - 60.0))
+        out["amplitude_err_deg"] = (float(amp), None)
+        out["out_of_plane_m"] = (float(np.abs(ours.pos[..., 1]).max()), None)
+    elif scn.name in ("hinge_chain", "ball_chain"):
+        fine, early, late = (chain_errors(r, "fine", 1.0), chain_errors(r, "euler", 0.3),
+                             chain_errors(r, "euler", 1.0))
+        out["tip_vs_fine_1s_m"] = fine["tip"]
+        out["rot_vs_fine_1s_deg"] = fine["rot"]
+        out["tip_vs_euler_0.3s_m"] = early["tip"]
+        out["rot_vs_euler_0.3s_deg"] = early["rot"]
+        out["tip_vs_euler_1s_m_info"] = late["tip"]
+        out["rot_vs_euler_1s_deg_info"] = late["rot"]
+        if scn.name == "hinge_chain":
+            out["out_of_plane_m"] = (float(np.abs(ours.pos[..., 1]).max()), None)
+            out["out_of_plane_angvel"] = (float(np.abs(ours.angvel[..., [0, 2]]).max()), None)
+        else:
+            lz = angular_momentum(ours, pivot)[:, 2]
+            lz_fine = angular_momentum(r["fine"], pivot)[:, 2]
+            lz_eul = angular_momentum(eul, pivot)[:, 2]
+            out["lz_drift_rel"] = (float(np.abs(lz - lz[0]).max() / abs(lz_fine[0])), None)
+            out["mujoco_euler_lz_drift_rel"] = (
+                float(np.abs(lz_eul - lz_eul[0]).max() / abs(lz_fine[0])), None)
+    else:
+        so, sm = slide_metrics(scn, ours), slide_metrics(scn, eul)
+        out["x_vs_mujoco_m"] = _max_rms(so["x"] - sm["x"])
+        out["rot_deg"] = (math.degrees(so["rot_max"]), None)
+        out["height_m"] = (max(-so["h_min"], so["h_max"]), None)
+        out["lateral_m"] = (so["lateral"], None)
+        out["mujoco_rot_deg"] = (math.degrees(sm["rot_max"]), None)
+        out["mujoco_height_m"] = (max(-sm["h_min"], sm["h_max"]), None)
+        mu, th = scn.extra["mu"], scn.extra["tilt"]
+        if scn.name == "box_slide":
+            v0 = float(np.linalg.norm(scn.objects[0].vel))
+            t = times(scn.nsteps)
+            k = (t > 0.05) & (t < 0.35)  # sliding
+            decel = -np.polyfit(t[k], ours.vel[k, 0] @ scn.extra["downhill"], 1)[0]
+            out["distance_m_info"] = (so["distance"], None)
+            out["distance_vs_analytic_m"] = (abs(so["distance"] - v0 ** 2 / (2 * mu * G)), None)
+            out["distance_vs_mujoco_m"] = (abs(so["distance"] - sm["distance"]), None)
+            out["decel_rel_err"] = (abs(decel / (mu * G) - 1.0), None)
+            out["stop_time_vs_analytic_s"] = (abs(so["stop_time"] - v0 / (mu * G)), None)
+            out["stop_time_vs_mujoco_s"] = (abs(so["stop_time"] - sm["stop_time"]), None)
+        elif scn.name == "incline_stick":
+            out["displacement_m"] = (float(np.abs(so["x"]).max()), None)
+            out["mujoco_displacement_m"] = (float(np.abs(sm["x"]).max()), None)
+        else:
+            exact = G * (math.sin(th) - mu * math.cos(th))
+            out["accel_rel_err"] = (abs(so["accel"] / exact - 1.0), None)
+            out["mujoco_accel_rel_err"] = (abs(sm["accel"] / exact - 1.0), None)
+    return out
+
+
+# Asserted tolerances, with the values measured in float32 (our default, MuJoCo 3.x/4.0,
+# dt = 1/120) and what some broken engines give. Lengths in m, angles in deg.
+TOL: dict[str, dict[str, float]] = {
+    "pendulum": {                      # measured   | broken
+        "swing_vs_euler_deg": 0.5,     # 0.22       | gravity -0.5 %: ~1.2
+        "swing_vs_fine_deg": 0.5,      # 0.21       | inertia +10 %: 7.8
+        "tip_vs_fine_m": 0.01,         # 0.0036     | joint_erp 0: 0.086
+        "period_rel_err": 2e-3,        # 3.6e-4     | gravity -1 %: 5e-3, inertia +10 %: 1.3e-2
+        "amplitude_err_deg": 0.2,      # 0.015      | split impulse: 0.93
+        "energy_drift": 0.01,          # 0.0045     | joint_erp 0: 0.066
+        "joint_gap_m": 2e-3,           # 0.0005     | joint_erp 0: 0.036
+        "out_of_plane_m": 1e-5,        # 0
+    },
+    "hinge_chain": {
+        "tip_vs_fine_1s_m": 0.02,      # 0.010      | dt +1 %, gravity -1 %: 0.029
+        "rot_vs_fine_1s_deg": 2.0,     # 1.08       | inertia +10 %: 8.3
+        "tip_vs_euler_0.3s_m": 0.01,   # 0.0032     | joint_erp 0: 0.0096
+        "rot_vs_euler_0.3s_deg": 1.0,  # 0.43       | inertia +10 %: 1.09
+        "energy_drift": 0.015,         # 0.0062     | joint_erp 0: 0.082
+        "joint_gap_m": 0.01,           # 0.0040     | joint_erp 0: 0.032
+        "out_of_plane_m": 1e-4,        # 1e-6
+        "out_of_plane_angvel": 1e-3,
+    },
+    "ball_chain": {
+        "tip_vs_fine_1s_m": 0.04,      # 0.024      | 4 PGS sweeps: 0.035
+        "rot_vs_fine_1s_deg": 3.0,     # 1.68       | no gyroscopic term: 3.9
+        "tip_vs_euler_0.3s_m": 0.015,  # 0.0083     | joint_erp 0: 0.028
+        "rot_vs_euler_0.3s_deg": 1.5,  # 0.73
+        "lz_drift_rel": 1e-3,          # 5e-4       | no gyro: 3.3e-3, 4 sweeps: 2.5e-3
+        "energy_drift": 0.015,         # 0.0057     | joint_erp 0: 0.096
+        "joint_gap_m": 0.01,           # 0.0020     | joint_erp 0: 0.024
+    },
+    "box_slide": {
+        # the continuous stopping distance; semi-implicit Euler stops 0.5 v0 dt short
+        "distance_vs_analytic_m": 2.0 * DT,  # 0.0083 (= 0.5 v0 dt, v0 = 2)
+        "distance_vs_mujoco_m": 2e-3,        # 3e-5  | friction -5 %: 0.02
+        "decel_rel_err": 5e-3,               # 1e-4  | gravity -0.5 %: 5e-3
+        "stop_time_vs_analytic_s": 1.5 * DT,  # 0.6 dt
+        "stop_time_vs_mujoco_s": 3.01 * DT,   # 3 dt (MuJoCo's cube hops, see below)
+        "x_vs_mujoco_m": 0.025,              # 0.017 (MuJoCo's hop)
+        "rot_deg": 0.05,                     # 0.002
+        "height_m": 5e-4,                    # 1e-8
+        "lateral_m": 1e-4,                   # 1e-6
+    },
+    "incline_stick": {
+        "displacement_m": 5e-4,              # 1e-6
+        "mujoco_displacement_m": 2e-3,       # 0.00085 (MuJoCo's soft friction creeps)
+        "x_vs_mujoco_m": 2e-3,               # 0.00085
+        "rot_deg": 0.05,                     # 0.001
+        "height_m": 5e-4,
+    },
+    "incline_slide": {
+        "accel_rel_err": 5e-3,               # 5e-5  | friction -5 %: 8e-3
+        "mujoco_accel_rel_err": 3e-2,        # 8e-3
+        "x_vs_mujoco_m": 0.01,               # 0.0035
+        "rot_deg": 0.05,                     # 0.008
+        "height_m": 5e-4,
+    },
+}
+
+
+def check(runs: Runs, name: str) -> dict:
+    """Asserts every tolerance of a scenario, reporting all violations at once."""
+    m = metrics(runs[name])
+    bad = [f"{k} = {m[k][0]:.4g} (tolerance {tol:.4g})" for k, tol in TOL[name].items()
+           if not m[k][0] < tol]  # also catches nan
+    assert not bad, f"{name}: " + "; ".join(bad)
+    return m
 
 
 # --------------------------------------------------------------------------- tests
@@ -440,175 +602,71 @@ def runs() -> Runs:
     return Runs(jnp.float32)
 
 
-def test_mujoco_reference_is_converged(runs):
-    """Sanity of the references: the fine MuJoCo run conserves energy (and so can judge
-    ours), and the mass properties in the MJCF are ours."""
-    for name in ("pendulum", "hinge_chain", "ball_chain"):
+def test_references_are_sound(runs):
+    """The converged reference conserves energy and angular momentum (so it can judge
+    ours), and the MJCF carries our mass properties."""
+    for name in ARTICULATED:
         r = runs[name]
-        e = r["fine"].energy()
-        assert np.ptp(e) < 1e-6 * energy_scale(r["scn"], r["fine"]), name
-    m = mujoco.MjModel.from_xml_string(
-        mujoco_xml(runs.scn["hinge_chain"], runs["hinge_chain"]["ours"].mass,
-                   runs["hinge_chain"]["ours"].inertia))
-    np.testing.assert_allclose(m.body_inertia[1:], runs["hinge_chain"]["ours"].inertia)
-    np.testing.assert_allclose(m.body_mass[1:], runs["hinge_chain"]["ours"].mass)
-
-
-def test_pendulum_angle_and_period(runs):
-    """Capsule pendulum released at 60 deg, 3 s.
-
-    Tolerances: swing angle within 0.5 deg of MuJoCo's Euler at the same dt and of the
-    converged reference over the whole 3 s (measured ~0.22 deg and ~0.21 deg); period
-    within 0.2 % of the exact physical-pendulum period (measured 0.04 %; 1 % less gravity
-    gives 0.5 %, 10 % more inertia 1.3 %); amplitude within 0.2 deg of 60 deg; the pivot
-    holds to 2 mm.
-    """
-    r = runs["pendulum"]
-    scn, ours = r["scn"], r["ours"]
-    th = swing_angles(ours)[:, 0]
-    for ref in ("euler", "fine"):
-        diff = np.degrees(np.abs(th - swing_angles(r[ref])[:, 0]))
-        assert diff.max() < 0.5, (ref, diff.max())
-    t = times(scn.nsteps)
-    cross = zero_crossings(t, th)
-    assert len(cross) >= 3
-    period = 2.0 * float(np.mean(np.diff(cross)))
-    exact = pendulum_period(float(ours.mass[0]), float(ours.inertia[0, 0]),
-                            0.5 * scn.extra["length"], math.radians(60.0))
-    assert abs(period / exact - 1.0) < 2e-3, (period, exact)
-    # half-swings alternate sides with the initial amplitude (no energy gain or loss)
-    assert abs(np.degrees(th.max()) - 60.0) < 0.2
-    assert abs(np.degrees(-th.min()) - 60.0) < 0.2
-    assert joint_gaps(ours, scn.extra["pivot"], scn.extra["length"]).max() < 2e-3
-    assert np.abs(ours.pos[..., 1]).max() < 1e-5  # stays in its plane
-
-
-def test_hinge_chain_matches(runs):
-    """Planar triple pendulum released from horizontal, 1 s (chaotic).
-
-    Tolerances: against the converged reference over 1 s the tip stays within 2 cm and
-    every link's orientation within 2 deg (measured ~1.0 cm, ~1.1 deg; the tip falls
-    ~1 m); against MuJoCo's Euler at the same dt within 1 cm and 1 deg over the first
-    0.3 s (measured ~0.3 cm, 0.4 deg). After that MuJoCo's Euler drifts off itself: it
-    gains ~3 % energy in 1 s (generalised-coordinate semi-implicit Euler is not
-    symplectic with a configuration-dependent mass matrix), ours stays within 1.5 % of
-    m g L (measured ~0.6 %) of its initial energy; the motion stays in the plane.
-    """
-    r = runs["hinge_chain"]
-    scn, ours = r["scn"], r["ours"]
-    fine = chain_errors(r, "fine", 1.0)
-    assert fine["tip_max"] < 0.02, fine
-    assert np.degrees(fine["rot_max"]) < 2.0, fine
-    early = chain_errors(r, "euler", 0.3)
-    assert early["tip_max"] < 0.01, early
-    assert np.degrees(early["rot_max"]) < 1.0, early
-    # the scene is not trivial: the tip falls and the links fold
-    drop = scn.extra["pivot"][2] - tip(r["fine"], scn.extra["length"])[:, 2]
-    assert drop.max() > 0.8
-    e = ours.energy()
-    assert np.abs(e - e[0]).max() < 0.015 * energy_scale(scn, ours)
-    assert np.abs(ours.pos[..., 1]).max() < 1e-4
-    assert np.abs(ours.angvel[..., [0, 2]]).max() < 1e-3
-    assert joint_gaps(ours, scn.extra["pivot"], scn.extra["length"]).max() < 1e-2
-
-
-def test_ball_chain_matches(runs):
-    """3D chain of ball joints, horizontal, spinning about the vertical (3 rad/s) and
-    about its axis (0.5 rad/s), 1 s.
-
-    Tolerances: against the converged reference over 1 s tip within 4 cm and link
-    orientations within 3 deg (measured ~2.4 cm, ~1.7 deg; without the gyroscopic term
-    3.9 deg); against MuJoCo's Euler at the same dt within 1.5 cm and 1.5 deg over the
-    first 0.3 s (measured 0.8 cm, 0.7 deg). The vertical angular momentum about the pivot
-    is conserved exactly by the continuous dynamics: ours keeps it to 0.1 % (measured
-    0.05 %; no gyroscopic term 0.3 %, 4 PGS sweeps 0.25 %). Energy within 1.5 % of m g L.
-    """
+        assert energy_drift(r["scn"], r["fine"]) < 1e-6, name
     r = runs["ball_chain"]
-    scn, ours = r["scn"], r["ours"]
-    fine = chain_errors(r, "fine", 1.0)
-    assert fine["tip_max"] < 0.04, fine
-    assert np.degrees(fine["rot_max"]) < 3.0, fine
-    early = chain_errors(r, "euler", 0.3)
-    assert early["tip_max"] < 0.015, early
-    assert np.degrees(early["rot_max"]) < 1.5, early
-    # it really moves out of the x-z plane
-    assert np.abs(r["fine"].pos[..., 1]).max() > 0.5
-    assert np.abs(ours.pos[..., 1]).max() > 0.5
-    lz = angular_momentum(ours, scn.extra["pivot"])[:, 2]
-    lz_ref = angular_momentum(r["fine"], scn.extra["pivot"])[:, 2]
-    assert np.ptp(lz_ref) < 1e-6 * abs(lz_ref[0])
-    assert abs(lz[0] / lz_ref[0] - 1.0) < 1e-3
-    assert np.abs(lz - lz[0]).max() < 1e-3 * abs(lz[0])
-    e = ours.energy()
-    assert np.abs(e - e[0]).max() < 0.015 * energy_scale(scn, ours)
-    assert joint_gaps(ours, scn.extra["pivot"], scn.extra["length"]).max() < 1e-2
+    lz = angular_momentum(r["fine"], r["scn"].extra["pivot"])[:, 2]
+    assert np.ptp(lz) < 1e-6 * abs(lz[0])
+    r = runs["hinge_chain"]
+    m = mujoco.MjModel.from_xml_string(mujoco_xml(r["scn"], r["ours"].mass, r["ours"].inertia))
+    np.testing.assert_allclose(m.body_inertia[1:], r["ours"].inertia)
+    np.testing.assert_allclose(m.body_mass[1:], r["ours"].mass)
 
 
-def test_box_slide_stops(runs):
-    """Cube sliding at 2 m/s on level ground, mu 0.5.
+def test_pendulum(runs):
+    """Capsule pendulum (1 m, r 5 cm, hinged at a cap centre) released at 60 deg, 3 s: the
+    swing angle (from the body orientation) against MuJoCo's Euler and the converged
+    reference, the period against the exact physical-pendulum period (elliptic integral),
+    the amplitude, energy, and the pivot."""
+    check(runs, "pendulum")
 
-    Tolerances: stopping distance within v0 dt of the continuous v0^2 / (2 mu g) = 0.408 m
-    (a first-order integrator's bias: measured 0.399 m, exactly the semi-implicit Euler
-    value, 0.5 v0 dt short) and within 2 mm of MuJoCo at the same dt (measured 0.03 mm);
-    deceleration within 0.5 % of mu g; stopping time (speed < 1 cm/s) within 1.5 dt of
-    v0 / (mu g) and 3 dt of MuJoCo (whose soft contact launches the cube ~3 cm on the
-    first sliding step and rocks it, measured 3 dt); no rotation (< 0.05 deg), no
-    penetration or lift (< 0.5 mm), no sideways drift; the trajectory x(t) within 2.5 cm
-    of MuJoCo's (measured 1.7 cm, all from MuJoCo's hop; 10 % less friction: ~4 cm).
-    """
-    r = runs["box_slide"]
-    scn = r["scn"]
-    mu, v0 = scn.extra["mu"], 2.0
-    ours, mj = slide_metrics(scn, r["ours"]), slide_metrics(scn, r["euler"])
-    exact = v0 ** 2 / (2 * mu * G)
-    assert abs(ours["distance"] - exact) < v0 * DT, ours["distance"]
-    assert abs(ours["distance"] - mj["distance"]) < 2e-3, (ours["distance"], mj["distance"])
-    t = times(scn.nsteps)
-    k = (t > 0.05) & (t < 0.35)
-    decel = -np.polyfit(t[k], r["ours"].vel[k, 0, 0], 1)[0]
-    assert abs(decel / (mu * G) - 1.0) < 5e-3, decel
-    assert abs(ours["stop_time"] - v0 / (mu * G)) < 1.5 * DT, ours["stop_time"]
-    assert abs(ours["stop_time"] - mj["stop_time"]) < 3.01 * DT, (ours["stop_time"],
-                                                                 mj["stop_time"])
-    assert math.degrees(ours["rot_max"]) < 0.05
-    assert -5e-4 < ours["h_min"] and ours["h_max"] < 5e-4, (ours["h_min"], ours["h_max"])
-    assert ours["lateral"] < 1e-4
-    assert np.abs(ours["x"] - mj["x"]).max() < 0.025
+
+def test_hinge_chain(runs):
+    """Planar triple pendulum (3 x 0.4 m capsules, hinges about y) released from
+    horizontal, 1 s; chaotic. Against the converged reference over 1 s, against MuJoCo's
+    Euler at the same dt over the first 0.3 s only: after that MuJoCo's Euler drifts off
+    itself (it gains ~3 % of m g L in 1 s: semi-implicit Euler in generalised coordinates
+    is not symplectic with a configuration-dependent mass matrix; ours stays within
+    0.6 %). The motion stays in its plane."""
+    check(runs, "hinge_chain")
+    r = runs["hinge_chain"]
+    drop = r["scn"].extra["pivot"][2] - tip(r["fine"], r["scn"].extra["length"])[:, 2]
+    assert drop.max() > 0.8  # the scene is not trivial: the tip falls, the links fold
+
+
+def test_ball_chain(runs):
+    """3D chain of ball joints (3 x 0.4 m), horizontal, spinning about the vertical
+    (3 rad/s) and about its axis (0.5 rad/s), 1 s. The vertical angular momentum about
+    the pivot is conserved by the continuous dynamics; MuJoCo's Euler gains 3.7 % of it
+    in 1 s, ours keeps it to 0.05 %."""
+    check(runs, "ball_chain")
+    r = runs["ball_chain"]
+    assert np.abs(r["fine"].pos[..., 1]).max() > 0.5  # it really leaves the x-z plane
+    assert np.abs(r["ours"].pos[..., 1]).max() > 0.5
+
+
+def test_box_slide(runs):
+    """Cube (0.2 m, 1 kg) sliding at 2 m/s on level ground, mu 0.5, 1 s: stopping
+    distance against v0^2 / (2 mu g) = 0.408 m and MuJoCo, deceleration mu g, stopping
+    time (speed < 1 cm/s) against v0 / (mu g) and MuJoCo; no rotation, penetration, lift
+    or sideways drift. MuJoCo's soft contact launches the cube ~3 cm on the first sliding
+    step at this dt (its friction demand inflates the normal force; any solref/solimp
+    that prevents it weakens sliding friction) and rocks it, which bounds how closely
+    x(t) and the stopping time can agree; its stopping distance agrees to 0.03 mm."""
+    check(runs, "box_slide")
 
 
 def test_incline_sticks(runs):
-    """Cube at rest on a 30 deg incline with mu 0.8 > tan 30: both engines hold it.
-
-    Tolerances: ours moves < 0.5 mm in 1 s, MuJoCo < 2 mm (its soft friction creeps,
-    measured 0.85 mm), the two within 2 mm; no rotation (< 0.05 deg) or sinking (< 0.5 mm)
-    in ours.
-    """
-    r = runs["incline_stick"]
-    scn = r["scn"]
-    ours, mj = slide_metrics(scn, r["ours"]), slide_metrics(scn, r["euler"])
-    assert np.abs(ours["x"]).max() < 5e-4
-    assert np.abs(mj["x"]).max() < 2e-3
-    assert np.abs(ours["x"] - mj["x"]).max() < 2e-3
-    assert math.degrees(ours["rot_max"]) < 0.05
-    assert -5e-4 < ours["h_min"] and ours["h_max"] < 5e-4
+    """Cube at rest on a 30 deg incline, mu 0.8 > tan 30: both engines hold it for 1 s
+    (MuJoCo's soft friction creeps ~1 mm/s)."""
+    check(runs, "incline_stick")
 
 
 def test_incline_slides(runs):
-    """Cube released on a 30 deg incline with mu 0.3 < tan 30 slides with
-    a = g (sin 30 - mu cos 30) = 2.356 m/s^2.
-
-    Tolerances: ours within 0.5 % of the analytic acceleration (measured 0.005 %), MuJoCo
-    within 3 % (measured 0.8 %; its soft contact rocks the cube); the displacement x(t)
-    of the two within 1 cm over 1 s (measured 3.5 mm); ours does not rotate (< 0.05 deg)
-    or sink or lift (< 0.5 mm).
-    """
-    r = runs["incline_slide"]
-    scn = r["scn"]
-    th, mu = scn.extra["tilt"], scn.extra["mu"]
-    exact = G * (math.sin(th) - mu * math.cos(th))
-    ours, mj = slide_metrics(scn, r["ours"]), slide_metrics(scn, r["euler"])
-    assert abs(ours["accel"] / exact - 1.0) < 5e-3, ours["accel"]
-    assert abs(mj["accel"] / exact - 1.0) < 3e-2, mj["accel"]
-    assert np.abs(ours["x"] - mj["x"]).max() < 0.01
-    assert math.degrees(ours["rot_max"]) < 0.05
-    assert -5e-4 < ours["h_min"] and ours["h_max"] < 5e-4
+    """Cube released on a 30 deg incline, mu 0.3 < tan 30: it slides with
+    a = g (sin 30 - mu cos 30) = 2.356 m/s^2 (quadratic fit of x(t) over 1 s)."""
+    check(runs, "incline_slide")

@@ -7,20 +7,31 @@ Two workloads of the 18-part body at dt = 1/120 s on the ground plane:
 
 A batch of worlds that differ (each world its own ground friction, uniform in
 [0.8, 1.2], and its own small random initial pose velocity qdot ~ N(0, 0.02)) runs
-``steps`` steps per call of ``jax.jit(jax.vmap(rollout))``. Only the friction leaf of the
-Model carries a batch axis (the rest is broadcast: ``in_axes=None``). Compilation is timed
-on its own (``lower().compile()``); the compiled call then runs once untimed and is timed
-on the next calls (continuing from the state the previous call reached, repeated until at
-least ``min_time`` seconds), so ``per_s = batch * steps * calls / seconds``. ``peak_rss_mb``
-is the process's peak resident set so far (it includes the earlier measurements). The
-simulator's cost per step does not depend on the state (fixed PGS sweeps, all rows
-always solved), so the few steps measured are representative of a long run.
+``steps`` steps per compiled call. Only the friction leaf of the Model carries a batch
+axis (the rest is shared: ``in_axes=None``). Compilation is timed on its own
+(``lower().compile()``; the two scenarios share one executable, so their rows report the
+same compile time); the compiled call then runs once untimed and is timed on the next
+calls (continuing from the state the previous call reached, repeated until at least
+``min_time`` seconds), so ``per_s = batch * steps * calls / seconds``. ``peak_rss_mb`` is
+the process's peak resident set so far (it includes the earlier measurements). The cost of
+a step does not depend on the state (fixed PGS sweeps, every row always solved), so the
+few steps measured are representative of a long run.
 
-Large batches: a full ``vmap`` of 1024 worlds was slower on the 2-core CPU machine than
-``jax.lax.map(..., batch_size=256)`` over the same worlds (motor_stand on this project's
-2-core VM, jax 0.10.2: vmap 1.9-2.0k steps/s, map(256) 3.5k, map(512) 3.8k, map(128)
-2.7k, map(64) 1.9k; chunks whose working set fits the cache win). The bench measures both
-at batch 1024 (two rows) and uses the faster method for larger batches.
+Methods (the row's ``method`` key):
+
+- ``vmap``: ``jax.jit(jax.vmap(rollout of K steps))`` over the worlds;
+- ``lax.map(batch_size=256)``: ``jax.lax.map`` over chunks of 256 vmapped worlds;
+- ``step_batch`` / ``step_batch(chunk=64)``: ``sim.step.rollout_batch``, the batch-last
+  solver (every row update one vector operation over the worlds), optionally run in
+  chunks of 64 worlds.
+
+Batch 1 measures vmap; batch 64 vmap and step_batch; batch 1024 vmap, lax.map(256) and
+step_batch(chunk=64); larger batches use whichever was fastest at 1024. What we found on
+this project's 2-core VM (jax 0.10.2, motor_stand, a loaded machine, so +-30 %): at batch
+1024 a full vmap ran 1.9-2.0k steps/s, lax.map chunks of vmapped worlds 1.9k (64), 2.7k
+(128), 3.2-3.5k (256), 3.8k (512) (chunks whose working set fits the cache win), and
+step_batch 2.9k unchunked, 2.8k in chunks of 128 and 4.5k in chunks of 64 (about its
+batch-64 rate, 4.8k): chunked step_batch is the fastest.
 
 References (same run, ``ratio = per_s / reference_per_s``), measured on MuJoCo's
 ``humanoid_floorall.xml`` (the closest MuJoCo analogue: every body geom collides with the
@@ -29,9 +40,9 @@ on dt, and the MJX-tuned model diverges at 1/120 s):
 
 - our batch-1 rows against MuJoCo C on one thread (``mj_step``);
 - our batch >= 64 rows against MuJoCo C stepping 1024 worlds on all cores;
-- a second row set (name suffix `` vs mjx``) for our batch >= 1024 rows against MJX on CPU
-  at batch 1024: both saturate the cores, which makes that comparison meaningful;
-  smaller batches are not compared with MJX.
+- a second row set (name suffix `` vs mjx``): the fastest method of each scenario at each
+  batch >= 1024 against MJX on CPU at batch 1024; both saturate the cores and both are
+  JAX, which makes that comparison meaningful; smaller batches are not compared with MJX.
 
 The peers themselves appear as rows with ``reference: null``. Without mujoco (it is only
 in the ``dev`` extra) or the reference model, the peer rows are left out and every
@@ -53,7 +64,8 @@ __all__ = ["DEFAULT_BATCHES", "SCENARIOS", "add_arguments", "bench_sim", "format
 SCENARIOS = ("passive_fall", "motor_stand")
 DEFAULT_BATCHES = (1, 64, 1024, 4096)
 DEFAULT_STEPS = 10
-MAP_BATCH = 256  # lax.map chunk for large batches (see the module docstring)
+MAP_BATCH = 256  # lax.map chunk of vmapped worlds (see the module docstring)
+STEP_BATCH_CHUNK = 64  # rollout_batch chunk of batch-last worlds
 COMPARE_BATCH = 1024  # batch at which vmap and lax.map are compared
 PEER_BATCH = 1024
 FALL_HEIGHT = 0.3  # m
@@ -134,22 +146,63 @@ def _rollout_final(model, friction, state, ctrl, nsteps: int):
 
 
 def _batched_fn(nsteps: int, method: str):
+    """Jitted f(model, friction (B, npl), states (B, ...), ctrl) -> (final states, bad (B,)).
+
+    Methods: "vmap" (jax.vmap of the one-world rollout), "lax.map(batch_size=N)" (lax.map
+    over chunks of N vmapped worlds), "step_batch" / "step_batch(chunk=N)"
+    (sim.step.rollout_batch: the batch-last solver, optionally chunks of N worlds).
+    """
+    import equinox as eqx
     import jax
 
     one = partial(_rollout_final, nsteps=nsteps)
     if method == "vmap":
         return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))
-    size = int(method.split("=")[1].rstrip(")"))
+    if method.startswith("lax.map"):
+        size = _method_size(method)
 
-    def mapped(model, friction, states, ctrl):
-        return jax.lax.map(lambda a: one(model, a[0], a[1], ctrl), (friction, states),
-                           batch_size=size)
+        def mapped(model, friction, states, ctrl):
+            return jax.lax.map(lambda a: one(model, a[0], a[1], ctrl), (friction, states),
+                               batch_size=size)
 
-    return jax.jit(mapped)
+        return jax.jit(mapped)
+    if method.startswith("step_batch"):
+        from physcap_jax.sim.step import batch_axes, rollout_batch
+
+        chunk = _method_size(method)
+
+        def batched(model, friction, states, ctrl):
+            m = eqx.tree_at(lambda m: m.plane_friction, model, friction)
+            axes = batch_axes(model, ("plane_friction",))
+            final, bad = rollout_batch(m, states, ctrl, nsteps, model_axes=axes,
+                                       ctrl_axes=None, chunk=chunk)
+            return final, bad.any(0)
+
+        return jax.jit(batched)
+    raise ValueError(f"unknown method {method!r}")
 
 
-def _map_method(size: int) -> str:
-    return f"lax.map(batch_size={size})"
+def _method_size(method: str) -> int | None:
+    """N of "name(batch_size=N)" / "name(chunk=N)"; None without a size."""
+    if "=" not in method:
+        return None
+    return int(method.split("=")[1].rstrip(")"))
+
+
+def _methods(batch: int, best_large: str | None) -> list[str]:
+    """Methods measured at a batch size (see the module docstring)."""
+    if batch == 1:
+        return ["vmap"]
+    if batch < COMPARE_BATCH:
+        return ["vmap", "step_batch"]
+    if batch == COMPARE_BATCH:
+        return ["vmap", f"lax.map(batch_size={MAP_BATCH})",
+                f"step_batch(chunk={STEP_BATCH_CHUNK})"]
+    method = best_large or f"step_batch(chunk={STEP_BATCH_CHUNK})"
+    size = _method_size(method)
+    if method.startswith("step_batch") and size and batch % size:
+        method = "step_batch"  # rollout_batch needs a whole number of chunks
+    return [method]
 
 
 def _measure(compiled, model, friction, states, ctrl, batch, nsteps, min_time):
@@ -228,15 +281,10 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
         raise ValueError(f"--steps: must be >= 1, got {steps}")
     worlds = {s: _world(s) for s in SCENARIOS}
     rows: list[dict] = []
-    best_large = "vmap"
+    best_large = None
     compare = {}
     for batch in sorted(set(batches)):
-        if batch == COMPARE_BATCH:
-            methods = ["vmap", _map_method(MAP_BATCH)]
-        elif batch > COMPARE_BATCH:
-            methods = [best_large if COMPARE_BATCH in batches else _map_method(MAP_BATCH)]
-        else:
-            methods = ["vmap"]
+        methods = _methods(batch, best_large)
         for method in methods:
             fn = _batched_fn(steps, method)
             compiled, compile_s, sig = None, 0.0, None
@@ -266,7 +314,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
             del compiled
         if batch == COMPARE_BATCH:
             best_large = max(compare, key=lambda m: sum(compare[m]))
-            log(f"bench sim: at batch {batch}: " + ", ".join(
+            log(f"bench sim: mean at batch {batch}: " + ", ".join(
                 f"{m} {sum(v) / len(v):.0f} steps/s" for m, v in compare.items())
                 + f"; using {best_large} for larger batches")
 
@@ -293,9 +341,14 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
     for row in rows:
         out.append(ref(row, "single" if row["batch"] == 1 else "batch" if row["batch"] >= 64
                        else None))
-    for row in rows:
-        if row["batch"] >= PEER_BATCH and "mjx" in peer:
-            out.append(ref(dict(row, name=row["name"] + " vs mjx"), "mjx"))
+    if "mjx" in peer:  # the fastest method of each scenario and batch >= 1024
+        best: dict = {}
+        for row in rows:
+            key = (row["name"], row["batch"])
+            if row["batch"] >= PEER_BATCH and (key not in best
+                                               or row["per_s"] > best[key]["per_s"]):
+                best[key] = row
+        out += [ref(dict(r, name=r["name"] + " vs mjx"), "mjx") for r in best.values()]
     return out + peer_rows
 
 
