@@ -145,8 +145,8 @@ def test_batch_of_different_worlds_matches_single_worlds(humanoid):
     assert not bool(flags.any())
     for i in (0, 3):
         mi = eqx.tree_at(lambda m: m.plane_friction, model, models.plane_friction[i])
-        si = jax.tree_util.tree_map(lambda a: a[i], states)
-        fi, _ = jax.jit(lambda s: rollout(mi, s, ctrl, 30))(si)
+        si = jax.tree_util.tree_map(lambda a, i=i: a[i], states)
+        fi, _ = jax.jit(lambda m, s: rollout(m, s, ctrl, 30))(mi, si)
         np.testing.assert_allclose(np.asarray(final.xpos[i]), np.asarray(fi.xpos), atol=2e-4)
 
 

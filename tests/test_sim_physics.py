@@ -7,7 +7,6 @@ import pytest
 
 from physcap_jax.sim.model import (
     JointSpec,
-    SolverOptions,
     build_model,
     initial_state,
     passive_control,
