@@ -1,7 +1,16 @@
 """Cross-check of the simulator against MuJoCo (a test-only reference engine).
 
-The same scenes are built in both engines and stepped with the same time step; the
-trajectories must agree within the tolerances stated on each test.
+The same scenes are built in both engines; the trajectories must agree within the
+tolerances of ``TOL`` (their comments give the measured values and what broken engines
+give). Two MuJoCo references:
+
+* ``euler``: MuJoCo's ``Euler`` integrator with our dt (1/120 s). MuJoCo's Euler is
+  semi-implicit like ours (velocities first, positions with the new velocities).
+* ``fine`` (articulated scenes only): MuJoCo's RK4 with dt / 10, a converged solution of
+  the same ODE (it conserves energy to 1e-9), sampled half a step later (see
+  ``FINE_SUBSTEPS``). It is the better judge after a few tenths of a second: MuJoCo's Euler
+  in generalised coordinates gains energy on the chains (5 % of m g L in 1 s on the triple
+  pendulum), ours does not, and the chains are chaotic.
 
 How the MuJoCo models are set up so that the comparison tests the dynamics and nothing else:
 
@@ -9,19 +18,23 @@ How the MuJoCo models are set up so that the comparison tests the dynamics and n
   diagonal inertia read back from our ``model.body_mass`` / ``model.body_inertia`` (our
   capsule inertia is a cylinder approximation, see ``_object_geom``), at our centre of
   mass and with our body axes, so both engines integrate the same rigid bodies.
-* Integrator: ``Euler`` (MuJoCo's Euler is semi-implicit: velocities first, positions with
-  the new velocities, which is our scheme), no joint damping, armature or frictionloss.
+* No joint damping, armature or frictionloss; gravity (0, 0, -9.81).
 * Articulated scenes have no contacts (``<flag contact="disable"/>``; our engine collides
   bodies only with the environment, never with each other).
 * Contact scenes: ``condim=3`` with the same friction coefficient on both geoms (MuJoCo
   combines with max, we with min, so both equal gives mu in both), the elliptic cone,
-  ``impratio=1`` and ``solref="2*dt 1"`` (MuJoCo clamps the time constant to 2 dt anyway),
-  ``solimp="0.95 0.99 0.001"``: MuJoCo's contacts are soft, so they sink a few mm and creep
-  slowly under a tangential load; the tolerances on positions allow for that.
+  ``impratio=1``, ``solref="2*dt 1"`` (MuJoCo clamps the time constant to 2 dt anyway) and
+  ``solimp="0.95 0.99 0.001"``. MuJoCo's contacts are soft: they sink a fraction of a mm,
+  creep under a tangential load, and at this dt a cube that starts sliding is launched a
+  few cm by the first step (the friction demand inflates the normal force; softer
+  friction references prevent it but weaken sliding friction, and finer MuJoCo steps
+  still hop). So the contact comparisons use what MuJoCo gets right (stopping distance,
+  acceleration, sticking) plus the analytic values; the tolerances on x(t) allow for the
+  hop.
 
-States are compared step for step: index k holds the state after k + 1 steps in both.
-Everything runs in float32 here (our default); ``scripts/compare_mujoco.py`` prints the
-same comparisons as a table, with float64 runs too.
+States are compared step for step: index k holds the state after k + 1 steps. Everything
+runs in float32 here (our default); ``scripts/compare_mujoco.py`` prints every comparison
+as a table of max/RMS differences, in float32 and float64.
 """
 
 from __future__ import annotations
@@ -476,14 +489,20 @@ def metrics(r: dict) -> dict[str, tuple[float, float | None]]:
         out["amplitude_err_deg"] = (float(amp), None)
         out["out_of_plane_m"] = (float(np.abs(ours.pos[..., 1]).max()), None)
     elif scn.name in ("hinge_chain", "ball_chain"):
-        fine, early, late = (chain_errors(r, "fine", 1.0), chain_errors(r, "euler", 0.3),
-                             chain_errors(r, "euler", 1.0))
+        fine = chain_errors(r, "fine", 1.0)
         out["tip_vs_fine_1s_m"] = fine["tip"]
         out["rot_vs_fine_1s_deg"] = fine["rot"]
-        out["tip_vs_euler_0.3s_m"] = early["tip"]
-        out["rot_vs_euler_0.3s_deg"] = early["rot"]
-        out["tip_vs_euler_1s_m_info"] = late["tip"]
-        out["rot_vs_euler_1s_deg_info"] = late["rot"]
+        for tmax in (0.3, 0.5):
+            e = chain_errors(r, "euler", tmax)
+            out[f"tip_vs_euler_{tmax}s_m"] = e["tip"]
+            out[f"rot_vs_euler_{tmax}s_deg"] = e["rot"]
+        e = chain_errors(r, "euler", 1.0)
+        out["tip_vs_euler_1s_m_info"] = e["tip"]
+        out["rot_vs_euler_1s_deg_info"] = e["rot"]
+        # MuJoCo's own Euler error at this dt, for scale
+        e = chain_errors(dict(r, ours=eul), "fine", 1.0)
+        out["mujoco_euler_tip_vs_fine_1s_m"] = e["tip"]
+        out["mujoco_euler_rot_vs_fine_1s_deg"] = e["rot"]
         if scn.name == "hinge_chain":
             out["out_of_plane_m"] = (float(np.abs(ours.pos[..., 1]).max()), None)
             out["out_of_plane_angvel"] = (float(np.abs(ours.angvel[..., [0, 2]]).max()), None)
@@ -521,66 +540,75 @@ def metrics(r: dict) -> dict[str, tuple[float, float | None]]:
             exact = G * (math.sin(th) - mu * math.cos(th))
             out["accel_rel_err"] = (abs(so["accel"] / exact - 1.0), None)
             out["mujoco_accel_rel_err"] = (abs(sm["accel"] / exact - 1.0), None)
+            out["accel_vs_mujoco_rel"] = (abs(so["accel"] / sm["accel"] - 1.0), None)
     return out
 
 
-# Asserted tolerances, with the values measured in float32 (our default, MuJoCo 3.x/4.0,
-# dt = 1/120) and what some broken engines give. Lengths in m, angles in deg.
+# Asserted tolerances. Comments: the value measured in float32 (our default; MuJoCo 4.0.1,
+# dt = 1/120) | what a broken or mis-set engine gives (scripts/compare_mujoco.py --option /
+# --scale; MuJoCo keeps the true values): split = split_impulse=True, g = gravity scaled,
+# I = inertia scaled, dt = our dt scaled, mu = friction scaled, erp0 = joint_erp 0,
+# sweeps4 = 4 PGS sweeps, nogyro = no gyroscopic term. Lengths m, angles deg.
 TOL: dict[str, dict[str, float]] = {
-    "pendulum": {                      # measured   | broken
-        "swing_vs_euler_deg": 0.5,     # 0.22       | gravity -0.5 %: ~1.2
-        "swing_vs_fine_deg": 0.5,      # 0.21       | inertia +10 %: 7.8
-        "tip_vs_fine_m": 0.01,         # 0.0036     | joint_erp 0: 0.086
-        "period_rel_err": 2e-3,        # 3.6e-4     | gravity -1 %: 5e-3, inertia +10 %: 1.3e-2
-        "amplitude_err_deg": 0.2,      # 0.015      | split impulse: 0.93
-        "energy_drift": 0.01,          # 0.0045     | joint_erp 0: 0.066
-        "joint_gap_m": 2e-3,           # 0.0005     | joint_erp 0: 0.036
+    "pendulum": {
+        "swing_vs_euler_deg": 0.5,     # 0.22    | g -0.5 %: 1.8, I +5 %: 4.1, split: 3.3
+        "swing_vs_fine_deg": 0.5,      # 0.21    | dt +1 %: 6.2, erp0: 3.4
+        "tip_vs_fine_m": 0.01,         # 0.0036  | g -0.5 %: 0.031, split: 0.058
+        "period_rel_err": 2e-3,        # 3.6e-4  | g -0.5 %: 2.9e-3, I +5 %: 6.7e-3, split: 3.2e-3
+        "amplitude_err_deg": 0.2,      # 0.014   | split: 0.93, erp0: 0.92
+        "energy_drift": 0.01,          # 0.0040  | split: 0.024, erp0: 0.059
+        "joint_gap_m": 2e-3,           # 0.0005  | erp0: 0.036
         "out_of_plane_m": 1e-5,        # 0
     },
     "hinge_chain": {
-        "tip_vs_fine_1s_m": 0.02,      # 0.010      | dt +1 %, gravity -1 %: 0.029
-        "rot_vs_fine_1s_deg": 2.0,     # 1.08       | inertia +10 %: 8.3
-        "tip_vs_euler_0.3s_m": 0.01,   # 0.0032     | joint_erp 0: 0.0096
-        "rot_vs_euler_0.3s_deg": 1.0,  # 0.43       | inertia +10 %: 1.09
-        "energy_drift": 0.015,         # 0.0062     | joint_erp 0: 0.082
-        "joint_gap_m": 0.01,           # 0.0040     | joint_erp 0: 0.032
-        "out_of_plane_m": 1e-4,        # 1e-6
-        "out_of_plane_angvel": 1e-3,
+        "tip_vs_fine_1s_m": 0.02,      # 0.010   | g -1 %: 0.029, dt +1 %: 0.035, split: 0.061
+        "rot_vs_fine_1s_deg": 2.0,     # 1.08    | sweeps4: 2.1, I +5 %: 4.5, split: 10
+        "tip_vs_euler_0.3s_m": 0.01,   # 0.0032  | dt +1 %: 0.011
+        "rot_vs_euler_0.3s_deg": 1.0,  # 0.43    | I +10 %: 1.09
+        "tip_vs_euler_0.5s_m": 0.04,   # 0.025
+        "rot_vs_euler_0.5s_deg": 3.0,  # 1.56
+        "energy_drift": 0.015,         # 0.0062  | split: 0.055, erp0: 0.082 (MuJoCo Euler 0.055)
+        "joint_gap_m": 0.01,           # 0.0040  | erp0: 0.032
+        "out_of_plane_m": 1e-4,        # 0
+        "out_of_plane_angvel": 1e-3,   # 0
     },
     "ball_chain": {
-        "tip_vs_fine_1s_m": 0.04,      # 0.024      | 4 PGS sweeps: 0.035
-        "rot_vs_fine_1s_deg": 3.0,     # 1.68       | no gyroscopic term: 3.9
-        "tip_vs_euler_0.3s_m": 0.015,  # 0.0083     | joint_erp 0: 0.028
+        "tip_vs_fine_1s_m": 0.04,      # 0.024   | I +10 %: 0.051, split: 0.18
+        "rot_vs_fine_1s_deg": 3.0,     # 1.68    | nogyro: 3.9, g -1 %: 3.2, I +5 %: 5.1
+        "tip_vs_euler_0.3s_m": 0.015,  # 0.0083  | erp0: 0.028, split: 0.016
         "rot_vs_euler_0.3s_deg": 1.5,  # 0.73
-        "lz_drift_rel": 1e-3,          # 5e-4       | no gyro: 3.3e-3, 4 sweeps: 2.5e-3
-        "energy_drift": 0.015,         # 0.0057     | joint_erp 0: 0.096
-        "joint_gap_m": 0.01,           # 0.0020     | joint_erp 0: 0.024
+        "tip_vs_euler_0.5s_m": 0.04,   # 0.024
+        "rot_vs_euler_0.5s_deg": 3.0,  # 1.56
+        "lz_drift_rel": 1e-3,          # 5.2e-4  | nogyro: 3.3e-3, sweeps4: 2.5e-3, split: 0.072
+        "energy_drift": 0.015,         # 0.0057  | split: 0.069, erp0: 0.097 (MuJoCo Euler 0.031)
+        "joint_gap_m": 0.01,           # 0.0021  | erp0: 0.024
     },
     "box_slide": {
-        # the continuous stopping distance; semi-implicit Euler stops 0.5 v0 dt short
-        "distance_vs_analytic_m": 2.0 * DT,  # 0.0083 (= 0.5 v0 dt, v0 = 2)
-        "distance_vs_mujoco_m": 2e-3,        # 3e-5  | friction -5 %: 0.02
-        "decel_rel_err": 5e-3,               # 1e-4  | gravity -0.5 %: 5e-3
-        "stop_time_vs_analytic_s": 1.5 * DT,  # 0.6 dt
-        "stop_time_vs_mujoco_s": 3.01 * DT,   # 3 dt (MuJoCo's cube hops, see below)
-        "x_vs_mujoco_m": 0.025,              # 0.017 (MuJoCo's hop)
-        "rot_deg": 0.05,                     # 0.002
-        "height_m": 5e-4,                    # 1e-8
-        "lateral_m": 1e-4,                   # 1e-6
+        # against the continuous v0^2 / (2 mu g): semi-implicit Euler stops 0.5 v0 dt short
+        "distance_vs_analytic_m": 2.0 * DT,   # 0.0083 (= 0.5 v0 dt)
+        "distance_vs_mujoco_m": 2e-3,         # 3e-5   | g -0.5 %: 0.0021, mu -5 %: 0.022
+        "decel_rel_err": 5e-3,                # 1e-7   | g -0.5 %: 5e-3, mu -5 %: 0.05
+        "stop_time_vs_analytic_s": 1.5 * DT,  # 0.07 dt | mu -5 %: 3 dt
+        "stop_time_vs_mujoco_s": 3.01 * DT,   # 0 (MuJoCo's cube hops and rocks, see the test)
+        "x_vs_mujoco_m": 0.025,               # 0.017 (all from MuJoCo's hop)
+        "rot_deg": 0.05,                      # 0.002  | sweeps4: 0.052
+        "height_m": 5e-4,                     # 1e-7
+        "lateral_m": 1e-4,                    # 1e-6
     },
     "incline_stick": {
-        "displacement_m": 5e-4,              # 1e-6
-        "mujoco_displacement_m": 2e-3,       # 0.00085 (MuJoCo's soft friction creeps)
-        "x_vs_mujoco_m": 2e-3,               # 0.00085
-        "rot_deg": 0.05,                     # 0.001
-        "height_m": 5e-4,
+        "displacement_m": 5e-4,               # 2e-6
+        "mujoco_displacement_m": 2e-3,        # 0.00085 (MuJoCo's soft friction creeps)
+        "x_vs_mujoco_m": 2e-3,                # 0.00085
+        "rot_deg": 0.05,                      # 0.001  | sweeps4: 0.42
+        "height_m": 5e-4,                     # 2e-7
     },
     "incline_slide": {
-        "accel_rel_err": 5e-3,               # 5e-5  | friction -5 %: 8e-3
-        "mujoco_accel_rel_err": 3e-2,        # 8e-3
-        "x_vs_mujoco_m": 0.01,               # 0.0035
-        "rot_deg": 0.05,                     # 0.008
-        "height_m": 5e-4,
+        "accel_rel_err": 5e-3,                # 1e-5   | g -1 %: 0.01, mu -5 %: 0.054
+        "mujoco_accel_rel_err": 3e-2,         # 0.0077
+        "accel_vs_mujoco_rel": 3e-2,          # 0.0078
+        "x_vs_mujoco_m": 0.01,                # 0.0036 | g -1 %: 0.012, mu -5 %: 0.064
+        "rot_deg": 0.05,                      # 0.008  | sweeps4: 0.31
+        "height_m": 5e-4,                     # 1e-7
     },
 }
 
