@@ -121,6 +121,18 @@ def test_missing_scene_and_bad_fps(tmp_path, capsys):
     assert e.value.code == 2
 
 
+def test_nonfinite_simulation_exit_1_and_no_output(tmp_path, capsys):
+    # absurd velocities overflow float32 in the first step
+    scene = _write(tmp_path, "body: none\nduration: 0.1\nobjects:\n"
+                             "  - {shape: box, pos: [0, 0, 0.05], vel: [1.0e+30, 0, -1.0e+30],"
+                             " angvel: [1.0e+30, 1.0e+30, 0]}\n")
+    out = tmp_path / "never"
+    assert main(["simulate", str(scene), "--out", str(out), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "non-finite" in err and "step 0" in err
+    assert not out.exists()
+
+
 def test_help_names_formats_and_defaults(capsys):
     for argv in (["--help"], ["simulate", "--help"], ["demo", "--help"],
                  ["bench", "sim", "--help"]):
@@ -174,7 +186,6 @@ def test_bench_sim_json(capsys):
     assert "bench sim:" in cap.err  # the summary goes to stderr when stdout is JSON
 
 
-@pytest.mark.slow
 def test_demo_quick(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--quick", "--no-progress"]) == 0

@@ -32,7 +32,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import warnings
 from functools import partial
 from pathlib import Path
 
@@ -212,11 +211,8 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
     fps, body = _validate(scene, out_dir, fps)
     src = scene.source
     try:
-        with warnings.catch_warnings():
-            # build_model asks for float64 box rotations without x64; harmless truncation
-            warnings.filterwarnings("ignore", message="Explicitly requested dtype float64")
-            model, info = build_model(body, scene.environment, scene.objects, scene.pushes,
-                                      dt=scene.dt)
+        model, info = build_model(body, scene.environment, scene.objects, scene.pushes,
+                                  dt=scene.dt)
     except ValueError as e:
         raise ValueError(f"{src}: {e}") from None
     topo = model.topo
