@@ -112,7 +112,8 @@ def test_weak_motor_cannot_hold_arm(humanoid):
 def test_no_retrace_when_only_traced_values_change(humanoid):
     model, info = humanoid
     s = initial_state(model, info)
-    f = jax.jit(step)
+    # a wrapper of its own: jit caches are shared by every jax.jit(step) in the session
+    f = jax.jit(lambda m, st, c: step(m, st, c))
     ctrl = hold_control(model, joint_angles(model, s))
     f(model, s, ctrl)
     m2 = eqx.tree_at(lambda m: (m.body_mass, m.cp_friction, m.plane_friction),

@@ -445,27 +445,23 @@ def build_model(
     row_bx, row_by, row_fr, row_warm = [], [], [], []
     blocks = []
     r = 0
-    jrows = []
-    for j in range(len(jc)):
-        n = JOINT_ROWS[jt[j]]
-        jrows.append(list(range(r, r + n)))
-        for _ in range(n):
-            row_bx.append(jc[j])
-            row_by.append(jp[j])
-            row_fr.append(-1)
-            row_warm.append(1)
-        r += n
-    lim_rows, mot_rows = [], []
-    for kind_rows in (lim_rows, mot_rows):
-        for j in range(len(jc)):
-            n = jnd[j]
-            kind_rows.append(list(range(r, r + n)))
-            for _ in range(n):
-                row_bx.append(jc[j])
-                row_by.append(jp[j])
-                row_fr.append(-1)
-                row_warm.append(1)
+
+    def joint_row_ranges(counts):
+        """Append `counts[j]` rows on joint j's bodies; their flat index ranges."""
+        nonlocal r
+        out = []
+        for j, n in enumerate(counts):
+            out.append(list(range(r, r + n)))
+            row_bx.extend([jc[j]] * n)
+            row_by.extend([jp[j]] * n)
+            row_fr.extend([-1] * n)
+            row_warm.extend([1] * n)
             r += n
+        return out
+
+    jrows = joint_row_ranges([JOINT_ROWS[t] for t in jt])
+    lim_rows = joint_row_ranges(jnd)
+    mot_rows = joint_row_ranges(jnd)
     for j in range(len(jc)):
         # Gauss-Seidel order inside a joint block: motors, joint rows, then the limits (the
         # rows solved last in a sweep hold best)
