@@ -97,7 +97,29 @@ def _parser() -> argparse.ArgumentParser:
             "and MJX (CPU, batch 1024) on humanoid_floorall.xml measured in the same run. "
             "Progress goes to stderr. See physcap_jax/bench/sim.py for the method."))
     add_arguments(bs)
+    for mod in _plugin_modules():
+        mod.register(sub, bsub, fmt)
     return p
+
+
+# Feature packages add their own subcommands (and `bench` targets) here: each module
+# defines `register(sub, bench_sub, formatter_class)`, which adds argparse parsers and
+# sets `handler=` (a function args -> one-line summary str) with `set_defaults`.
+PLUGIN_MODULES = ("physcap_jax.vision.commands", "physcap_jax.mocap.commands")
+
+
+def _plugin_modules():
+    import importlib
+
+    mods = []
+    for name in PLUGIN_MODULES:
+        try:
+            mods.append(importlib.import_module(name))
+        except ModuleNotFoundError as e:
+            if e.name is not None and name.startswith(e.name):
+                continue  # feature package not present
+            raise
+    return mods
 
 
 def _run_scene(scene, out_dir, fps, preview, progress, what: str) -> str:
@@ -156,8 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     """
     args = _parser().parse_args(argv)
     commands = {"simulate": _simulate, "demo": _demo, "bench": _bench}
+    handler = getattr(args, "handler", None) or commands[args.command]
     try:
-        summary = commands[args.command](args)
+        summary = handler(args)
     except (ValueError, FileNotFoundError) as e:
         print(f"physcap {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return 2
