@@ -1,0 +1,5 @@
+"""Vision: cameras, soft silhouette rendering, likelihoods, background subtraction.
+
+Submodules are imported explicitly (``from physcap_jax.vision.camera import Camera``);
+this package file stays empty so that importing it costs nothing (no JAX).
+"""
