@@ -19,7 +19,8 @@ Writing (:func:`write_bvh`): standard syntax (HIERARCHY, ROOT/JOINT/End Site, OF
 CHANNELS, MOTION, Frames, Frame Time), y up (the inverse of the import rotation, so a
 written clip re-imports to the same world positions), root with 6 channels
 ``Xposition Yposition Zposition Zrotation Yrotation Xrotation``, other joints 3 rotation
-channels in the same order, lengths in centimetres by default.
+channels in the same order (6 channels, positions first, on joints whose offset from the
+parent changes over time), lengths in centimetres by default.
 """
 
 from __future__ import annotations
@@ -395,6 +396,13 @@ def write_bvh(path: str | os.PathLike, clip: Clip, unit: float = 0.01,
         eul = Rotation.from_matrix(local_file.reshape(-1, 3, 3)).as_euler("ZYX", degrees=True)
     eul = eul.reshape(T, J, 3)
     root = (clip.positions[:, 0] @ P) / unit
+    # joints whose offset changes over time (BVH position channels on non-root joints)
+    rel = clip.positions[:, 1:] - clip.positions[:, parents[1:]]
+    local_off = np.einsum("tjki,tjk->tji", R[:, parents[1:]], rel)
+    moving = np.zeros(J, bool)
+    moving[1:] = np.max(np.abs(local_off - clip.offsets[None, 1:]), axis=(0, 2)) > 1e-9
+    local_off_file = np.zeros((T, J, 3))
+    local_off_file[:, 1:] = (local_off @ P) / unit
     fmt = f"{{:.{decimals}f}}"
 
     def vec(v):
@@ -416,7 +424,7 @@ def write_bvh(path: str | os.PathLike, clip: Clip, unit: float = 0.01,
         out.append(ind + "{")
         off = np.zeros(3) if j == 0 else (P.T @ clip.offsets[j]) / unit
         out.append(f"{ind}  OFFSET {vec(off)}")
-        if j == 0:
+        if j == 0 or moving[j]:
             out.append(f"{ind}  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation "
                        "Xrotation")
         else:
@@ -434,7 +442,12 @@ def write_bvh(path: str | os.PathLike, clip: Clip, unit: float = 0.01,
     out.append("MOTION")
     out.append(f"Frames: {T}")
     out.append(f"Frame Time: {1.0 / clip.fps:.8f}")
-    vals = np.concatenate([root, eul.reshape(T, -1)], axis=1)
+    cols = [root, eul[:, 0]]
+    for j in range(1, J):
+        if moving[j]:
+            cols.append(local_off_file[:, j])
+        cols.append(eul[:, j])
+    vals = np.concatenate(cols, axis=1)
     body = "\n".join(" ".join(fmt.format(v) for v in row) for row in vals.tolist())
     with atomic_open(path, "w") as f:
         f.write("\n".join(out) + "\n" + body + "\n")
