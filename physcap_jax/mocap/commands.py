@@ -1,0 +1,122 @@
+"""The mocap commands of ``physcap``: ``export`` and ``evaluate`` (SPEC.md command table),
+plus ``retarget`` from :mod:`physcap_jax.mocap.commands_retarget` when that module exists.
+
+Loaded by :mod:`physcap_jax.cli` through ``register(sub, bench_sub, fmt)``. Heavy modules
+are imported inside the handlers so ``physcap --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import textwrap
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def _p(*texts: str) -> str:
+    return "\n\n".join(textwrap.fill(t, 79) for t in texts)
+
+
+def register(sub, bench_sub, fmt) -> None:
+    """Adds ``export`` and ``evaluate`` to the ``physcap`` subparsers."""
+    e = sub.add_parser(
+        "export", formatter_class=fmt, help="motion.npz -> BVH / glTF (GLB) / mp4",
+        description=_p(
+            "Export a motion.npz of a body model (vondrak18, vondrak13) as a BVH file, an "
+            "animated glTF binary (GLB) and/or an mp4 video. Give at least one of --bvh, "
+            "--glb, --mp4, or --out DIR for all three (DIR/<motion name>.bvh/.glb/.mp4)."),
+        epilog=_p(
+            "BVH: the body model's hierarchy (parts as joints at their rest joint centres, "
+            "End Sites at the far ends of leaf parts), Y UP (world +x forward -> BVH +z, "
+            "world +y left -> BVH +x), centimetres, root Xposition Yposition Zposition "
+            "Zrotation Yrotation Xrotation, other joints Zrotation Yrotation Xrotation "
+            "(intrinsic, degrees), joint rotations relative to the parent from body_quat. "
+            "Re-imports (physcap retarget, physcap evaluate, any BVH tool) to the same "
+            "joint positions.",
+            "GLB: glTF 2.0, one node per part with its capsule/box/sphere mesh, under a root "
+            "node turning z-up into glTF's y-up; one animation with LINEAR translation and "
+            "rotation samplers per part (t = i / fps).",
+            "MP4: the preview renderer (OpenCV, mp4v), at most 60 frames/s.",
+            "Files are written atomically; bad input exits with status 2 and writes nothing."))
+    e.add_argument("motion", metavar="MOTION.npz", help="motion file (SPEC.md motion.npz)")
+    e.add_argument("--bvh", metavar="OUT.bvh", default=None, help="write a BVH file")
+    e.add_argument("--glb", metavar="OUT.glb", default=None, help="write an animated GLB file")
+    e.add_argument("--mp4", metavar="OUT.mp4", default=None, help="render an mp4 video")
+    e.add_argument("--out", metavar="DIR", default=None,
+                   help="directory for all three formats (names from MOTION; default: none)")
+    e.set_defaults(handler=_export)
+
+    v = sub.add_parser(
+        "evaluate", formatter_class=fmt, help="pose errors and plausibility -> JSON on stdout",
+        description=_p(
+            "Compare a motion.npz with a reference: a capture truth.npz (joints (T, 15, 3), "
+            "fps), another motion.npz, or a mocap clip (.bvh, .amc with <subject>.asf "
+            "beside it; its 15 SPEC markers). Prints one JSON object on stdout, the summary "
+            "on stderr."),
+        epilog=_p(
+            "Keys: mpjpe_mm, mpjpe_rel_mm (pelvis subtracted), max_error_mm, per_marker_mm, "
+            "frames, frame_matching (index when the rates agree; else the truth is linearly "
+            "interpolated at the motion's times, frames outside its time span dropped), "
+            "fps, truth_fps, jitter_m_s2 and truth_jitter_m_s2 (mean marker acceleration, "
+            "each at its own rate) and jitter_ratio; when body states are present: "
+            "foot_skate_mm_s (mean horizontal foot speed while in contact; contact from the "
+            "motion's contact array, or from a 2 cm height threshold: contact_source), "
+            "foot_skate_frames, penetration_max_mm, penetration_mean_mm, penetration_frames "
+            "(lowest collision geometry below z = 0; markers when there is no body), "
+            "penetration_source; the same figures of the reference prefixed truth_.",
+            "See physcap_jax/mocap/metrics.py for the definitions."))
+    v.add_argument("motion", metavar="MOTION.npz", help="the motion to evaluate")
+    v.add_argument("truth", metavar="TRUTH", help="truth.npz, motion.npz, .bvh or .amc")
+    v.set_defaults(handler=_evaluate)
+
+    import importlib
+
+    try:
+        commands_retarget = importlib.import_module("physcap_jax.mocap.commands_retarget")
+    except ModuleNotFoundError as err:
+        if err.name != "physcap_jax.mocap.commands_retarget":
+            raise
+    else:
+        commands_retarget.register(sub, bench_sub, fmt)
+
+
+def _export(args) -> str:
+    from physcap_jax.io.motion import load_motion
+    from physcap_jax.mocap.export import export_bvh, export_glb, export_mp4, motion_body
+
+    targets = {"bvh": args.bvh, "glb": args.glb, "mp4": args.mp4}
+    if args.out is not None:
+        stem = Path(args.motion).stem
+        for k in targets:
+            if targets[k] is None:
+                targets[k] = str(Path(args.out) / f"{stem}.{k}")
+    if all(v is None for v in targets.values()):
+        raise ValueError("export: nothing to write: give --bvh, --glb, --mp4 or --out DIR")
+    for k, v in targets.items():
+        if v is not None and Path(v).suffix.lower() != "." + k:
+            raise ValueError(f"{v}: --{k} file must end in .{k}")
+    if not Path(args.motion).is_file():
+        raise FileNotFoundError(f"{args.motion}: motion file not found")
+    motion = load_motion(args.motion)
+    body = motion_body(motion, args.motion)  # validate before writing anything
+    done = []
+    writers = {"bvh": export_bvh, "glb": export_glb, "mp4": export_mp4}
+    for k, v in targets.items():
+        if v is not None:
+            writers[k](motion, v, source=args.motion)
+            done.append(v)
+    T = motion["body_pos"].shape[0]
+    return (f"export: {T} frames ({T / motion['fps']:.2f} s) of {body.name} "
+            f"(height {body.height:.3f} m) -> {', '.join(done)}")
+
+
+def _evaluate(args) -> str:
+    from physcap_jax.mocap.metrics import evaluate_files
+
+    res = evaluate_files(args.motion, args.truth)
+    args.json = True  # the summary goes to stderr, stdout carries only the JSON
+    print(json.dumps(res, indent=1), flush=True, file=sys.stdout)
+    return (f"evaluate: {res['frames']} frames ({res['frame_matching']}): MPJPE "
+            f"{res['mpjpe_mm']:.1f} mm, pelvis-relative {res['mpjpe_rel_mm']:.1f} mm")

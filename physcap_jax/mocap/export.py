@@ -1,0 +1,249 @@
+"""``physcap export``: a motion.npz as BVH, animated glTF binary (GLB) or mp4 video.
+
+BVH (:func:`export_bvh`): the body model's hierarchy (parts as joints at their rest-pose
+joint centres, see :mod:`physcap_jax.mocap.bodyclip`), y up like common tools expect (the
+inverse of the import rotation: world +x forward -> BVH +z, world +y left -> BVH +x, world
++z up -> BVH +y), centimetres, root with 6 channels, every joint's rotation relative to its
+parent from ``body_quat``. Re-importing with :func:`physcap_jax.mocap.bvh.read_bvh` gives
+the joint centres of the motion back (and, via the "ours" family, its body states and
+markers). The subject height is the motion's ``height`` key if present, else the least
+squares fit of the joint constraints (:func:`physcap_jax.mocap.bodyclip.infer_height`).
+Joints of a motion that violates its joint constraints (simulation drift) are placed by
+the hierarchy: the BVH is the nearest rigid-skeleton motion, off by that drift.
+
+GLB (:func:`export_glb`): one node per part carrying that part's geometry (capsule, box
+and sphere meshes from trimesh, in the part frame), under a root node that turns the z-up
+world into glTF's y-up (rotation -90 degrees about x). One animation with, per part, a
+LINEAR sampler for ``translation`` (= body_pos) and one for ``rotation`` (= body_quat as
+glTF xyzw); times i / fps. The glTF JSON and binary buffer are written here with numpy
+(trimesh writes no animations): float32 accessors with min/max, 4-byte aligned buffer
+views, GLB container version 2.
+
+MP4 (:func:`export_mp4`): the preview renderer (:func:`physcap_jax.viz.preview.render_preview`)
+with the default ground, at most 60 frames/s (every k-th frame).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["GLB_MAGIC", "export_bvh", "export_glb", "export_mp4", "motion_body",
+           "read_glb"]
+
+GLB_MAGIC = 0x46546C67  # "glTF"
+_JSON_CHUNK = 0x4E4F534A
+_BIN_CHUNK = 0x004E4942
+_FLOAT, _UINT = 5126, 5125
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+MAX_VIDEO_FPS = 60.0
+
+
+def motion_body(motion: dict[str, Any], source: str = "<motion>"):
+    """The (scaled) body model of a motion dict."""
+    from physcap_jax.body.models import BODY_MODELS, get_body_model
+    from physcap_jax.mocap.bodyclip import infer_height
+
+    name = motion["body_model"]
+    if name not in BODY_MODELS:
+        raise ValueError(f"{source}: body_model: {name!r} has no parts to export (known: "
+                         f"{', '.join(sorted(BODY_MODELS))})")
+    h = motion.get("height")
+    if h is None or np.shape(h) != ():
+        h = infer_height(BODY_MODELS[name], motion["body_pos"], motion["body_quat"])
+    if not (np.isfinite(h) and 0.5 < h < 3.0):
+        raise ValueError(f"{source}: body_pos/body_quat: implied subject height {h:.3g} m is "
+                         "not plausible (are the parts assembled?)")
+    return get_body_model(name, height=float(h))
+
+
+def export_bvh(motion: dict[str, Any], path: str | os.PathLike, source: str = "<motion>"
+               ) -> Path:
+    """Writes the motion as a BVH (see module docstring)."""
+    from physcap_jax.mocap.bodyclip import body_clip
+    from physcap_jax.mocap.bvh import write_bvh
+
+    body = motion_body(motion, source)
+    clip = body_clip(body, motion["body_pos"], motion["body_quat"], motion["fps"],
+                     name=Path(path).stem)
+    return write_bvh(path, clip, unit=0.01)
+
+
+def _part_mesh(part) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices, vertex normals and triangles of a part's geoms in the part frame."""
+    import trimesh
+
+    from physcap_jax.body.models import BOX, CAPSULE, SPHERE
+    from physcap_jax.mocap.bodyclip import _quat_to_mat_np
+
+    meshes = []
+    for g in part.geoms:
+        size = np.asarray(g.size, float)
+        if g.type == SPHERE:
+            m = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+        elif g.type == CAPSULE:
+            m = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[16, 8])
+        elif g.type == BOX:
+            m = trimesh.creation.box(extents=2 * size)
+        else:
+            continue
+        tf = np.eye(4)
+        tf[:3, :3] = _quat_to_mat_np(np.asarray(g.quat, float)[None])[0]
+        tf[:3, 3] = g.pos
+        m.apply_transform(tf)
+        meshes.append(m)
+    if not meshes:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3), int)
+    m = trimesh.util.concatenate(meshes)
+    return (np.asarray(m.vertices, float), np.asarray(m.vertex_normals, float),
+            np.asarray(m.faces, np.int64))
+
+
+class _Buffer:
+    def __init__(self):
+        self.data = bytearray()
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def add(self, arr: np.ndarray, gltf_type: str, target: int | None = None,
+            minmax: bool = False) -> int:
+        arr = np.ascontiguousarray(arr)
+        comp = _UINT if arr.dtype == np.uint32 else _FLOAT
+        if comp == _FLOAT:
+            arr = arr.astype(np.float32)
+        while len(self.data) % 4:
+            self.data.append(0)
+        view = {"buffer": 0, "byteOffset": len(self.data), "byteLength": arr.nbytes}
+        if target is not None:
+            view["target"] = target
+        self.data += arr.tobytes()
+        self.views.append(view)
+        count = arr.shape[0]
+        acc = {"bufferView": len(self.views) - 1, "componentType": comp, "count": int(count),
+               "type": gltf_type}
+        if minmax:
+            flat = arr.reshape(count, -1)
+            acc["min"] = [float(v) for v in flat.min(0)]
+            acc["max"] = [float(v) for v in flat.max(0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+
+def glb_bytes(motion: dict[str, Any], body) -> bytes:
+    """The GLB file content of a motion (see module docstring)."""
+    pos = np.asarray(motion["body_pos"], float)
+    quat = np.asarray(motion["body_quat"], float)
+    quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    T, B = pos.shape[:2]
+    buf = _Buffer()
+    times = np.arange(T, dtype=np.float64) / motion["fps"]
+    t_acc = buf.add(times, "SCALAR", minmax=True)
+    meshes, nodes, samplers, channels = [], [], [], []
+    material = {"name": "body", "pbrMetallicRoughness": {
+        "baseColorFactor": [0.75, 0.6, 0.45, 1.0], "metallicFactor": 0.0,
+        "roughnessFactor": 0.8}}
+    for i, part in enumerate(body.parts):
+        node: dict[str, Any] = {"name": part.name,
+                                "translation": [float(v) for v in pos[0, i]],
+                                "rotation": [float(v) for v in quat[0, i, [1, 2, 3, 0]]]}
+        v, n, f = _part_mesh(part)
+        if len(f):
+            prim = {"attributes": {
+                "POSITION": buf.add(v, "VEC3", _ARRAY_BUFFER, minmax=True),
+                "NORMAL": buf.add(n, "VEC3", _ARRAY_BUFFER)},
+                "indices": buf.add(f.reshape(-1).astype(np.uint32), "SCALAR",
+                                   _ELEMENT_ARRAY_BUFFER),
+                "material": 0}
+            meshes.append({"name": part.name, "primitives": [prim]})
+            node["mesh"] = len(meshes) - 1
+        nodes.append(node)
+        node_index = i + 1  # node 0 is the root
+        for path, data in (("translation", (pos[:, i], "VEC3")),
+                           ("rotation", (quat[:, i][:, [1, 2, 3, 0]], "VEC4"))):
+            out_acc = buf.add(data[0], data[1])
+            samplers.append({"input": t_acc, "output": out_acc, "interpolation": "LINEAR"})
+            channels.append({"sampler": len(samplers) - 1,
+                             "target": {"node": node_index, "path": path}})
+    s = math.sqrt(0.5)
+    root = {"name": "world_z_up", "rotation": [-s, 0.0, 0.0, s],
+            "children": list(range(1, B + 1))}
+    gltf = {
+        "asset": {"version": "2.0", "generator": "physcap_jax export"},
+        "scene": 0, "scenes": [{"name": motion.get("body_model", "motion"), "nodes": [0]}],
+        "nodes": [root] + nodes, "meshes": meshes, "materials": [material],
+        "animations": [{"name": "motion", "samplers": samplers, "channels": channels}],
+        "buffers": [{"byteLength": 0}], "bufferViews": buf.views, "accessors": buf.accessors,
+    }
+    while len(buf.data) % 4:
+        buf.data.append(0)
+    gltf["buffers"][0]["byteLength"] = len(buf.data)
+    js = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
+    js += b" " * ((-len(js)) % 4)
+    total = 12 + 8 + len(js) + 8 + len(buf.data)
+    return b"".join([struct.pack("<III", GLB_MAGIC, 2, total),
+                     struct.pack("<II", len(js), _JSON_CHUNK), js,
+                     struct.pack("<II", len(buf.data), _BIN_CHUNK), bytes(buf.data)])
+
+
+def export_glb(motion: dict[str, Any], path: str | os.PathLike, source: str = "<motion>"
+               ) -> Path:
+    """Writes the motion as an animated GLB (atomically)."""
+    from physcap_jax.io.atomic import atomic_write_bytes
+
+    body = motion_body(motion, source)
+    return atomic_write_bytes(path, glb_bytes(motion, body))
+
+
+def read_glb(path: str | os.PathLike) -> tuple[dict, bytes]:
+    """(glTF JSON, binary chunk) of a GLB file; ValueError if the container is malformed."""
+    data = Path(path).read_bytes()
+    if len(data) < 20:
+        raise ValueError(f"{path}: too short for a GLB file")
+    magic, version, total = struct.unpack_from("<III", data, 0)
+    if magic != GLB_MAGIC or version != 2 or total != len(data):
+        raise ValueError(f"{path}: not a GLB 2.0 file (magic/version/length)")
+    jlen, jtype = struct.unpack_from("<II", data, 12)
+    if jtype != _JSON_CHUNK:
+        raise ValueError(f"{path}: first chunk is not JSON")
+    js = json.loads(data[20:20 + jlen].decode("utf-8"))
+    off = 20 + jlen
+    binary = b""
+    if off < len(data):
+        blen, btype = struct.unpack_from("<II", data, off)
+        if btype != _BIN_CHUNK:
+            raise ValueError(f"{path}: second chunk is not BIN")
+        binary = data[off + 8: off + 8 + blen]
+    return js, binary
+
+
+def accessor_array(gltf: dict, binary: bytes, index: int) -> np.ndarray:
+    """Decodes accessor ``index`` (tightly packed float32/uint32) to a numpy array."""
+    acc = gltf["accessors"][index]
+    view = gltf["bufferViews"][acc["bufferView"]]
+    n = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[acc["type"]]
+    dt = {_FLOAT: np.float32, _UINT: np.uint32}[acc["componentType"]]
+    start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    a = np.frombuffer(binary, dtype=dt, count=acc["count"] * n, offset=start)
+    return a.reshape(acc["count"], n) if n > 1 else a
+
+
+def export_mp4(motion: dict[str, Any], path: str | os.PathLike, source: str = "<motion>",
+               size: tuple[int, int] = (640, 360)) -> Path:
+    """Renders the motion with the preview renderer (at most 60 frames/s)."""
+    from physcap_jax.sim.scene import Environment
+    from physcap_jax.viz.preview import geoms_from_model, render_preview
+
+    body = motion_body(motion, source)
+    fps = float(motion["fps"])
+    stride = max(1, int(math.ceil(fps / MAX_VIDEO_FPS - 1e-6)))
+    sl = slice(None, None, stride)
+    return render_preview(path, motion["body_pos"][sl], motion["body_quat"][sl],
+                          geoms_from_model(body), Environment(), fps / stride,
+                          contact=motion["contact"][sl], size=size,
+                          title=Path(source).name)

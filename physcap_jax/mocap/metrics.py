@@ -1,0 +1,269 @@
+"""Pose-error and physical-plausibility metrics (``physcap evaluate``).
+
+Pose error (SPEC.md): ``mpjpe_mm`` is the mean Euclidean distance over the 15 evaluation
+markers and all matched frames; ``mpjpe_rel_mm`` the same after subtracting each pose's
+pelvis marker. Frames are matched by time: frame i of a file is at t = i / fps (or its
+``time`` key when present). With equal rates (within 1e-6) frames are paired by index over
+the common length; otherwise the truth is linearly interpolated at the motion's times and
+motion frames outside the truth's time span are left out.
+
+Plausibility (when the motion has what they need; also reported for the truth):
+
+- ``jitter_m_s2``: mean magnitude of the markers' acceleration (second central difference,
+  each sequence at its own rate), with ``truth_jitter_m_s2`` and their ratio.
+- ``foot_skate_mm_s``: mean horizontal speed of a foot while it is in contact, over frame
+  pairs where it is in contact in both frames. Feet are the foot and toe parts (vondrak18)
+  or the shins (vondrak13, whose shins carry the feet), tracked by their CoM; contact is
+  the motion's ``contact`` array when it marks any foot contact, otherwise
+  ``contact_source`` "height": a foot is in contact while its lowest point (geometry, or
+  the ankle marker for marker-only data) is within ``CONTACT_HEIGHT`` = 2 cm of the ground
+  (ankle marker: within 3 cm of the ankle's 5th-percentile height in the clip, the ankle
+  being above the sole).
+- ``penetration_max_mm`` / ``penetration_mean_mm``: depth of the lowest point below z = 0
+  per frame (max and mean over frames, 0 when above), from the body model's collision
+  geometry placed by ``body_pos``/``body_quat`` (``penetration_source`` "geoms") or else
+  from the markers ("markers").
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["CONTACT_HEIGHT", "evaluate", "evaluate_files", "foot_skate", "jitter",
+           "load_truth", "lowest_geom_z", "match_frames", "mpjpe"]
+
+CONTACT_HEIGHT = 0.02  # m
+_ANKLE_MARGIN = 0.03  # m
+_FEET = {"vondrak18": ("l_foot", "l_toes", "r_foot", "r_toes"),
+         "vondrak13": ("l_shin", "r_shin")}
+
+
+def _times(d: dict) -> np.ndarray:
+    T = d["joints"].shape[0]
+    t = d.get("time")
+    if t is not None and np.shape(t) == (T,):
+        return np.asarray(t, float)
+    return np.arange(T) / d["fps"]
+
+
+def match_frames(motion: dict, truth: dict) -> tuple[np.ndarray, np.ndarray, str]:
+    """Motion markers and truth markers at common times.
+
+    Returns:
+        (pred (N, 15, 3), ref (N, 15, 3), how) with how "index" or "interpolated".
+    """
+    a, b = motion["joints"], truth["joints"]
+    ta, tb = _times(motion), _times(truth)
+    n = min(len(a), len(b))
+    if abs(motion["fps"] - truth["fps"]) <= 1e-6 * truth["fps"] and \
+            np.allclose(ta[:n], tb[:n], rtol=0, atol=1e-6):
+        return a[:n], b[:n], "index"
+    keep = (ta >= tb[0] - 1e-9) & (ta <= tb[-1] + 1e-9)
+    ta = ta[keep]
+    if len(tb) == 1:
+        return a[keep], np.repeat(b, len(ta), 0), "interpolated"
+    k = np.clip(np.searchsorted(tb, ta, side="right") - 1, 0, len(tb) - 2)
+    w = np.clip((ta - tb[k]) / (tb[k + 1] - tb[k]), 0.0, 1.0)[:, None, None]
+    return a[keep], (1 - w) * b[k] + w * b[k + 1], "interpolated"
+
+
+def mpjpe(pred: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
+    """Mean per-joint position errors (mm): absolute, pelvis-relative, per marker."""
+    from physcap_jax.mocap.markers import MARKER_NAMES
+
+    err = np.linalg.norm(pred - ref, axis=-1) * 1000
+    rel = np.linalg.norm((pred - pred[:, :1]) - (ref - ref[:, :1]), axis=-1) * 1000
+    return {"mpjpe_mm": float(err.mean()), "mpjpe_rel_mm": float(rel.mean()),
+            "max_error_mm": float(err.max()),
+            "per_marker_mm": {n: float(v) for n, v in zip(MARKER_NAMES, err.mean(0))}}
+
+
+def jitter(joints: np.ndarray, fps: float) -> float | None:
+    """Mean marker acceleration magnitude (m/s^2), second central differences."""
+    if len(joints) < 3:
+        return None
+    acc = (joints[2:] - 2 * joints[1:-1] + joints[:-2]) * fps * fps
+    return float(np.linalg.norm(acc, axis=-1).mean())
+
+
+def _body_for(d: dict):
+    from physcap_jax.body.models import BODY_MODELS, get_body_model
+    from physcap_jax.mocap.bodyclip import infer_height
+
+    name = d.get("body_model")
+    if name not in BODY_MODELS or "body_pos" not in d:
+        return None
+    h = d.get("height")
+    if h is None or np.shape(h) != ():
+        h = infer_height(BODY_MODELS[name], d["body_pos"], d["body_quat"])
+    return get_body_model(name, height=float(h))
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    from physcap_jax.mocap.bodyclip import _quat_to_mat_np
+
+    return _quat_to_mat_np(q)
+
+
+def lowest_geom_z(body, body_pos: np.ndarray, body_quat: np.ndarray) -> np.ndarray:
+    """(T, B) lowest z of each part's collision geometry (inf for parts without geoms)."""
+    from physcap_jax.body.models import BOX, CAPSULE, SPHERE
+
+    T, B = body_pos.shape[:2]
+    R = _quat_to_mat(body_quat)  # (T, B, 3, 3)
+    out = np.full((T, B), np.inf)
+    for i, part in enumerate(body.parts):
+        for g in part.geoms:
+            c = body_pos[:, i] + R[:, i] @ np.asarray(g.pos, float)
+            Rg = R[:, i] @ _quat_to_mat(np.asarray(g.quat, float)[None])[0]
+            size = np.asarray(g.size, float)
+            if g.type == SPHERE:
+                z = c[:, 2] - size[0]
+            elif g.type == CAPSULE:
+                z = c[:, 2] - size[1] * np.abs(Rg[:, 2, 2]) - size[0]
+            elif g.type == BOX:
+                z = c[:, 2] - np.abs(Rg[:, 2, :]) @ size
+            else:
+                continue
+            out[:, i] = np.minimum(out[:, i], z)
+    return out
+
+
+def foot_skate(d: dict, body=None) -> dict[str, Any] | None:
+    """Horizontal foot speed while in contact (see module docstring), or None."""
+    fps = d["fps"]
+    if body is not None and body.name in _FEET:
+        idx = [body.part_index(n) for n in _FEET[body.name]]
+        pos = d["body_pos"][:, idx]
+        contact = np.asarray(d["contact"])[:, idx] if "contact" in d else None
+        source = "contact"
+        if contact is None or not contact.any():
+            contact = lowest_geom_z(body, d["body_pos"], d["body_quat"])[:, idx] \
+                < CONTACT_HEIGHT
+            source = "height"
+    else:
+        pos = d["joints"][:, [11, 14]]  # ankle markers
+        z = pos[..., 2]
+        contact = z < np.percentile(z, 5, axis=0) + _ANKLE_MARGIN
+        source = "height"
+    both = contact[1:] & contact[:-1]
+    if len(pos) < 2 or not both.any():
+        return {"foot_skate_mm_s": None, "foot_skate_frames": 0, "contact_source": source}
+    v = np.linalg.norm(pos[1:, :, :2] - pos[:-1, :, :2], axis=-1) * fps * 1000
+    return {"foot_skate_mm_s": float(v[both].mean()), "foot_skate_frames": int(both.sum()),
+            "contact_source": source}
+
+
+def penetration(d: dict, body=None) -> dict[str, Any]:
+    """Ground penetration depth below z = 0 (mm), from geoms or markers."""
+    if body is not None:
+        low = lowest_geom_z(body, d["body_pos"], d["body_quat"]).min(axis=1)
+        source = "geoms"
+    else:
+        low = d["joints"][..., 2].min(axis=1)
+        source = "markers"
+    depth = np.maximum(0.0, -low) * 1000
+    return {"penetration_max_mm": float(depth.max()), "penetration_mean_mm": float(depth.mean()),
+            "penetration_frames": int((depth > 0).sum()), "penetration_source": source}
+
+
+def evaluate(motion: dict, truth: dict) -> dict[str, Any]:
+    """All metrics of ``motion`` against ``truth`` (dicts with joints (T, 15, 3), fps and,
+    for the plausibility figures, body_model/body_pos/body_quat/contact)."""
+    pred, ref, how = match_frames(motion, truth)
+    if len(pred) == 0:
+        raise ValueError("no frames of the motion fall inside the truth's time span")
+    out: dict[str, Any] = {}
+    out.update(mpjpe(pred, ref))
+    out["frames"] = int(len(pred))
+    out["frame_matching"] = how
+    out["fps"] = float(motion["fps"])
+    out["truth_fps"] = float(truth["fps"])
+    jm, jt = jitter(motion["joints"], motion["fps"]), jitter(truth["joints"], truth["fps"])
+    out["jitter_m_s2"] = jm
+    out["truth_jitter_m_s2"] = jt
+    out["jitter_ratio"] = (jm / jt) if (jm is not None and jt) else None
+    for prefix, d in (("", motion), ("truth_", truth)):
+        body = _body_for(d)
+        fs = foot_skate(d, body)
+        if fs is not None:
+            out.update({prefix + k: v for k, v in fs.items()})
+        out.update({prefix + k: v for k, v in penetration(d, body).items()})
+    return out
+
+
+def load_truth(path: str | os.PathLike) -> dict[str, Any]:
+    """The reference of ``physcap evaluate``: a capture ``truth.npz`` (joints, fps), a
+    ``motion.npz``, or a mocap clip (.bvh, .amc with its ASF; its SPEC markers)."""
+    from physcap_jax.io.motion import REQUIRED_KEYS, load_motion
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: truth file not found")
+    if p.suffix.lower() in (".bvh", ".amc"):
+        from physcap_jax.mocap.markers import clip_markers
+        from physcap_jax.mocap.skeleton import load_clip
+
+        clip = load_clip(p)
+        d: dict[str, Any] = {"joints": clip_markers(clip), "fps": clip.fps}
+        if clip.skeleton == "ours":
+            from physcap_jax.mocap.bodyclip import clip_body_states
+
+            body, xpos, xquat = clip_body_states(clip)
+            d.update(body_model=body.name, body_pos=xpos, body_quat=xquat,
+                     height=body.height)
+        return d
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            keys = set(z.files)
+            if set(REQUIRED_KEYS) <= keys:
+                raw = None
+            else:
+                raw = {k: z[k] for k in keys}
+    except (OSError, ValueError, EOFError) as e:
+        raise ValueError(f"{p}: not a valid .npz file ({type(e).__name__})") from None
+    if raw is None:
+        return load_motion(p)
+    for k in ("joints", "fps"):
+        if k not in raw:
+            raw_keys = ", ".join(sorted(raw)) or "none"
+            raise ValueError(f"{p}: {k}: missing (a truth file needs joints (T, 15, 3) and "
+                             f"fps, or all motion.npz keys; found {raw_keys})")
+    j = np.asarray(raw["joints"])
+    if j.ndim != 3 or j.shape[1:] != (15, 3) or j.shape[0] < 1 or \
+            not np.issubdtype(j.dtype, np.number):
+        raise ValueError(f"{p}: joints: expected a float array of shape (T, 15, 3), got "
+                         f"{j.dtype} {tuple(j.shape)}")
+    if not np.all(np.isfinite(j)):
+        raise ValueError(f"{p}: joints: contains NaN or inf (first at index "
+                         f"{tuple(int(i) for i in np.argwhere(~np.isfinite(j))[0])})")
+    fps = np.asarray(raw["fps"])
+    if fps.shape not in ((), (1,)) or not np.issubdtype(fps.dtype, np.number) or \
+            not (np.isfinite(fps.item()) and fps.item() > 0):
+        raise ValueError(f"{p}: fps: must be a finite number > 0, got {raw['fps']!r}")
+    out = {"joints": j.astype(np.float64), "fps": float(fps.item())}
+    if "time" in raw and np.shape(raw["time"]) == (len(j),):
+        out["time"] = np.asarray(raw["time"], float)
+    return out
+
+
+def evaluate_files(motion_path: str | os.PathLike, truth_path: str | os.PathLike
+                   ) -> dict[str, Any]:
+    """Loads a motion.npz and a truth (see :func:`load_truth`) and evaluates."""
+    from physcap_jax.io.motion import load_motion
+
+    if not Path(motion_path).is_file():
+        raise FileNotFoundError(f"{motion_path}: motion file not found")
+    motion = load_motion(motion_path)
+    truth = load_truth(truth_path)
+    if motion["joints"].shape[1] != 15:
+        raise ValueError(f"{motion_path}: joints: expected (T, 15, 3) markers, got "
+                         f"{motion['joints'].shape}")
+    try:
+        return evaluate(motion, truth)
+    except ValueError as e:
+        raise ValueError(f"{motion_path} vs {truth_path}: {e}") from None
