@@ -359,7 +359,7 @@ def read_bvh(path: str | os.PathLike, unit: str | float = "auto") -> Clip:
 
 
 def write_bvh(path: str | os.PathLike, clip: Clip, unit: float = 0.01,
-              decimals: int = 6) -> Path:
+              decimals: int = 6, joint_translations: bool | float | None = None) -> Path:
     """Writes a clip as a y-up BVH (atomically).
 
     Joint rotations relative to the parent come from ``clip.rotations``; offsets from
@@ -371,6 +371,11 @@ def write_bvh(path: str | os.PathLike, clip: Clip, unit: float = 0.01,
         clip: The clip (world z up, metres).
         unit: Metres per written length unit (default 0.01: centimetres).
         decimals: Digits after the decimal point.
+        joint_translations: Position channels on non-root joints: None (default) for
+            joints that the rigid skeleton (``clip.offsets``) would place more than 1
+            micrometre off their position in some frame, a float for another tolerance
+            (metres), so every joint is written within the tolerance,
+            False never (a rigid skeleton from ``clip.offsets``), True always.
     """
     from scipy.spatial.transform import Rotation
 
@@ -400,7 +405,21 @@ def write_bvh(path: str | os.PathLike, clip: Clip, unit: float = 0.01,
     rel = clip.positions[:, 1:] - clip.positions[:, parents[1:]]
     local_off = np.einsum("tjki,tjk->tji", R[:, parents[1:]], rel)
     moving = np.zeros(J, bool)
-    moving[1:] = np.max(np.abs(local_off - clip.offsets[None, 1:]), axis=(0, 2)) > 1e-9
+    if isinstance(joint_translations, bool):
+        moving[1:] = joint_translations
+    else:
+        # top-down: a joint becomes moving when the rigid placement from its (possibly
+        # corrected) parent misses its true position by more than tol in some frame, so
+        # errors cannot accumulate along a chain beyond tol
+        tol = 1e-6 if joint_translations is None else float(joint_translations)
+        rec = clip.positions.copy()
+        for j in range(1, J):
+            p = parents[j]
+            rigid = rec[:, p] + np.einsum("tij,j->ti", R[:, p], clip.offsets[j])
+            if np.linalg.norm(rigid - clip.positions[:, j], axis=-1).max() > tol:
+                moving[j] = True
+            else:
+                rec[:, j] = rigid
     local_off_file = np.zeros((T, J, 3))
     local_off_file[:, 1:] = (local_off @ P) / unit
     fmt = f"{{:.{decimals}f}}"

@@ -32,7 +32,9 @@ def register(sub, bench_sub, fmt) -> None:
             "End Sites at the far ends of leaf parts), Y UP (world +x forward -> BVH +z, "
             "world +y left -> BVH +x), centimetres, root Xposition Yposition Zposition "
             "Zrotation Yrotation Xrotation, other joints Zrotation Yrotation Xrotation "
-            "(intrinsic, degrees), joint rotations relative to the parent from body_quat. "
+            "(intrinsic, degrees), joint rotations relative to the parent from body_quat; "
+            "joints that a rigid skeleton would misplace by more than 0.5 mm (simulation "
+            "drift) get 6 channels, positions first, unless --bvh-rigid. "
             "Re-imports (physcap retarget, physcap evaluate, any BVH tool) to the same "
             "joint positions.",
             "GLB: glTF 2.0, one node per part with its capsule/box/sphere mesh, under a root "
@@ -44,6 +46,9 @@ def register(sub, bench_sub, fmt) -> None:
     e.add_argument("--bvh", metavar="OUT.bvh", default=None, help="write a BVH file")
     e.add_argument("--glb", metavar="OUT.glb", default=None, help="write an animated GLB file")
     e.add_argument("--mp4", metavar="OUT.mp4", default=None, help="render an mp4 video")
+    e.add_argument("--bvh-rigid", action="store_true",
+                   help="BVH: position channels on the root only (default: also on joints "
+                        "a rigid skeleton would misplace by more than 0.5 mm)")
     e.add_argument("--out", metavar="DIR", default=None,
                    help="directory for all three formats (names from MOTION; default: none)")
     e.set_defaults(handler=_export)
@@ -105,7 +110,8 @@ def _export(args) -> str:
     writers = {"bvh": export_bvh, "glb": export_glb, "mp4": export_mp4}
     for k, v in targets.items():
         if v is not None:
-            writers[k](motion, v, source=args.motion)
+            extra = {"rigid": args.bvh_rigid} if k == "bvh" else {}
+            writers[k](motion, v, source=args.motion, **extra)
             done.append(v)
     T = motion["body_pos"].shape[0]
     return (f"export: {T} frames ({T / motion['fps']:.2f} s) of {body.name} "

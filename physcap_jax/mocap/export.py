@@ -8,8 +8,11 @@ parent from ``body_quat``. Re-importing with :func:`physcap_jax.mocap.bvh.read_b
 the joint centres of the motion back (and, via the "ours" family, its body states and
 markers). The subject height is the motion's ``height`` key if present, else the least
 squares fit of the joint constraints (:func:`physcap_jax.mocap.bodyclip.infer_height`).
-Joints of a motion that violates its joint constraints (simulation drift) are placed by
-the hierarchy: the BVH is the nearest rigid-skeleton motion, off by that drift.
+A simulated motion violates its joint constraints slightly (the two sides of a joint drift
+apart, mm, more at impacts): joints that a rigid skeleton would misplace by more than
+0.5 mm get 6 channels (positions first), so every joint centre re-imports within 0.5 mm;
+``rigid=True``
+(``--bvh-rigid``) writes a rigid skeleton instead (3 channels, positions off by the drift).
 
 GLB (:func:`export_glb`): one node per part carrying that part's geometry (capsule, box
 and sphere meshes from trimesh, in the part frame), under a root node that turns the z-up
@@ -34,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["GLB_MAGIC", "export_bvh", "export_glb", "export_mp4", "motion_body",
-           "read_glb"]
+__all__ = ["GLB_MAGIC", "MAX_JOINT_GAP", "export_bvh", "export_glb", "export_mp4",
+           "joint_gaps", "motion_body", "read_glb"]
 
 GLB_MAGIC = 0x46546C67  # "glTF"
 _JSON_CHUNK = 0x4E4F534A
@@ -43,6 +46,8 @@ _BIN_CHUNK = 0x004E4942
 _FLOAT, _UINT = 5126, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 MAX_VIDEO_FPS = 60.0
+BVH_JOINT_TOL = 0.5e-3  # m: joints a rigid BVH would misplace by more get position channels
+MAX_JOINT_GAP = 0.05  # m: a larger gap between a joint's two sides means unassembled parts
 
 
 def motion_body(motion: dict[str, Any], source: str = "<motion>"):
@@ -60,19 +65,51 @@ def motion_body(motion: dict[str, Any], source: str = "<motion>"):
     if not (np.isfinite(h) and 0.5 < h < 3.0):
         raise ValueError(f"{source}: body_pos/body_quat: implied subject height {h:.3g} m is "
                          "not plausible (are the parts assembled?)")
-    return get_body_model(name, height=float(h))
+    body = get_body_model(name, height=float(h))
+    gap = joint_gaps(body, motion["body_pos"], motion["body_quat"])
+    if gap.max() > MAX_JOINT_GAP:
+        t, i = np.unravel_index(np.argmax(gap), gap.shape)
+        child = body.parts[i + 1]
+        raise ValueError(f"{source}: body_pos/body_quat: part {child.name!r} is "
+                         f"{gap.max():.3g} m from its joint on "
+                         f"{body.part_names[child.parent]!r} in frame {t} (more than "
+                         f"{MAX_JOINT_GAP} m: parts not assembled)")
+    return body
 
 
-def export_bvh(motion: dict[str, Any], path: str | os.PathLike, source: str = "<motion>"
-               ) -> Path:
-    """Writes the motion as a BVH (see module docstring)."""
+def joint_gaps(body, body_pos, body_quat) -> np.ndarray:
+    """(T, B-1) distance between each joint's two anchor points (child and parent side)."""
+    from physcap_jax.mocap.bodyclip import _quat_to_mat_np
+
+    parents = np.array([p.parent for p in body.parts])
+    anchor = np.array([p.anchor for p in body.parts], float)
+    com = np.array([p.com for p in body.parts], float)
+    R = _quat_to_mat_np(body_quat)
+    pos = np.asarray(body_pos, float)
+    c, par = np.arange(1, len(parents)), parents[1:]
+    child_side = pos[:, c] + np.einsum("tbij,bj->tbi", R[:, c], anchor[c] - com[c])
+    parent_side = pos[:, par] + np.einsum("tbij,bj->tbi", R[:, par], anchor[c] - com[par])
+    return np.linalg.norm(child_side - parent_side, axis=-1)
+
+
+def export_bvh(motion: dict[str, Any], path: str | os.PathLike, source: str = "<motion>",
+               rigid: bool = False) -> Path:
+    """Writes the motion as a BVH (see module docstring).
+
+    Args:
+        rigid: Only the root carries position channels (a rigid skeleton; joint positions
+            of a drifting simulation are then off by the drift). Default: joints that the
+            rigid skeleton would misplace by more than ``BVH_JOINT_TOL`` (0.5 mm) in some
+            frame get position channels too, so every joint re-imports within 0.5 mm.
+    """
     from physcap_jax.mocap.bodyclip import body_clip
     from physcap_jax.mocap.bvh import write_bvh
 
     body = motion_body(motion, source)
     clip = body_clip(body, motion["body_pos"], motion["body_quat"], motion["fps"],
                      name=Path(path).stem)
-    return write_bvh(path, clip, unit=0.01)
+    return write_bvh(path, clip, unit=0.01,
+                     joint_translations=False if rigid else BVH_JOINT_TOL)
 
 
 def _part_mesh(part) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,0 +1,183 @@
+"""physcap export: BVH and GLB round trips of body-model motions, mp4, bad input."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from physcap_jax.body.kinematics import Kinematics
+from physcap_jax.body.models import get_body_model
+from physcap_jax.cli import main
+from physcap_jax.io.motion import load_motion, save_motion
+from physcap_jax.mocap.bodyclip import clip_body_states, infer_height, joint_positions
+from physcap_jax.mocap.bvh import parse_bvh, read_bvh
+from physcap_jax.mocap.export import accessor_array, read_glb
+from physcap_jax.mocap.markers import clip_markers
+
+
+@functools.lru_cache(maxsize=8)
+def _random_states(name: str, T: int, height: float, seed: int):
+    body = get_body_model(name, height=height)
+    kin = Kinematics(body)
+    rng = np.random.default_rng(seed)
+    lim = body.joint_limits()
+    q = np.zeros((T, body.ndof))
+    q[:, 0:3] = rng.uniform([-1, -1, 0.8], [1, 1, 1.2], (T, 3))
+    q[:, 3:6] = rng.uniform(-np.pi, np.pi, (T, 3)) * [1, 0.4, 0.4]
+    q[:, 6:] = rng.uniform(lim[:, 0], lim[:, 1], (T, len(lim)))
+    # eager vmap (no jit): a few hundred op dispatches, no compile time
+    pos, quat = jax.vmap(kin.forward)(jnp.asarray(q, jnp.float32))
+    markers = jax.vmap(kin.markers)(pos, quat)
+    pos, quat = np.asarray(pos, np.float64), np.asarray(quat, np.float64)
+    return q, pos, quat / np.linalg.norm(quat, axis=-1, keepdims=True), np.asarray(markers,
+                                                                                  np.float64)
+
+
+def random_motion(name: str, T: int = 24, fps: float = 30.0, height: float = 1.75,
+                  seed: int = 0) -> dict:
+    """A motion.npz dict of random poses within the joint limits (body states from FK)."""
+    q, pos, quat, markers = (a.copy() for a in _random_states(name, T, height, seed))
+    return {"fps": fps, "body_model": name, "joints": markers, "q": q, "body_pos": pos,
+            "body_quat": quat, "contact": np.zeros(pos.shape[:2], bool), "com": pos.mean(1)}
+
+
+@pytest.fixture(scope="module", params=["vondrak18", "vondrak13"])
+def motion_file(request, tmp_path_factory):
+    m = random_motion(request.param, height=1.62 if request.param == "vondrak13" else 1.75)
+    p = tmp_path_factory.mktemp("exp") / f"{request.param}.npz"
+    save_motion(p, **m)
+    return p, load_motion(p)
+
+
+def test_bvh_round_trip_joint_positions(motion_file, tmp_path, capsys):
+    p, m = motion_file
+    out = tmp_path / "m.bvh"
+    assert main(["export", str(p), "--bvh", str(out)]) == 0
+    assert "export:" in capsys.readouterr().out
+    body = get_body_model(m["body_model"])
+    clip = read_bvh(out)
+    assert clip.skeleton == "ours" and clip.unit == 0.01 and clip.fps == 30.0
+    h = infer_height(body, m["body_pos"], m["body_quat"])
+    ref = joint_positions(get_body_model(m["body_model"], height=h), m["body_pos"],
+                          m["body_quat"])
+    err = 1000 * np.linalg.norm(clip.positions - ref, axis=-1)
+    assert err.max() < 1.0, err.max()
+    # the markers and part states come back too
+    assert 1000 * np.abs(clip_markers(clip) - m["joints"]).max() < 1.0
+    b2, xpos, xquat = clip_body_states(clip)
+    assert b2.height == pytest.approx(h, abs=1e-4)
+    assert 1000 * np.abs(xpos - m["body_pos"]).max() < 1.0
+    dots = np.abs(np.sum(xquat * m["body_quat"], -1))
+    assert dots.min() > 1 - 1e-8
+    # standard syntax: root 6 channels, others 3, one End Site per leaf part
+    data = parse_bvh(out)
+    assert len(data.channels[0]) == 6 and all(len(c) == 3 for c in data.channels[1:])
+    n_leaves = sum(1 for i in range(len(body.parts)) if i not in [q.parent for q in body.parts])
+    assert len(data.end_parents) == n_leaves
+    text = out.read_text()
+    assert text.startswith("HIERARCHY\nROOT pelvis\n{") and "\nMOTION\nFrames: 24\n" in text
+
+
+def test_height_inferred_exactly():
+    m = random_motion("vondrak13", height=1.62)
+    assert infer_height(get_body_model("vondrak13"), m["body_pos"], m["body_quat"]) == \
+        pytest.approx(1.62, abs=1e-4)
+
+
+def test_glb_animation_matches_body_states(motion_file, tmp_path):
+    import trimesh
+
+    p, m = motion_file
+    out = tmp_path / "m.glb"
+    assert main(["export", str(p), "--glb", str(out)]) == 0
+    gltf, binary = read_glb(out)
+    B = m["body_pos"].shape[1]
+    T = m["body_pos"].shape[0]
+    assert gltf["asset"]["version"] == "2.0"
+    assert len(gltf["nodes"]) == B + 1
+    assert gltf["nodes"][0]["children"] == list(range(1, B + 1))
+    anim = gltf["animations"][0]
+    assert len(anim["samplers"]) == len(anim["channels"]) == 2 * B
+    for v in gltf["bufferViews"]:
+        assert v["byteOffset"] % 4 == 0
+    t = accessor_array(gltf, binary, anim["samplers"][0]["input"])
+    acc_t = gltf["accessors"][anim["samplers"][0]["input"]]
+    assert acc_t["min"][0] == 0.0 and acc_t["max"][0] == pytest.approx((T - 1) / 30.0)
+    np.testing.assert_allclose(t, np.arange(T) / 30.0, atol=1e-6)
+    names = [n["name"] for n in gltf["nodes"][1:]]
+    assert names == list(get_body_model(m["body_model"]).part_names)
+    for ch in anim["channels"]:
+        i = ch["target"]["node"] - 1
+        vals = accessor_array(gltf, binary, anim["samplers"][ch["sampler"]]["output"])
+        if ch["target"]["path"] == "translation":
+            np.testing.assert_allclose(vals, m["body_pos"][:, i], atol=1e-6)
+        else:
+            np.testing.assert_allclose(vals, m["body_quat"][:, i][:, [1, 2, 3, 0]], atol=1e-6)
+    # a generic glTF reader accepts it; the rest pose stands y-up with every part's mesh
+    scene = trimesh.load(out)
+    assert len(scene.geometry) == B
+
+
+def test_mp4(tmp_path):
+    import cv2
+
+    m = random_motion("vondrak18", fps=120.0)
+    p = tmp_path / "m.npz"
+    save_motion(p, **m)
+    out = tmp_path / "v.mp4"
+    assert main(["export", str(p), "--mp4", str(out)]) == 0
+    cap = cv2.VideoCapture(str(out))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    cap.release()
+    assert n == 12 and fps == pytest.approx(60.0)  # 120 fps -> every 2nd frame
+
+
+def test_bad_input_exit_2_nothing_written(tmp_path, capsys):
+    m = random_motion("vondrak18")
+    p = tmp_path / "m.npz"
+    save_motion(p, **m)
+    out = tmp_path / "out"
+    assert main(["export", str(p)]) == 2
+    assert "nothing to write" in capsys.readouterr().err
+    assert main(["export", str(tmp_path / "missing.npz"), "--bvh", str(out / "a.bvh")]) == 2
+    assert main(["export", str(p), "--bvh", str(out / "a.glb")]) == 2
+    # parts that are not assembled (scrambled positions) have no consistent height
+    bad = dict(m, body_pos=np.random.default_rng(1).normal(size=m["body_pos"].shape) * 5)
+    q = tmp_path / "bad.npz"
+    save_motion(q, **bad)
+    assert main(["export", str(q), "--bvh", str(out / "a.bvh"), "--glb",
+                 str(out / "a.glb")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.npz" in err and err.count("\n") == 3
+    nobody = dict(m, body_model="none")
+    q2 = tmp_path / "none.npz"
+    np.savez(q2, **nobody)
+    assert main(["export", str(q2), "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_bvh_of_drifting_joints(tmp_path):
+    """A simulation's joints drift apart a little: default BVH keeps every joint within
+    0.5 mm (position channels where needed); --bvh-rigid writes a rigid skeleton."""
+    m = random_motion("vondrak18")
+    rng = np.random.default_rng(3)
+    m["body_pos"] = m["body_pos"] + rng.normal(0, 0.003, m["body_pos"].shape)
+    p = tmp_path / "drift.npz"
+    save_motion(p, **m)
+    body = get_body_model("vondrak18", height=infer_height(get_body_model("vondrak18"),
+                                                           m["body_pos"], m["body_quat"]))
+    ref = joint_positions(body, m["body_pos"], m["body_quat"])
+    errs = {}
+    for flag in ([], ["--bvh-rigid"]):
+        out = tmp_path / f"d{len(flag)}.bvh"
+        assert main(["export", str(p), "--bvh", str(out)] + flag) == 0
+        errs[bool(flag)] = 1000 * np.linalg.norm(read_bvh(out).positions - ref, -1).max()
+        six = sum(len(c) == 6 for c in parse_bvh(out).channels[1:])
+        assert (six == 0) == bool(flag)
+    assert errs[False] < 0.5
+    assert errs[True] > 3.0
