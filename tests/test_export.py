@@ -176,7 +176,7 @@ def test_bvh_of_drifting_joints(tmp_path):
     for flag in ([], ["--bvh-rigid"]):
         out = tmp_path / f"d{len(flag)}.bvh"
         assert main(["export", str(p), "--bvh", str(out)] + flag) == 0
-        errs[bool(flag)] = 1000 * np.linalg.norm(read_bvh(out).positions - ref, -1).max()
+        errs[bool(flag)] = 1000 * np.linalg.norm(read_bvh(out).positions - ref, axis=-1).max()
         six = sum(len(c) == 6 for c in parse_bvh(out).channels[1:])
         assert (six == 0) == bool(flag)
     assert errs[False] < 0.5
