@@ -7,6 +7,7 @@ and write/read round trips.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -421,3 +422,29 @@ def test_writer_leaves_nothing_on_bad_clip(tmp_path, all_clips):
     with pytest.raises(ValueError, match="NaN"):
         write_bvh(out, clip)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_bad_clip_exit_2(tmp_path, capsys):
+    """Bad clips given to a command (evaluate's reference) exit 2 with file and line."""
+    from physcap_jax.cli import main
+
+    lines = _good_text().splitlines()
+    p = tmp_path / "trunc.bvh"
+    p.write_text("\n".join(lines[:-10]) + "\n")
+    from physcap_jax.io.motion import save_motion
+
+    m = tmp_path / "m.npz"
+    T = 5  # a markers-only motion of a body model without parts
+    save_motion(m, fps=30.0, body_model="markers", joints=np.zeros((T, 15, 3)),
+                q=np.zeros((T, 0)), body_pos=np.zeros((T, 0, 3)),
+                body_quat=np.zeros((T, 0, 4)), contact=np.zeros((T, 0), bool),
+                com=np.zeros((T, 3)))
+    assert main(["evaluate", str(m), str(p)]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err.count("\n") == 1
+    assert re.search(r"trunc\.bvh:\d+: motion section truncated", cap.err)
+    amc = tmp_path / "07_01.amc"
+    amc.write_text((DATA / "cmu" / "11_01.amc").read_text()[:5000])
+    assert main(["evaluate", str(m), str(amc)]) == 2
+    assert re.search(r"07_01\.amc: AMC needs its ASF skeleton; .*07\.asf not found",
+                     capsys.readouterr().err)

@@ -112,8 +112,12 @@ def export_bvh(motion: dict[str, Any], path: str | os.PathLike, source: str = "<
                      joint_translations=False if rigid else BVH_JOINT_TOL)
 
 
-def _part_mesh(part) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vertices, vertex normals and triangles of a part's geoms in the part frame."""
+def _part_mesh(part, count: tuple[int, int] = (16, 8), subdivisions: int = 2
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices, vertex normals and triangles of a part's geoms in the part frame.
+
+    ``count`` is the capsule tessellation (around, along), ``subdivisions`` the icosphere's.
+    """
     import trimesh
 
     from physcap_jax.body.models import BOX, CAPSULE, SPHERE
@@ -123,9 +127,9 @@ def _part_mesh(part) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for g in part.geoms:
         size = np.asarray(g.size, float)
         if g.type == SPHERE:
-            m = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+            m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=size[0])
         elif g.type == CAPSULE:
-            m = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[16, 8])
+            m = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=list(count))
         elif g.type == BOX:
             m = trimesh.creation.box(extents=2 * size)
         else:
