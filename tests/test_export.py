@@ -181,3 +181,36 @@ def test_bvh_of_drifting_joints(tmp_path):
         assert (six == 0) == bool(flag)
     assert errs[False] < 0.5
     assert errs[True] > 3.0
+
+
+def test_bvh_round_trip_segment_scaled_body(tmp_path):
+    """A `physcap retarget`-style motion (height + per-part body_scale) re-imports with its
+    own segment lengths: part states and markers within 1 mm."""
+    from physcap_jax.mocap.retarget import scale_segments
+
+    base = get_body_model("vondrak18", height=1.6)
+    rng = np.random.default_rng(5)
+    scales = rng.uniform(0.85, 1.2, (base.nbody, 3))
+    body = scale_segments(base, scales)
+    kin = Kinematics(body)
+    q = np.asarray(_random_states("vondrak18", 24, 1.75, 0)[0])
+    pos, quat = jax.vmap(kin.forward)(jnp.asarray(q, jnp.float32))
+    markers = np.asarray(jax.vmap(kin.markers)(pos, quat), np.float64)
+    pos, quat = np.asarray(pos, np.float64), np.asarray(quat, np.float64)
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    m = {"fps": 30.0, "body_model": "vondrak18", "joints": markers, "q": q, "body_pos": pos,
+         "body_quat": quat, "contact": np.zeros(pos.shape[:2], bool), "com": pos.mean(1),
+         "height": 1.6, "body_scale": scales}
+    p = tmp_path / "seg.npz"
+    save_motion(p, **m)
+    out = tmp_path / "seg.bvh"
+    assert main(["export", str(p), "--bvh", str(out)]) == 0
+    clip = read_bvh(out)
+    ref = joint_positions(body, pos, quat)
+    assert 1000 * np.linalg.norm(clip.positions - ref, axis=-1).max() < 1.0
+    b2, xpos, _ = clip_body_states(clip)
+    assert 1000 * np.abs(xpos - pos).max() < 1.0
+    assert 1000 * np.abs(clip_markers(clip) - markers).max() < 1.0
+    # a uniform-height reading of the same motion would be centimetres off
+    uni = joint_positions(get_body_model("vondrak18", height=1.6), pos, quat)
+    assert 1000 * np.linalg.norm(uni - ref, axis=-1).max() > 20

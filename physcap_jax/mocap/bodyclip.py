@@ -16,7 +16,8 @@ import numpy as np
 
 from physcap_jax.mocap.skeleton import Clip
 
-__all__ = ["body_clip", "clip_body_states", "infer_height", "joint_positions"]
+__all__ = ["body_clip", "body_from_offsets", "clip_body_states", "infer_height",
+           "joint_positions", "motion_body", "part_scales_from_offsets"]
 
 
 def _quat_to_mat_np(q: np.ndarray) -> np.ndarray:
@@ -99,17 +100,80 @@ def body_clip(body, body_pos, body_quat, fps: float, name: str = "motion") -> Cl
     return Clip(name=name, joint_names=tuple(body.part_names), parents=parents,
                 offsets=offsets, positions=pos, rotations=R, fps=float(fps),
                 end_sites=end_sites, unit=1.0, source=name, skeleton="ours",
-                end_offsets=end_offsets, meta={"body_model": body.name,
+                end_offsets=end_offsets, meta={"body_model": body.name, "body": body,
                                                "height": float(body.height)})
+
+
+def part_scales_from_offsets(body_name: str, offsets: np.ndarray,
+                             end_offsets: dict[str, np.ndarray]) -> np.ndarray:
+    """(B, 3) per-part, per-axis scale factors of a (segment-)scaled body relative to the
+    1.75 m model, from a skeleton's rest offsets (see :func:`body_from_offsets`).
+
+    A child's offset from its parent's joint scales with the parent's factors, a leaf's
+    end site with its own; axes along which a part has no offset component (e.g. x and y
+    of a thigh) are undetermined by the skeleton and get the median of the determined
+    factors (they only change geometry widths).
+    """
+    from physcap_jax.body.models import get_body_model
+
+    ref = get_body_model(body_name)
+    parents, anchor, com = _rest(ref)
+    B = len(parents)
+    num = np.zeros((B, 3))
+    den = np.zeros((B, 3))
+    ref_off = np.zeros_like(anchor)
+    ref_off[1:] = anchor[1:] - anchor[parents[1:]]
+    for c in range(1, B):
+        p = parents[c]
+        num[p] += np.abs(offsets[c] * ref_off[c])
+        den[p] += ref_off[c] ** 2
+    for i, name in enumerate(ref.part_names):
+        if name in end_offsets:
+            o = com[i] - anchor[i]
+            o = 2 * o if np.linalg.norm(o) > 1e-6 else np.array([0.0, 0.0, 0.1])
+            num[i] += np.abs(np.asarray(end_offsets[name]) * o)
+            den[i] += o ** 2
+    ok = den > 1e-8
+    scales = np.where(ok, num / np.where(ok, den, 1.0), np.nan)
+    fill = float(np.median(scales[ok])) if ok.any() else 1.0
+    return np.where(ok, scales, fill)
+
+
+def body_from_offsets(body_name: str, offsets: np.ndarray,
+                      end_offsets: dict[str, np.ndarray]):
+    """The body model whose part hierarchy has these rest offsets (and leaf end sites).
+
+    Uniformly scaled bodies (``get_body_model(name, height)``) and per-segment scaled ones
+    (``physcap_jax.mocap.retarget.scale_segments``) are both recovered: the 1.75 m model is
+    stretched per part by :func:`part_scales_from_offsets`.
+    """
+    from physcap_jax.body.models import get_body_model
+
+    scales = part_scales_from_offsets(body_name, offsets, end_offsets)
+    k = float(np.median(scales))  # overall size: the reported height is 1.75 k
+    base = get_body_model(body_name, height=1.75 * k)
+    if np.allclose(scales, k, rtol=1e-6):
+        return base
+    return scaled_segments(base, scales / k)
+
+
+def scaled_segments(body, scales: np.ndarray):
+    """``body`` stretched per part by ``physcap_jax.mocap.retarget.scale_segments``."""
+    try:
+        from physcap_jax.mocap.retarget import scale_segments
+    except ImportError as e:  # pragma: no cover - retarget is part of the package
+        raise ValueError(f"segment-scaled body needs physcap_jax.mocap.retarget ({e})") from None
+    return scale_segments(body, np.asarray(scales, float))
 
 
 def clip_body_states(clip: Clip):
     """(body, body_pos (T, B, 3), body_quat (T, B, 4)) of a family-"ours" clip.
 
-    The body model is the one whose part names are the clip's joint names; its height is
-    ``clip.meta["height"]`` or else follows from the rest offsets.
+    The body model is the one whose part names are the clip's joint names; its geometry
+    is ``clip.meta["body"]`` when the clip was made by :func:`body_clip`, else rebuilt
+    from the rest offsets (:func:`body_from_offsets`).
     """
-    from physcap_jax.body.models import BODY_MODELS, get_body_model
+    from physcap_jax.body.models import BODY_MODELS
 
     name = clip.meta.get("body_model")
     if name is None:
@@ -120,14 +184,40 @@ def clip_body_states(clip: Clip):
     if name is None:
         raise ValueError(f"{clip.source or clip.name}: joint names are not the parts of a "
                          f"known body model ({', '.join(sorted(BODY_MODELS))})")
-    height = clip.meta.get("height")
-    if height is None:
-        ref = get_body_model(name)
-        parents, anchor, _ = _rest(ref)
-        ref_len = np.linalg.norm(anchor[1:] - anchor[parents[1:]], axis=-1).sum()
-        height = 1.75 * np.linalg.norm(clip.offsets[1:], axis=-1).sum() / ref_len
-    body = get_body_model(name, height=float(height))
+    body = clip.meta.get("body")
+    if body is None:
+        body = body_from_offsets(name, clip.offsets, clip.end_offsets)
     _, anchor, com = _rest(body)
     R = clip.rotations
     xpos = clip.positions + np.einsum("tbij,bj->tbi", R, com - anchor)
     return body, xpos, _mat_to_quat_np(R)
+
+
+def motion_body(motion, source: str = "<motion>"):
+    """The body model of a motion dict: its ``body_model`` scaled by ``body_scale``
+    (B, 3) per-part factors and ``height`` when present (``physcap retarget`` output), else
+    uniformly to the height that fits the joint constraints (:func:`infer_height`)."""
+    from physcap_jax.body.models import BODY_MODELS, get_body_model
+
+    name = motion["body_model"]
+    if name not in BODY_MODELS:
+        raise ValueError(f"{source}: body_model: {name!r} has no parts (known: "
+                         f"{', '.join(sorted(BODY_MODELS))})")
+    h = motion.get("height")
+    h = None if h is None or np.shape(h) != () else float(h)
+    sc = motion.get("body_scale")
+    if sc is not None:
+        sc = np.asarray(sc, float)
+        nb = BODY_MODELS[name].nbody
+        if sc.shape != (nb, 3) or not np.all(sc > 0):
+            raise ValueError(f"{source}: body_scale: expected positive ({nb}, 3) factors, "
+                             f"got shape {sc.shape}")
+        if h is None:
+            raise ValueError(f"{source}: height: required with body_scale")
+        return scaled_segments(get_body_model(name, height=h), sc)
+    if h is None:
+        h = infer_height(BODY_MODELS[name], motion["body_pos"], motion["body_quat"])
+    if not (np.isfinite(h) and 0.5 < h < 3.0):
+        raise ValueError(f"{source}: body_pos/body_quat: implied subject height {h:.3g} m is "
+                         "not plausible (are the parts assembled?)")
+    return get_body_model(name, height=float(h))

@@ -49,6 +49,7 @@ def register(sub, bench_sub, fmt) -> None:
     e.add_argument("--bvh-rigid", action="store_true",
                    help="BVH: position channels on the root only (default: also on joints "
                         "a rigid skeleton would misplace by more than 0.5 mm)")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar (mp4)")
     e.add_argument("--out", metavar="DIR", default=None,
                    help="directory for all three formats (names from MOTION; default: none)")
     e.set_defaults(handler=_export)
@@ -110,7 +111,8 @@ def _export(args) -> str:
     writers = {"bvh": export_bvh, "glb": export_glb, "mp4": export_mp4}
     for k, v in targets.items():
         if v is not None:
-            extra = {"rigid": args.bvh_rigid} if k == "bvh" else {}
+            extra = {"bvh": {"rigid": args.bvh_rigid},
+                     "mp4": {"progress": not args.no_progress}}.get(k, {})
             writers[k](motion, v, source=args.motion, **extra)
             done.append(v)
     T = motion["body_pos"].shape[0]

@@ -51,21 +51,11 @@ MAX_JOINT_GAP = 0.05  # m: a larger gap between a joint's two sides means unasse
 
 
 def motion_body(motion: dict[str, Any], source: str = "<motion>"):
-    """The (scaled) body model of a motion dict."""
-    from physcap_jax.body.models import BODY_MODELS, get_body_model
-    from physcap_jax.mocap.bodyclip import infer_height
+    """The body model of a motion (:func:`physcap_jax.mocap.bodyclip.motion_body`), checked
+    to be assembled: every joint's two sides within ``MAX_JOINT_GAP``."""
+    from physcap_jax.mocap.bodyclip import motion_body as _motion_body
 
-    name = motion["body_model"]
-    if name not in BODY_MODELS:
-        raise ValueError(f"{source}: body_model: {name!r} has no parts to export (known: "
-                         f"{', '.join(sorted(BODY_MODELS))})")
-    h = motion.get("height")
-    if h is None or np.shape(h) != ():
-        h = infer_height(BODY_MODELS[name], motion["body_pos"], motion["body_quat"])
-    if not (np.isfinite(h) and 0.5 < h < 3.0):
-        raise ValueError(f"{source}: body_pos/body_quat: implied subject height {h:.3g} m is "
-                         "not plausible (are the parts assembled?)")
-    body = get_body_model(name, height=float(h))
+    body = _motion_body(motion, source)
     gap = joint_gaps(body, motion["body_pos"], motion["body_quat"])
     if gap.max() > MAX_JOINT_GAP:
         t, i = np.unravel_index(np.argmax(gap), gap.shape)
@@ -275,8 +265,14 @@ def accessor_array(gltf: dict, binary: bytes, index: int) -> np.ndarray:
 
 
 def export_mp4(motion: dict[str, Any], path: str | os.PathLike, source: str = "<motion>",
-               size: tuple[int, int] = (640, 360)) -> Path:
-    """Renders the motion with the preview renderer (at most 60 frames/s)."""
+               size: tuple[int, int] = (640, 360), progress: bool = False) -> Path:
+    """Renders the motion with the preview renderer (at most 60 frames/s).
+
+    Args:
+        progress: Show a tqdm progress bar (stderr).
+    """
+    from tqdm import tqdm
+
     from physcap_jax.sim.scene import Environment
     from physcap_jax.viz.preview import geoms_from_model, render_preview
 
@@ -284,7 +280,10 @@ def export_mp4(motion: dict[str, Any], path: str | os.PathLike, source: str = "<
     fps = float(motion["fps"])
     stride = max(1, int(math.ceil(fps / MAX_VIDEO_FPS - 1e-6)))
     sl = slice(None, None, stride)
-    return render_preview(path, motion["body_pos"][sl], motion["body_quat"][sl],
-                          geoms_from_model(body), Environment(), fps / stride,
-                          contact=motion["contact"][sl], size=size,
-                          title=Path(source).name)
+    n = len(motion["body_pos"][sl])
+    with tqdm(total=n, desc="mp4", unit="frame", disable=not progress, leave=False) as bar:
+        return render_preview(path, motion["body_pos"][sl], motion["body_quat"][sl],
+                              geoms_from_model(body), Environment(), fps / stride,
+                              contact=motion["contact"][sl], size=size,
+                              title=Path(source).name,
+                              progress=lambda done, total: bar.update(done - bar.n))

@@ -91,16 +91,14 @@ def jitter(joints: np.ndarray, fps: float) -> float | None:
 
 
 def _body_for(d: dict):
-    from physcap_jax.body.models import BODY_MODELS, get_body_model
-    from physcap_jax.mocap.bodyclip import infer_height
+    from physcap_jax.body.models import BODY_MODELS
+    from physcap_jax.mocap.bodyclip import motion_body
 
-    name = d.get("body_model")
-    if name not in BODY_MODELS or "body_pos" not in d:
+    if d.get("body") is not None:
+        return d["body"]
+    if d.get("body_model") not in BODY_MODELS or "body_pos" not in d:
         return None
-    h = d.get("height")
-    if h is None or np.shape(h) != ():
-        h = infer_height(BODY_MODELS[name], d["body_pos"], d["body_quat"])
-    return get_body_model(name, height=float(h))
+    return motion_body(d)
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -214,8 +212,7 @@ def load_truth(path: str | os.PathLike) -> dict[str, Any]:
             from physcap_jax.mocap.bodyclip import clip_body_states
 
             body, xpos, xquat = clip_body_states(clip)
-            d.update(body_model=body.name, body_pos=xpos, body_quat=xquat,
-                     height=body.height)
+            d.update(body_model=body.name, body_pos=xpos, body_quat=xquat, body=body)
         return d
     try:
         with np.load(p, allow_pickle=False) as z:
