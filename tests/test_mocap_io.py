@@ -448,3 +448,10 @@ def test_cli_bad_clip_exit_2(tmp_path, capsys):
     assert main(["evaluate", str(m), str(amc)]) == 2
     assert re.search(r"07_01\.amc: AMC needs its ASF skeleton; .*07\.asf not found",
                      capsys.readouterr().err)
+
+
+def test_crlf_and_tabs(tmp_path, all_clips):
+    text = _good_text().replace("\n", "\r\n").replace("  ", "\t")
+    p = tmp_path / "crlf.bvh"
+    p.write_bytes(text.encode())
+    np.testing.assert_array_equal(load_clip(p).positions, all_clips["02_01.bvh"].positions)
