@@ -95,7 +95,7 @@ def test_corruption_identity_monotone_deterministic(motion):
         ious.append(inter / np.logical_or(c, clean).sum())
     assert ious[0] == 1.0
     assert all(a > b for a, b in zip(ious, ious[1:])), ious
-    assert ious[-1] < 0.8 and ious[1] > 0.75, ious
+    assert ious[-1] < 0.7 and ious[1] > 0.85, ious  # measured ~0.55 and ~0.93
     a = synth.corrupt_masks(clean, 0.6, seed=7)
     assert np.array_equal(a, synth.corrupt_masks(clean, 0.6, seed=7))
     assert not np.array_equal(a, synth.corrupt_masks(clean, 0.6, seed=8))
@@ -177,3 +177,29 @@ def test_render_bad_input(motion, tmp_path):
                     "--out", str(out)])
     assert rc == 2 and "clip.bvh" in msg
     assert not out.exists()
+
+
+BVH = "/work/shared/data/mocap/cmu/02_01.bvh"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("os").path.isfile(BVH), reason="CMU clip not available")
+def test_render_bvh_clip_through_retargeting(motion, tmp_path):
+    """A CMU BVH clip is retargeted to vondrak18 and rendered (~1-2 min: IK compile)."""
+    from physcap_jax.mocap.markers import clip_markers
+    from physcap_jax.mocap.skeleton import load_clip
+
+    d, *_ = motion
+    out = tmp_path / "cap"
+    rc, msg = _run(["render", BVH, "--camera", str(d / "cameras.json"), "--out", str(out),
+                    "--fps", "10", "--no-progress", "--no-preview"])
+    assert rc == 0, msg
+    c = load_capture(out)
+    clip = load_clip(BVH)
+    ref = np.asarray(clip_markers(clip))
+    n = c.truth_joints.shape[0]
+    assert n == int(np.floor((len(ref) - 1) / clip.fps * 10 + 1e-9)) + 1
+    idx = np.round(np.arange(n) * clip.fps / 10).astype(int)
+    err = np.linalg.norm(c.truth_joints - ref[idx], axis=-1)
+    assert err.mean() < 0.03  # retargeting error, m
+    assert c.masks.sum(axis=(2, 3)).min() > 0  # the body is in view in every frame

@@ -156,8 +156,10 @@ def register(sub, bench_sub, fmt) -> None:
             "--corrupt SEVERITY in [0, 1] imitates background subtraction: boundary "
             "noise, erosion/dilation, holes, spurious blobs and missing limbs, growing "
             "with SEVERITY (0 = the clean masks); deterministic for a given --seed.",
-            "CLIP.bvh needs the mocap importer and the retargeting of physcap_jax.mocap; "
-            "until both exist a .bvh input is an error."))
+            "CLIP.bvh (or .amc with its .asf beside it) is read by physcap_jax.mocap and "
+            "retargeted to vondrak18 (as `physcap retarget`) before rendering; truth.npz "
+            "then holds the retargeted body's markers (consistent with the masks), and "
+            "the summary reports their mean distance to the clip's own markers."))
     r.add_argument("motion", metavar="MOTION.npz|CLIP.bvh", help="motion file (SPEC.md)")
     r.add_argument("--camera", required=True, metavar="CAM.json",
                    help="camera.json or cameras.json (one view per camera; masks at each "
@@ -212,7 +214,9 @@ def run_render(args) -> str:
                           corrupt=args.corrupt, seed=args.seed, write_frames=args.frames,
                           preview=not args.no_preview, progress=not args.no_progress)
     w = ", ".join(f"{c}x{h}" for c, h in r["sizes"])
+    rt = r.get("retarget_error_mm")
+    rt = "" if rt is None else f"; retargeted (markers {rt:.0f} mm from the clip's)"
     return (f"render: {r['frames']} frames at {r['fps']:g} fps of {r['body_model']}, "
             f"{r['views']} view(s) ({w}) -> {r['out']}; corruption {args.corrupt:g} "
             f"(seed {args.seed}); silhouette area {r['mean_area']:.0f} px/view/frame; "
-            f"{r['empty_frames']} empty mask(s)")
+            f"{r['empty_frames']} empty mask(s){rt}")

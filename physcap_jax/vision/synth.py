@@ -17,13 +17,13 @@ give the magnitudes at severity 1; all scale linearly with the severity s and ar
 relative to the silhouette's equivalent radius r = sqrt(area / pi)):
 
 - boundary noise: the signed distance to the boundary plus a smooth random field of
-  amplitude 0.12 r s (correlation length 0.15 r): a ragged outline;
+  amplitude 0.08 r s (correlation length 0.15 r): a ragged outline;
 - erosion/dilation: the same signed distance thresholded at a per-frame offset uniform
-  in +-0.15 r s (too thin or too fat silhouettes);
+  in +-0.1 r s (too thin or too fat silhouettes);
 - holes: up to 4 ellipses inside the silhouette, each present with probability s,
-  radius up to 0.3 r s (foreground that looks like background);
+  radius up to 0.25 r s (foreground that looks like background);
 - spurious blobs: up to 4 ellipses anywhere in the image, each present with probability
-  s, radius up to 0.3 r s (moving background, shadows);
+  s, radius up to 0.25 r s (moving background, shadows);
 - missing limbs: the thin parts of the silhouette (what an opening with a disc of radius
   0.2 r removes, i.e. arms and legs) are dropped one connected part at a time, each with
   probability 0.5 s.
@@ -53,12 +53,12 @@ __all__ = [
     "resample_motion",
 ]
 
-NOISE_AMP = 0.12
+NOISE_AMP = 0.08
 NOISE_CORR = 0.15
-OFFSET_AMP = 0.15
+OFFSET_AMP = 0.1
 N_HOLES = 4
 N_BLOBS = 4
-BLOB_RADIUS = 0.3
+BLOB_RADIUS = 0.25
 LIMB_OPEN = 0.2
 LIMB_PROB = 0.5
 
@@ -186,10 +186,13 @@ def _load_clip(src: str) -> dict:
         raise FileNotFoundError(f"{src}: clip file not found")
     clip = load_clip(src)
     r = retarget_clip(clip, "vondrak18")
+    # truth = the markers of the rendered (retargeted) body, consistent with the masks;
+    # the clip's own markers differ from them by the retargeting error (reported).
+    err = np.linalg.norm(np.asarray(r.joints) - np.asarray(clip_markers(clip)), axis=-1)
     return {"body": r.body, "body_pos": np.asarray(r.body_pos, float),
             "body_quat": np.asarray(r.body_quat, float),
-            "joints": np.asarray(clip_markers(clip), float), "fps": float(r.fps),
-            "body_model": r.body.name}
+            "joints": np.asarray(r.joints, float), "fps": float(r.fps),
+            "body_model": r.body.name, "retarget_error_mm": float(1000 * err.mean())}
 
 
 # ------------------------------------------------------------------------ rendering
@@ -424,5 +427,6 @@ def render_to_capture(motion: str | os.PathLike, camera: str | os.PathLike,
                   extra=extra)
     area = masks.reshape(V, T, -1).sum(-1)
     return {"frames": T, "fps": rate, "views": V, "body_model": mo["body_model"],
+            "retarget_error_mm": mo.get("retarget_error_mm"),
             "sizes": [(c.width, c.height) for c in cams], "mean_area": float(area.mean()),
             "empty_frames": int((area == 0).sum()), "out": str(out)}
