@@ -163,3 +163,14 @@ def test_part_markers_eq_5_18(random_states):
             R = U @ D @ Vt
             Rq = _quat_to_mat_np(quat[t, i][None])[0]
             np.testing.assert_allclose(R, Rq, atol=1e-4)
+
+
+def test_part_and_body_markers_jit_and_grad(random_states):
+    body, kin, pos, quat = random_states
+    f = jax.jit(lambda p, q: part_markers(body, p, q))
+    np.testing.assert_allclose(np.asarray(f(jnp.asarray(pos[0]), jnp.asarray(quat[0]))),
+                               np.asarray(part_markers(body, pos[0], quat[0])), atol=1e-5)
+    g = jax.grad(lambda p, q: jnp.sum(part_markers(body, p, q) ** 2)
+                 + jnp.sum(body_markers(body, p, q) ** 2))(jnp.asarray(pos[0]),
+                                                           jnp.asarray(quat[0]))
+    assert g.shape == pos[0].shape and bool(jnp.all(jnp.isfinite(g)))
