@@ -11,34 +11,14 @@ import pytest
 from physcap_jax.io.capture import load_capture
 from physcap_jax.vision import silhouettes as S
 from physcap_jax.vision.camera import Camera
+from physcap_jax.vision.synth import moving_ellipse_video
 
 W, H, T = 192, 128, 30
 
 
-def make_video(path, seed=0, noise=4.0, plate_path=None):
-    """A moving, rotating ellipse (its own noisy colour) over a textured, noisy background,
-    written with cv2.VideoWriter (mp4v, lossy); returns the true masks (T, H, W)."""
-    rng = np.random.default_rng(seed)
-    tex = cv2.GaussianBlur(rng.uniform(0, 255, (H, W, 3)).astype(np.float32), (0, 0), 2.0)
-    tex = (tex - tex.mean()) * 3 + 120
-    masks = np.zeros((T, H, W), np.uint8)
-    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (W, H))
-    for t in range(T):
-        img = tex + rng.normal(0, noise, tex.shape)
-        m = np.zeros((H, W), np.uint8)
-        cv2.ellipse(m, (int(30 + 4.5 * t), int(H / 2 + 15 * np.sin(t / 5))), (14, 30),
-                    10 * t % 180, 0, 360, 1, -1)
-        fg = np.array([40.0, 90.0, 200.0]) + rng.normal(0, 8, (H, W, 3))
-        img[m > 0] = fg[m > 0]
-        wr.write(np.clip(img, 0, 255).astype(np.uint8))
-        masks[t] = m
-    wr.release()
-    if plate_path is not None:  # a clean plate through the same camera noise and codec
-        wr = cv2.VideoWriter(str(plate_path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (W, H))
-        for _ in range(3):
-            wr.write(np.clip(tex + rng.normal(0, noise, tex.shape), 0, 255).astype(np.uint8))
-        wr.release()
-    return masks
+def make_video(path, seed=0, plate_path=None):
+    """synth.moving_ellipse_video: a moving, rotating ellipse over a noisy texture (mp4v)."""
+    return moving_ellipse_video(path, T, W, H, seed=seed, plate_path=plate_path)
 
 
 def iou(a, b):

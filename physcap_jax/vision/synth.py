@@ -46,6 +46,7 @@ import numpy as np
 
 __all__ = [
     "corrupt_mask",
+    "moving_ellipse_video",
     "corrupt_masks",
     "load_render_motion",
     "render_masks",
@@ -430,3 +431,53 @@ def render_to_capture(motion: str | os.PathLike, camera: str | os.PathLike,
             "retarget_error_mm": mo.get("retarget_error_mm"),
             "sizes": [(c.width, c.height) for c in cams], "mean_area": float(area.mean()),
             "empty_frames": int((area == 0).sum()), "out": str(out)}
+
+
+# -------------------------------------------------------------- test/benchmark videos
+
+
+def moving_ellipse_video(path: str | os.PathLike, frames: int = 30, width: int = 192,
+                         height: int = 128, seed: int = 0, noise: float = 4.0,
+                         plate_path: str | os.PathLike | None = None,
+                         codec: str = "mp4v") -> np.ndarray:
+    """A synthetic video with known silhouettes, for testing background subtraction.
+
+    A rotating ellipse (semi-axes 14 x 30 px, its own noisy colour) moves across a
+    smooth random texture; every frame gets Gaussian pixel noise (``noise`` grey levels)
+    and is written lossily with cv2.VideoWriter (``codec``). ``plate_path`` optionally
+    receives a 3-frame video of the background alone through the same noise and codec
+    (a clean plate as a camera would record it).
+
+    Returns:
+        The true masks (frames, height, width) uint8.
+    """
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (height, width, 3)).astype(np.float32),
+                           (0, 0), 2.0)
+    tex = (tex - tex.mean()) * 3 + 120
+    masks = np.zeros((frames, height, width), np.uint8)
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), 30.0, (width, height))
+    if not wr.isOpened():
+        raise RuntimeError(f"{path}: cannot open a video writer ({codec})")
+    try:
+        for t in range(frames):
+            img = tex + rng.normal(0, noise, tex.shape)
+            m = np.zeros((height, width), np.uint8)
+            centre = (int(30 + 4.5 * t), int(height / 2 + 15 * np.sin(t / 5)))
+            cv2.ellipse(m, centre, (14, 30), 10 * t % 180, 0, 360, 1, -1)
+            fg = np.array([40.0, 90.0, 200.0]) + rng.normal(0, 8, tex.shape)
+            img[m > 0] = fg[m > 0]
+            wr.write(np.clip(img, 0, 255).astype(np.uint8))
+            masks[t] = m
+    finally:
+        wr.release()
+    if plate_path is not None:
+        wr = cv2.VideoWriter(str(plate_path), cv2.VideoWriter_fourcc(*codec), 30.0,
+                             (width, height))
+        try:
+            for _ in range(3):
+                wr.write(np.clip(tex + rng.normal(0, noise, tex.shape), 0, 255)
+                         .astype(np.uint8))
+        finally:
+            wr.release()
+    return masks
