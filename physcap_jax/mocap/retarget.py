@@ -61,8 +61,14 @@ import numpy as np
 import optimistix as optx
 
 from physcap_jax.body.kinematics import ROOT_ORDER, Kinematics
-from physcap_jax.body.models import BOX, CAPSULE, MARKER_NAMES, SPHERE, BodyModel, get_body_model
-from physcap_jax.math.rotations import euler_to_mat, mat_to_quat, quat_to_mat
+from physcap_jax.body.models import (
+    BOX,
+    CAPSULE,
+    MARKER_NAMES,
+    SPHERE,
+    BodyModel,
+    get_body_model,
+)
 
 __all__ = [
     "RetargetResult", "Retargeter", "estimate_height", "bone_lengths", "retarget_clip",
@@ -254,8 +260,7 @@ def scale_segments(body: BodyModel, scales: np.ndarray) -> BodyModel:
             if g.type == BOX:
                 size = size * s
             elif g.type == CAPSULE:
-                axis = quat_to_mat(jnp.asarray(g.quat, jnp.float32))[:, 2]
-                axis = np.abs(np.asarray(axis))
+                axis = np.abs(quat_to_mat_np(g.quat)[:, 2])
                 size = np.array([size[0] * np.sqrt(np.prod(s) / s[np.argmax(axis)]),
                                  size[1] * float(np.linalg.norm(s * axis)), 0.0])
             elif g.type == SPHERE:
@@ -489,7 +494,40 @@ class Retargeter:
     def forward(self, geom: dict, q: np.ndarray):
         """Body CoM positions (T, B, 3) and orientations wxyz (T, B, 4) of poses q (T, ndof)."""
         pos, mats = fk_numpy(self.kin, geom, q)
-        return pos, np.asarray(mat_to_quat(jnp.asarray(mats)), float)
+        return pos, mat_to_quat_np(mats)
+
+
+def quat_to_mat_np(q) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of unit wxyz quaternions (..., 4), numpy."""
+    q = np.asarray(q, float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                  2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                  2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
+    return r.reshape(q.shape[:-1] + (3, 3))
+
+
+def mat_to_quat_np(m) -> np.ndarray:
+    """Unit wxyz quaternions (w >= 0) of rotation matrices (..., 3, 3), numpy (Shepperd)."""
+    m = np.asarray(m, float)
+    shape = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    tr = np.trace(m, axis1=1, axis2=2)
+    cand = np.stack([1 + tr, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+                     1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
+                     1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
+    k = np.argmax(cand, -1)
+    s = 0.5 / np.sqrt(np.maximum(cand[np.arange(len(k)), k], 1e-12))
+    d = lambda i, j: m[:, i, j] - m[:, j, i]
+    a = lambda i, j: m[:, i, j] + m[:, j, i]
+    opts = [np.stack([0.25 / s, d(2, 1) * s, d(0, 2) * s, d(1, 0) * s], -1),
+            np.stack([d(2, 1) * s, 0.25 / s, a(0, 1) * s, a(0, 2) * s], -1),
+            np.stack([d(0, 2) * s, a(0, 1) * s, 0.25 / s, a(1, 2) * s], -1),
+            np.stack([d(1, 0) * s, a(0, 2) * s, a(1, 2) * s, 0.25 / s], -1)]
+    q = np.choose(k[:, None], opts)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q.reshape(shape + (4,))
 
 
 def _axis_rot_np(axis: int, a: np.ndarray) -> np.ndarray:
@@ -752,7 +790,7 @@ def _states(body: BodyModel, q: np.ndarray):
     part = np.array([i for i, _ in body.markers])
     off = np.array([o for _, o in body.markers], float)
     joints = pos[:, part] + np.einsum("tkij,kj->tki", mats[:, part], off)
-    return pos, np.asarray(mat_to_quat(jnp.asarray(mats)), float), joints
+    return pos, mat_to_quat_np(mats), joints
 
 
 def resample(res: RetargetResult, fps: float) -> RetargetResult:
@@ -791,7 +829,7 @@ def pose_velocity(q: np.ndarray, fps: float) -> np.ndarray:
         return np.zeros_like(q)
     dt = 1.0 / fps
     qd = np.gradient(q, dt, axis=0)
-    rot = np.asarray(euler_to_mat(jnp.asarray(q[:, 3:6]), ROOT_ORDER), float)
+    rot = _euler_np(q[:, 3:6], ROOT_ORDER)
     nxt = np.concatenate([rot[1:], rot[-1:]])
     prv = np.concatenate([rot[:1], rot[:-1]])
     span = np.full(T, 2.0 * dt)
@@ -817,12 +855,11 @@ def contacts(body: BodyModel, pos: np.ndarray, quat: np.ndarray, fps: float,
     """(T, B) bool: the part's lowest geom point within `height` of z = `ground` and its
     CoM speed (central differences) below `speed` m/s."""
     T, B = pos.shape[:2]
-    mats = np.asarray(quat_to_mat(jnp.asarray(quat)), float)
+    mats = quat_to_mat_np(quat)
     low = np.full((T, B), np.inf)
     for i, p in enumerate(body.parts):
         for g in p.geoms:
-            gm = np.einsum("tij,jk->tik", mats[:, i],
-                           np.asarray(quat_to_mat(jnp.asarray(g.quat, jnp.float32)), float))
+            gm = np.einsum("tij,jk->tik", mats[:, i], quat_to_mat_np(g.quat))
             c = pos[:, i] + np.einsum("tij,j->ti", mats[:, i], np.asarray(g.pos))
             if g.type == SPHERE:
                 z = c[:, 2] - g.size[0]
