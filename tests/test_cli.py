@@ -144,7 +144,7 @@ def test_help_names_formats_and_defaults(capsys):
                  "1,64,1024,4096", "--json", "passive_after"):
         assert word in text
     # commands of SPEC that are not implemented yet are not offered
-    for cmd in ("render", "track", "capture", "replay", "retarget", "evaluate", "export"):
+    for cmd in ("track", "capture", "replay"):
         assert f"    {cmd} " not in text
 
 

@@ -38,8 +38,11 @@ class Topology:
     jnt_dof_start: tuple  # index of the joint's first angular DOF
     jnt_ndof: tuple  # angular DOFs with limit/motor rows (0 for extra articulation-only joints)
     nang: int
-    # contact candidate points
+    # contact candidate points (every candidate is tested against the environment) and
+    # contact slots (the candidates that get rows: all of a capsule's or sphere's, the
+    # `keep` deepest of a box's corners, chosen each step)
     cp_body: tuple
+    cp_groups: tuple  # per geom: (candidate indices tuple, keep)
     nplane: int
     nbox: int
     # row layout
@@ -65,8 +68,19 @@ class Topology:
         return tuple(j for j in range(self.njnt) if self.jnt_ndof[j] > 0)
 
     @property
-    def ncp(self) -> int:
+    def ncand(self) -> int:
+        """Contact candidates tested against the environment."""
         return len(self.cp_body)
+
+    @property
+    def slot_body(self) -> tuple:
+        """Body of every contact slot (one slot = one contact with 3 rows)."""
+        return tuple(self.cp_body[g[0][0]] for g in self.cp_groups for _ in range(g[1]))
+
+    @property
+    def ncp(self) -> int:
+        """Contact slots (rows come in threes: normal, two friction)."""
+        return sum(g[1] for g in self.cp_groups)
 
     @property
     def joint_row_start(self) -> int:
@@ -196,6 +210,7 @@ class SolverOptions:
     warmstart: bool = True
     gyroscopic: bool = True
     split_impulse: bool = False
+    box_contacts: int = 4  # corners of a box that get contact rows (its deepest; 8 = all)
     omega: float = 1.0
     warm_factor: float = 0.8
     joint_erp: float = 0.5
@@ -352,11 +367,16 @@ def build_model(
         raise ValueError("a world needs at least one body (a body model or an object)")
     obj_fric = [getattr(o, "friction", 1.0) for o in objects]
     obj_rest = [getattr(o, "restitution", 0.0) for o in objects]
+    if not 1 <= int(options.box_contacts) <= 8:
+        raise ValueError(f"options.box_contacts must be in 1..8, got {options.box_contacts}")
+    cp_groups = []
     for gi in range(len(g_type)):
         pts, radii = _geom_points(g_type[gi], g_size[gi], g_pos[gi], g_quat[gi])
         b = g_body[gi]
         fr = body_friction if b < nchar else obj_fric[b - nchar]
         re = 0.0 if b < nchar else obj_rest[b - nchar]
+        keep = min(int(options.box_contacts), len(pts)) if g_type[gi] == BOX else len(pts)
+        cp_groups.append((tuple(range(len(cp_body), len(cp_body) + len(pts))), keep))
         for p, r in zip(pts, radii):
             cp_body.append(b)
             cp_local.append(p)
@@ -467,7 +487,8 @@ def build_model(
         # rows solved last in a sweep hold best)
         blocks.append((jc[j], jp[j], mot_rows[j] + jrows[j] + lim_rows[j], "joint"))
     per_body = {}
-    for b in cp_body:
+    slot_body = [cp_body[g[0][0]] for g in cp_groups for _ in range(g[1])]
+    for b in slot_body:
         rows = [r, r + 1, r + 2]
         for q in range(3):
             row_bx.append(b)
@@ -499,7 +520,7 @@ def build_model(
     topo = Topology(
         nbody=nbody, nchar=nchar, jnt_parent=tuple(jp), jnt_child=tuple(jc), jnt_type=tuple(jt),
         jnt_order=tuple(jo), jnt_dof_start=tuple(jds), jnt_ndof=tuple(jnd), nang=nang,
-        cp_body=tuple(cp_body),
+        cp_body=tuple(cp_body), cp_groups=tuple(cp_groups),
         nplane=len(planes), nbox=len(boxes), nrows=nrows, row_bx=tuple(row_bx),
         row_by=tuple(row_by), row_friction_of=tuple(row_fr), row_warm=tuple(row_warm),
         colours=tuple(colours), nsweeps=int(options.nsweeps), warmstart=bool(options.warmstart),

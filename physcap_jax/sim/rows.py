@@ -147,18 +147,45 @@ def motor_rows(model, angles, axes, ctrl, par, chi):
     return jx, jy, rhs, ctrl.softness / dt, bound
 
 
+def contact_slots(topo, dist):
+    """Candidate index of every contact slot (ncp,): all candidates of a capsule or sphere,
+    the `keep` deepest corners of a box (in corner order, so a resting box keeps its slots
+    and their warm-start impulses from step to step)."""
+    parts = []
+    for cand, keep in topo.cp_groups:
+        cand = np.asarray(cand, int)
+        if keep == len(cand):
+            parts.append(jnp.asarray(cand))
+        else:
+            _, top = jax.lax.top_k(-dist[cand], keep)
+            parts.append(jnp.asarray(cand)[jnp.sort(top)])
+    if not parts:
+        return jnp.zeros((0,), int)
+    return jnp.concatenate(parts)
+
+
+def select_contacts(con, sel):
+    """The contacts of the slots `sel` (indices into the candidates)."""
+    return jax.tree_util.tree_map(lambda a: a[sel], con)
+
+
 def contact_rows(model, state, vel, angvel, mats):
     """Contact rows (thesis 3.4.2-3.4.4): normal with restitution, two friction rows.
 
     The first friction direction follows the tangential sliding velocity when there is one
     (so sliding friction opposes the motion exactly, as Coulomb's law asks), otherwise a
-    fixed basis of the normal.
+    fixed basis of the normal. Every candidate is tested against the environment; the rows
+    go to the contact slots (`contact_slots`).
     """
     t = model.topo
     dt = model.dt
-    cpb = np.asarray(t.cp_body, int)
-    centres = state.xpos[cpb] + jnp.einsum("nij,nj->ni", mats[cpb], model.cp_local)
+    cand_body = np.asarray(t.cp_body, int)
+    centres = state.xpos[cand_body] + jnp.einsum("nij,nj->ni", mats[cand_body],
+                                                  model.cp_local)
     con = collide(model, centres)
+    if t.ncp != t.ncand:
+        con = select_contacts(con, contact_slots(t, con.dist))
+    cpb = np.asarray(t.slot_body, int)
     n = con.normal
     r = con.point - state.xpos[cpb]
     vp = vel[cpb] + jnp.cross(angvel[cpb], r)

@@ -107,7 +107,8 @@ def _make_chunk(nsteps: int):
         t = model.topo
         nchar = t.nchar
         cpb = np.asarray(t.cp_body, int)
-        char_cp = cpb < nchar
+        char_cp = cpb < nchar  # candidates of the character
+        char_slot = np.asarray(t.slot_body, int) < nchar  # contact slots of the character
         m0 = t.motor_row_start
         mass = model.body_mass[:nchar, None]
 
@@ -120,7 +121,7 @@ def _make_chunk(nsteps: int):
             # environment force on the character: momentum change minus applied forces
             grf = jnp.sum(mass * (s2.vel[:nchar] - s.vel[:nchar]) / model.dt - force[:nchar], 0)
             fn = info.contact_force[:, None] * info.contact_normal
-            grf_n = jnp.sum(jnp.where(char_cp[:, None], fn, 0.0), 0)
+            grf_n = jnp.sum(jnp.where(char_slot[:, None], fn, 0.0), 0)
             mats2 = quat_to_mat(s2.xquat)
             centres = s2.xpos[cpb] + jnp.einsum("nij,nj->ni", mats2[cpb], model.cp_local)
             dist = collide(model, centres).dist

@@ -12,6 +12,14 @@ impulse at every visit (3.4.4); the sweep count is static (no data-dependent loo
 Layout: every array may carry trailing batch axes `bs` (batch-last), e.g. v (nb, 6, *bs).
 With bs = () this is the single-world solver; `step_batch` calls it with bs = (B,) so
 that every row update is a contiguous vector operation over the worlds of a chunk.
+
+Cost model (measured, see README "Performance"): the solve is a chain of small vector
+operations, so its cost is the number of operations, not their size. The flat rows are
+therefore permuted once per step into a colour-major layout, (columns, blocks, ...) per
+colour, with one gather per colour for all Jacobians and one for all scalar row fields;
+a column is then a static slice. Velocities are read per colour with a gather and written
+back with a gather (a static index map), never a scatter; the impulses go back to the
+flat row order with a single gather.
 """
 
 from __future__ import annotations
@@ -20,10 +28,59 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+# scalar row fields, stacked along one axis for the colour gather
+_SCALARS = ("rhs", "cfm", "lo", "hi", "mu", "prhs", "plo", "phi")
+
 
 def _bcast(a, ndim):
     """Append singleton axes so `a` broadcasts against arrays of `ndim` leading axes."""
     return a.reshape(a.shape + (1,) * (ndim - a.ndim)) if a.ndim < ndim else a
+
+
+class _Plan:
+    """Static (numpy) index plan of a topology's colours, built once per trace."""
+
+    def __init__(self, topo, nb):
+        self.colours = []
+        nrow = topo.nrows
+        pseudo = np.concatenate([np.asarray(_static_pseudo(topo), bool), [False]])
+        # position of every flat row in the concatenated colour-major impulse vector
+        flat_pos = np.full(nrow, -1, int)
+        offset = 0
+        for cbx, cby, idx, floc in topo.colours:
+            cbx = np.asarray(cbx, int)
+            cby = np.asarray(cby, int)
+            idx = np.asarray(idx, int)  # (nblk, ncol), padding = nrow
+            floc = np.asarray(floc, int)
+            nblk, ncol = idx.shape
+            world_only = bool(np.all(cby == nb))
+            fcol = []
+            for j in range(ncol):
+                f = set(floc[:, j].tolist()) - {-1}
+                if len(f) > 1:
+                    raise ValueError("friction rows of one colour column must share a normal "
+                                     "row")
+                fcol.append(f.pop() if f else -1)
+            # write-back maps: new v = concat([v, vx, vy])[wmap]
+            assert np.all(cbx < nb), "the first body of a block is dynamic"
+            wmap = np.arange(nb + 1)
+            wmap[cbx] = nb + 1 + np.arange(nblk)
+            if not world_only:
+                dyn = cby < nb
+                wmap[cby[dyn]] = nb + 1 + nblk + np.arange(nblk)[dyn]
+            wmap[nb] = nb  # the static world stays at rest
+            split_col = [bool(topo.split_impulse and pseudo[idx[:, j]].any())
+                         for j in range(ncol)]
+            rows_t = idx.T  # (ncol, nblk)
+            real = rows_t < nrow
+            flat_pos[rows_t[real]] = offset + np.flatnonzero(real.reshape(-1))
+            offset += ncol * nblk
+            self.colours.append(dict(cbx=cbx, cby=cby, rows=rows_t, ncol=ncol, nblk=nblk,
+                                     fcol=fcol, world_only=world_only, wmap=wmap,
+                                     split_col=split_col))
+        assert np.all(flat_pos >= 0), "every row must belong to a colour"
+        self.flat_pos = flat_pos
+        self.any_split = any(any(c["split_col"]) for c in self.colours)
 
 
 def solve(topo, rows, v, minv, iinv, lam0, omega):
@@ -44,141 +101,161 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
     nb = v.shape[0]
     bs = v.shape[2:]
     dtype = v.dtype
-    nrow = topo.nrows
-    bx = np.asarray(topo.row_bx, int)
-    by = np.asarray(topo.row_by, int)
+    if topo.nrows == 0:
+        z = jnp.zeros(bs, dtype)
+        return v, jnp.zeros_like(v), jnp.zeros((0,) + bs, dtype), z, z
+    plan = _Plan(topo, nb)
     zb = lambda *s: jnp.zeros(s + bs, dtype)
     v_ext = jnp.concatenate([v, zb(1, 6)], 0)
     minv_ext = jnp.concatenate([minv, zb(1)], 0)
     iinv_ext = jnp.concatenate([iinv, zb(1, 3, 3)], 0)
-
-    def minv_j(j, b):
-        lin = minv_ext[b][:, None] * j[:, :3]
-        ang = jnp.sum(iinv_ext[b] * j[:, None, 3:], axis=2)
-        return jnp.concatenate([lin, ang], 1)
-
-    mx = minv_j(rows.jx, bx)
-    my = minv_j(rows.jy, by)
-    diag = jnp.sum(rows.jx * mx, 1) + jnp.sum(rows.jy * my, 1) + rows.cfm
-    dinv = jnp.where(diag > 1e-12, 1.0 / jnp.where(diag > 1e-12, diag, 1.0), 0.0)
-
-    lam0 = jnp.clip(lam0, rows.lo, rows.hi)
-    v_ext = v_ext.at[bx].add(mx * lam0[:, None]).at[by].add(my * lam0[:, None])
-    v_ext = v_ext.at[nb].set(0.0)
-
-    def pad(a):
-        return jnp.concatenate([a, jnp.zeros((1,) + a.shape[1:], a.dtype)], 0)
-
     omega = jnp.asarray(omega, dtype)
-    split = topo.split_impulse
-    flat = {k: pad(a) for k, a in dict(jx=rows.jx, jy=rows.jy, mx=mx, my=my, rhs=rows.rhs,
-                                       cfm=rows.cfm, lo=rows.lo, hi=rows.hi, mu=rows.mu,
-                                       dinv=dinv, lam=lam0, prhs=rows.prhs, plo=rows.plo,
-                                       phi=rows.phi).items()}
-    # rows whose pseudo impulse is always 0 (motors, friction) need no pseudo update
-    pkind = np.concatenate([np.asarray(_static_pseudo(topo), bool), [False]])
+
+    # one (R+1, 12, *bs) Jacobian array and one (R+1, k, *bs) scalar array (pad row = 0)
+    jac = jnp.concatenate([rows.jx, rows.jy], 1)
+    scal = jnp.stack([getattr(rows, k) for k in _SCALARS] + [lam0], 1)
+    pad = lambda a: jnp.concatenate([a, jnp.zeros((1,) + a.shape[1:], a.dtype)], 0)
+    jac, scal = pad(jac), pad(scal)
+    ks = {k: i for i, k in enumerate(_SCALARS)}
+    ilam = len(_SCALARS)
+
+    def mass_times(j, b):
+        """M^-1 J^T of rows j (ncol, nblk, 6, *bs) on the colour's bodies b (nblk,)."""
+        lin = minv_ext[b][None, :, None] * j[:, :, :3]
+        ang = jnp.sum(iinv_ext[b][None] * j[:, :, None, 3:], axis=3)
+        return jnp.concatenate([lin, ang], 2)
+
     cols = []
-    for cbx, cby, idx, floc in topo.colours:
-        idx = np.asarray(idx, int)
-        floc = np.asarray(floc, int)
-        # blocks against the static world need no second body
-        world_only = bool(np.all(np.asarray(cby) == nb))
-        keys = ["jx", "mx", "rhs", "cfm", "lo", "hi", "mu", "dinv", "prhs", "plo", "phi"]
-        if not world_only:
-            keys += ["jy", "my"]
-        fcol = []
-        for j in range(idx.shape[1]):
-            f = set(floc[:, j].tolist()) - {-1}
-            if len(f) > 1:
-                raise ValueError("friction rows of one colour column must share a normal row")
-            fcol.append(f.pop() if f else -1)
-        # per column, only the data the update needs
-        per_col = []
-        for j in range(idx.shape[1]):
-            ks = [k for k in keys if not (fcol[j] >= 0 and k in ("lo", "hi"))]
-            if fcol[j] < 0:
-                ks = [k for k in ks if k != "mu"]
-            if not (split and pkind[idx[:, j]].any()):
-                ks = [k for k in ks if k not in ("prhs", "plo", "phi")]
-            per_col.append({k: flat[k][idx[:, j]] for k in ks})
-        cols.append((np.asarray(cbx, int), np.asarray(cby, int), per_col, fcol, world_only))
+    dv_parts, dv_targets = [], []
+    for c in plan.colours:
+        jc = jac[c["rows"]]  # (ncol, nblk, 12, *bs)
+        sc = scal[c["rows"]]  # (ncol, nblk, k, *bs)
+        jx = jc[:, :, :6]
+        mx = mass_times(jx, c["cbx"])
+        diag = jnp.sum(jx * mx, 2) + sc[:, :, ks["cfm"]]
+        if c["world_only"]:
+            jy = my = None
+        else:
+            jy = jc[:, :, 6:]
+            my = mass_times(jy, c["cby"])
+            diag = diag + jnp.sum(jy * my, 2)
+        dinv = jnp.where(diag > 1e-12, 1.0 / jnp.where(diag > 1e-12, diag, 1.0), 0.0)
+        lam_c = jnp.clip(sc[:, :, ilam], sc[:, :, ks["lo"]], sc[:, :, ks["hi"]])
+        # warm start: apply the initial impulses (summed over the block's rows)
+        dv_parts.append(jnp.sum(mx * lam_c[:, :, None], 0))
+        dv_targets.append(c["cbx"])
+        if not c["world_only"]:
+            dv_parts.append(jnp.sum(my * lam_c[:, :, None], 0))
+            dv_targets.append(c["cby"])
+        cols.append(dict(jx=jx, jy=jy, mx=mx, my=my, dinv=dinv, sc=sc, lam0=lam_c))
+    if dv_parts:
+        tgt = np.concatenate(dv_targets)
+        v_ext = v_ext.at[tgt].add(jnp.concatenate(dv_parts, 0))
+        v_ext = v_ext.at[nb].set(0.0)
+
+    def colour_update(c, d, v_c, p_c, lam, plam):
+        """One pass over the columns of colour c; returns new v, p, lam, plam."""
+        vx = v_c[c["cbx"]]
+        px = p_c[c["cbx"]]
+        wo = c["world_only"]
+        vy = None if wo else v_c[c["cby"]]
+        py = None if wo else p_c[c["cby"]]
+        sc = d["sc"]
+        lcols = [lam[j] for j in range(c["ncol"])]
+        pcols = [plam[j] for j in range(c["ncol"])] if plam is not None else None
+        for j in range(c["ncol"]):
+            jx = d["jx"][j]
+            mx = d["mx"][j]
+            dinv = d["dinv"][j]
+            cfm = sc[j, :, ks["cfm"]]
+            if c["split_col"][j]:  # split impulse: the same row on the pseudo velocities
+                pl = pcols[j]
+                pv = jnp.sum(jx * px, 1)
+                if not wo:
+                    pv = pv + jnp.sum(d["jy"][j] * py, 1)
+                pn = jnp.clip(pl + omega * (sc[j, :, ks["prhs"]] - pv - cfm * pl) * dinv,
+                              sc[j, :, ks["plo"]], sc[j, :, ks["phi"]])
+                dp = (pn - pl)[:, None]
+                px = px + mx * dp
+                if not wo:
+                    py = py + d["my"][j] * dp
+                pcols[j] = pn
+            l = lcols[j]
+            jv = jnp.sum(jx * vx, 1)
+            if not wo:
+                jv = jv + jnp.sum(d["jy"][j] * vy, 1)
+            dl = (sc[j, :, ks["rhs"]] - jv - cfm * l) * dinv
+            f = c["fcol"][j]
+            if f >= 0:
+                bound = sc[j, :, ks["mu"]] * lcols[f]
+                lo, hi = -bound, bound
+            else:
+                lo, hi = sc[j, :, ks["lo"]], sc[j, :, ks["hi"]]
+            ln = jnp.clip(l + omega * dl, lo, hi)
+            dd = (ln - l)[:, None]
+            vx = vx + mx * dd
+            if not wo:
+                vy = vy + d["my"][j] * dd
+            lcols[j] = ln
+        if wo:
+            v_c = jnp.concatenate([v_c, vx], 0)[c["wmap"]]
+            p_c = jnp.concatenate([p_c, px], 0)[c["wmap"]] if plam is not None else p_c
+        else:
+            v_c = jnp.concatenate([v_c, vx, vy], 0)[c["wmap"]]
+            if plam is not None:
+                p_c = jnp.concatenate([p_c, px, py], 0)[c["wmap"]]
+        return v_c, p_c, jnp.stack(lcols), (jnp.stack(pcols) if plam is not None else None)
+
+    split = plan.any_split
 
     def sweep(_, carry):
         v_c, p_c, lams, plams = carry
-        new_lams, new_plams = [], []
-        for (cbx, cby, per_col, fcol, world_only), lcols, pcols in zip(cols, lams, plams):
-            vx = v_c[cbx]
-            vy = None if world_only else v_c[cby]
-            px = p_c[cbx]
-            py = None if world_only else p_c[cby]
-            lcols = list(lcols)
-            pcols = list(pcols)
-            for j, g in enumerate(per_col):
-                if "prhs" in g:  # split impulse: the same row on the pseudo velocities
-                    pl = pcols[j]
-                    pv = jnp.sum(g["jx"] * px, 1)
-                    if not world_only:
-                        pv = pv + jnp.sum(g["jy"] * py, 1)
-                    pn = jnp.clip(pl + omega * (g["prhs"] - pv - g["cfm"] * pl) * g["dinv"],
-                                  g["plo"], g["phi"])
-                    dp = (pn - pl)[:, None]
-                    px = px + g["mx"] * dp
-                    if not world_only:
-                        py = py + g["my"] * dp
-                    pcols[j] = pn
-                l = lcols[j]
-                jv = jnp.sum(g["jx"] * vx, 1)
-                if not world_only:
-                    jv = jv + jnp.sum(g["jy"] * vy, 1)
-                dl = (g["rhs"] - jv - g["cfm"] * l) * g["dinv"]
-                if fcol[j] >= 0:
-                    bound = g["mu"] * lcols[fcol[j]]
-                    lo, hi = -bound, bound
-                else:
-                    lo, hi = g["lo"], g["hi"]
-                ln = jnp.clip(l + omega * dl, lo, hi)
-                d = (ln - l)[:, None]
-                vx = vx + g["mx"] * d
-                if not world_only:
-                    vy = vy + g["my"] * d
-                lcols[j] = ln
-            v_c = v_c.at[cbx].set(vx)
-            p_c = p_c.at[cbx].set(px)
-            if not world_only:
-                v_c = v_c.at[cby].set(vy)
-                p_c = p_c.at[cby].set(py)
-            new_lams.append(tuple(lcols))
-            new_plams.append(tuple(pcols))
-        return v_c.at[nb].set(0.0), p_c.at[nb].set(0.0), new_lams, new_plams
+        new_l, new_p = [], []
+        for k, (c, d) in enumerate(zip(plan.colours, cols)):
+            v_c, p_c, ln, pn = colour_update(c, d, v_c, p_c, lams[k],
+                                             plams[k] if split else None)
+            new_l.append(ln)
+            new_p.append(pn if split else plams[k])
+        return v_c, p_c, tuple(new_l), tuple(new_p)
 
-    lams = [tuple(flat["lam"][np.asarray(idx, int)[:, j]] for j in range(len(per_col)))
-            for (_, _, per_col, _, _), (_, _, idx, _) in zip(cols, topo.colours)]
-    plams = [tuple(jnp.zeros_like(c) for c in lc) for lc in lams]
+    lams = tuple(d["lam0"] for d in cols)
+    plams = tuple(jnp.zeros_like(x) for x in lams)
     p_ext = jnp.zeros_like(v_ext)
     v_ext, p_ext, lams, _ = jax.lax.fori_loop(0, topo.nsweeps, sweep,
                                               (v_ext, p_ext, lams, plams))
 
-    lam = jnp.zeros((nrow + 1,) + bs, dtype)
-    for (_, _, idx, _), lc in zip(topo.colours, lams):
-        idx = np.asarray(idx, int)
-        for j, col in enumerate(lc):
-            lam = lam.at[idx[:, j]].set(col)
-    lam = lam[:nrow]
-    # LCP residual with the final velocities (projected on the active bounds)
-    jv = jnp.sum(rows.jx * v_ext[bx], 1) + jnp.sum(rows.jy * v_ext[by], 1)
-    res = jv + rows.cfm * lam - rows.rhs
-    fr = np.asarray(topo.row_friction_of, int)
-    isf = _bcast(jnp.asarray(fr >= 0), res.ndim)
-    fr_bound = jnp.where(isf, rows.mu * lam[np.maximum(fr, 0)], 0.0)
-    lo = jnp.where(isf, -fr_bound, rows.lo)
-    hi = jnp.where(isf, fr_bound, rows.hi)
-    tol = 1e-7
-    at_lo = lam <= lo + tol
-    at_hi = lam >= hi - tol
-    viol = jnp.where(at_lo & at_hi, 0.0, jnp.where(at_lo, jnp.minimum(res, 0.0),
-                                                   jnp.where(at_hi, jnp.maximum(res, 0.0), res)))
-    return (v_ext[:nb], p_ext[:nb], lam, jnp.max(jnp.abs(viol), 0),
-            jnp.sqrt(jnp.mean(viol * viol, 0)))
+    # impulses back to the flat row order: one gather from the colour-major vector
+    lam_all = jnp.concatenate([l.reshape((-1,) + bs) for l in lams], 0)
+    lam = lam_all[plan.flat_pos]
+
+    # LCP residual with the final velocities (projected on the active bounds), per colour
+    sq = jnp.zeros(bs, dtype)
+    mx_ = jnp.zeros(bs, dtype)
+    for c, d, l in zip(plan.colours, cols, lams):
+        sc = d["sc"]
+        jv = jnp.sum(d["jx"] * v_ext[c["cbx"]][None], 2)
+        if not c["world_only"]:
+            jv = jv + jnp.sum(d["jy"] * v_ext[c["cby"]][None], 2)
+        res = jv + sc[:, :, ks["cfm"]] * l - sc[:, :, ks["rhs"]]
+        lo, hi = sc[:, :, ks["lo"]], sc[:, :, ks["hi"]]
+        fcol = np.asarray(c["fcol"])
+        if np.any(fcol >= 0):
+            isf = _bcast(jnp.asarray(fcol >= 0), res.ndim)
+            bound = sc[:, :, ks["mu"]] * l[np.maximum(fcol, 0)]
+            lo = jnp.where(isf, -bound, lo)
+            hi = jnp.where(isf, bound, hi)
+        tol = 1e-7
+        at_lo = l <= lo + tol
+        at_hi = l >= hi - tol
+        viol = jnp.where(at_lo & at_hi, 0.0,
+                         jnp.where(at_lo, jnp.minimum(res, 0.0),
+                                   jnp.where(at_hi, jnp.maximum(res, 0.0), res)))
+        real = _bcast(jnp.asarray(c["rows"] < topo.nrows), viol.ndim)
+        viol = jnp.where(real, viol, 0.0)
+        mx_ = jnp.maximum(mx_, jnp.max(jnp.abs(viol), (0, 1)))
+        sq = sq + jnp.sum(viol * viol, (0, 1))
+    rrms = jnp.sqrt(sq / max(topo.nrows, 1))
+    return v_ext[:nb], p_ext[:nb], lam, mx_, rrms
 
 
 def _static_pseudo(topo):

@@ -90,7 +90,7 @@ def _post_solve(model: Model, state: State, v, vp, lam, rmax, rrms, contact):
 
     c0 = topo.contact_row_start
     lam_n = lam[c0::3][: topo.ncp] if topo.ncp else jnp.zeros((0,), dt.dtype)
-    cpb = np.asarray(topo.cp_body, int)
+    cpb = np.asarray(topo.slot_body, int)
     supported = jnp.zeros(topo.nbody, bool)
     impact = jnp.zeros((), dt.dtype)
     if topo.ncp:
