@@ -203,3 +203,14 @@ def test_numpy_rotation_helpers_match_jax():
                                atol=1e-6)
     back = R.mat_to_quat_np(m)
     np.testing.assert_allclose(np.abs(np.sum(back * q, 1)), 1.0, atol=1e-9)
+
+
+@needs_data
+@pytest.mark.slow
+@pytest.mark.parametrize("body", ["vondrak18", "vondrak13"])
+@pytest.mark.parametrize("path", [CMU, SFU], ids=["cmu_02_01", "sfu_walking"])
+def test_full_walks_meet_goal(path, body):
+    from physcap_jax.mocap.skeleton import load_clip
+
+    res = R.retarget_clip(load_clip(path), body)
+    assert res.marker_error.mean() < 0.02  # the goal: 2 cm mean
