@@ -192,3 +192,42 @@ def test_camera_matching_rules():
     assert half.K[0, 0] == pytest.approx(cam.K[0, 0] / 2)
     with pytest.raises(ValueError, match="does not match"):
         S.match_camera_to_video(cam, (1920, 1080), "c")
+
+
+P2S = "/work/shared/data/video/pose2sim"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("os").path.isdir(P2S), reason="pose2sim videos missing")
+def test_pose2sim_views_agree_with_the_calibration(tmp_path):
+    """Real data, 4 views (~1-2 min): the silhouette centroids of all views triangulate to
+    one point per frame (Qualisys import, codec-padding crop, K scaling and masks all
+    right): measured median reprojection 2.8 px at 160x284, centroid height ~0.98 m."""
+    out = tmp_path / "cap"
+    videos = [f"{P2S}/cam0{i}.mp4" for i in range(1, 5)]
+    rc, msg = run_cli(["silhouettes", *videos, "--camera", f"{P2S}/Calib.qca.txt",
+                       "--largest", "--out", str(out), "--no-preview", "--no-progress"])
+    assert rc == 0, msg
+    c = load_capture(out, require_init=False)
+    assert c.masks.shape == (4, 100, 284, 160)
+    fg = c.masks.mean(axis=(1, 2, 3))
+    assert np.all((fg > 0.02) & (fg < 0.2)), fg
+    errs, zs = [], []
+    for t in range(c.n_frames):
+        rows, obs = [], []
+        for v, cam in enumerate(c.cameras):
+            ys, xs = np.nonzero(c.masks[v, t])
+            uv = np.array([xs.mean(), ys.mean()])
+            xy = cv2.undistortPoints(uv.reshape(1, 1, 2), cam.K, cam.dist).reshape(2)
+            P = np.hstack([cam.R, cam.t[:, None]])
+            rows += [xy[0] * P[2] - P[0], xy[1] * P[2] - P[1]]
+            obs.append((cam, uv))
+        X = np.linalg.svd(np.array(rows))[2][-1]
+        X = X[:3] / X[3]
+        zs.append(X[2])
+        for cam, uv in obs:
+            p, _ = cv2.projectPoints(X.reshape(1, 1, 3), cv2.Rodrigues(cam.R)[0], cam.t,
+                                     cam.K, cam.dist)
+            errs.append(np.linalg.norm(p.reshape(2) - uv))
+    assert np.median(errs) < 4.0, np.median(errs)
+    assert 0.7 < np.median(zs) < 1.3
