@@ -137,3 +137,16 @@ def test_shape_errors():
         L.frame_energy(np.zeros((1, 4, 5)), np.zeros((1, 4, 6)))
     with pytest.raises(ValueError, match="V, H, W"):
         L.frame_energy(np.zeros((4, 5)), np.zeros((4, 5)))
+
+
+def test_nan_hypothesis_loses_and_vmap_jit_agree():
+    rng = np.random.default_rng(4)
+    obs = (rng.uniform(size=(2, 5, 6)) < 0.5).astype(np.float32)
+    hyp = rng.uniform(size=(3, 2, 5, 6)).astype(np.float32)
+    hyp[1, 0, 2, 3] = np.nan
+    e = np.asarray(L.frame_energy(hyp, obs))
+    assert np.isinf(e[1]) and e[1] > 0 and np.all(np.isfinite(e[[0, 2]]))
+    assert float(L.log_likelihood(hyp, obs)[1]) == -np.inf
+    # vmap over particles and jit give the batched result
+    f = jax.jit(jax.vmap(lambda h: L.frame_energy(h, obs)))
+    np.testing.assert_allclose(np.asarray(f(hyp[[0, 2]])), e[[0, 2]], rtol=1e-6)

@@ -30,6 +30,8 @@ Degenerate views: a ratio whose denominator is 0 is defined as 0, i.e. an empty
 observed mask contributes no A-term (there is nothing to explain) and an empty
 hypothesis contributes no B-term; an empty hypothesis against a non-empty observation
 still costs A / (A + C) = 1. The gradients stay finite in these cases (double ``where``).
+A NaN hypothesis (a diverged simulation) gets energy +inf and log-likelihood -inf
+(DESIGN.md: non-finite fitness never wins a selection).
 """
 
 from __future__ import annotations
@@ -116,13 +118,16 @@ def view_energy(hyp, obs) -> jax.Array:
         obs: (..., V, H, W) observed masks, broadcastable against ``hyp``.
 
     Returns:
-        (..., V) energies.
+        (..., V) energies; +inf for a view whose counts are not finite.
     """
     n = silhouette_counts(hyp, obs)
     # For soft masks rounding can make A or B a tiny negative number; clip at 0.
     a = jnp.maximum(n.A, 0.0)
     b = jnp.maximum(n.B, 0.0)
-    return _ratio(a, a + n.C) + _ratio(b, b + n.C)
+    e = _ratio(a, a + n.C) + _ratio(b, b + n.C)
+    # NaN counts would fail `den > 0` and score 0 (a perfect fit): make them +inf
+    ok = jnp.isfinite(n.C) & jnp.isfinite(n.A) & jnp.isfinite(n.B)
+    return jnp.where(ok, e, jnp.inf)
 
 
 def frame_energy(hyp, obs) -> jax.Array:
@@ -133,7 +138,8 @@ def frame_energy(hyp, obs) -> jax.Array:
         obs: (..., V, H, W) observed masks, broadcastable against ``hyp``.
 
     Returns:
-        (...) energies, in [0, 2 V].
+        (...) energies, in [0, 2 V]; +inf where a hypothesis is not finite (NaN
+        masks from a diverged simulation), so that selection never prefers it.
     """
     return jnp.sum(view_energy(hyp, obs), axis=-1)
 
