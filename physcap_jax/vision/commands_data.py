@@ -84,8 +84,8 @@ def register(sub, bench_sub, fmt) -> None:
             "resolution.",
             "Methods: thesis (thesis 5.5: mean colour image and intensity gradient of the "
             "background, one 5-D covariance over the image, Mahalanobis threshold), mog2 "
-            "and knn (OpenCV, primed with the background image, one learning pass over the "
-            "video, then labelling with learning off). Background: --background (clean "
+            "and knn (OpenCV, primed with the background image, then one online pass that "
+            "learns while it labels). Background: --background (clean "
             "plate) or the per-pixel temporal median of the video."),
         epilog=_paragraphs(
             "Without --camera a level pinhole camera is assumed (--hfov, --camera-height; "
