@@ -680,7 +680,8 @@ def _initial_pose(kin: Kinematics, target_markers: np.ndarray) -> np.ndarray:
 
 def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: float, *,
                     scale: str = "segments", height: float | None = None, mass: float = 75.0,
-                    calibrate: bool = True, rotations: np.ndarray | None = None,
+                    calibrate: bool = True, frames: dict | None = None,
+                    orient_weight: float = 0.3, rotations: np.ndarray | None = None,
                     rot_weight: np.ndarray | None = None, ground: float = 0.0,
                     contact_height: float = 0.03, contact_speed: float = 0.4,
                     retargeter: Retargeter | None = None, progress=None) -> RetargetResult:
@@ -696,6 +697,12 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
         height: subject height in m; None estimates it from the skeleton (unless "none",
             which then means 1.75 m).
         calibrate: calibrate the pelvis/thorax/head marker offsets (module docstring).
+        frames: optional canonical joint name -> (T, 3, 3) world orientations of the clip's
+            joint frames; with `calibrate`, parts rigidly tied to one (`ORIENT_JOINT`) get
+            orientation targets R_clip C in the second pass, C = the rotation nearest to
+            sum_t R_clip^T R_ours over the first pass (parts whose first-pass misfit after
+            alignment exceeds 15 degrees median are left out).
+        orient_weight: weight of those orientation residuals.
         rotations: optional (T, B, 3, 3) world orientation targets of our parts, used where
             `rot_weight` (B,) > 0 (synthetic tests; real clips leave it None).
         progress: optional callable(n) called with frames done.
@@ -742,6 +749,7 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
     geom = rt.geometry(body, prob, rot_weight)
     q0 = _initial_pose(Kinematics(body), markers[0])
     t0 = time.perf_counter()
+    info_orient = {}
     n_pass = 2 if calibrate else 1
     prog = None if progress is None else (lambda n: progress(n / n_pass))
     q, cost = rt.solve(geom, targets, q0, rotations, progress=prog)
@@ -755,6 +763,10 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
             new_markers[k] = (pi, tuple(float(v) for v in np.median(local, 0)))
         body = dataclasses.replace(body, markers=tuple(new_markers))
         prob, _ = make_problem(body, available, lengths)
+        if frames and rotations is None and orient_weight > 0:
+            rotations, rot_weight, spread = _orientation_targets(body, mats, frames,
+                                                                 orient_weight)
+            info_orient = {body.part_names[i]: float(v) for i, v in spread.items()}
         geom = rt.geometry(body, prob, rot_weight)
         q, cost = rt.solve(geom, targets, q[0], rotations, progress=prog, first_frame=False)
     ik_time = time.perf_counter() - t0
@@ -765,10 +777,51 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
     contact = contacts(body, pos, quat, fps, ground, contact_height, contact_speed)
     info = {"height": float(height), "scale": scale, "calibrated": bool(calibrate),
             "bone_lengths": lengths, "ik_s": ik_time, "ik_s_per_frame": ik_time / (T * n_pass),
-            "cost": cost, "contact_params": (ground, contact_height, contact_speed),
+            "orientation_misfit_deg": info_orient, "cost": cost,
+            "contact_params": (ground, contact_height, contact_speed),
             "points": [n for n, w in zip(prob.names, prob.weight) if w > 0]}
     return RetargetResult(body, float(fps), q, qdot, joints, markers, pos, quat, com, contact,
                           scales, info)
+
+
+# our part -> the canonical joint whose frame carries that segment
+ORIENT_JOINT = {"pelvis": "pelvis", "abdomen": "spine", "thorax": "chest", "torso": "chest",
+                "head": "head"}
+for _s in SIDES:
+    ORIENT_JOINT.update({f"{_s}_{a}": f"{_s}_{b}" for a, b in (
+        ("clavicle", "clavicle"), ("upper_arm", "shoulder"), ("forearm", "elbow"),
+        ("hand", "wrist"), ("thigh", "hip"), ("shin", "knee"), ("foot", "ankle"),
+        ("toes", "toe"))})
+MAX_ORIENT_MISFIT_DEG = 15.0
+
+
+def _orientation_targets(body: BodyModel, mats: np.ndarray, frames: dict, weight: float):
+    """Orientation targets R_clip C per part from a first IK pass (see retarget_points).
+
+    Returns:
+        targets (T, B, 3, 3), weights (B,), and per used part the median misfit (deg).
+    """
+    T, B = mats.shape[:2]
+    tgt = np.broadcast_to(np.eye(3), (T, B, 3, 3)).copy()
+    w = np.zeros(B)
+    spread = {}
+    for i, name in enumerate(body.part_names):
+        c = ORIENT_JOINT.get(name)
+        if c is None or c not in frames:
+            continue
+        rc = np.asarray(frames[c], float)
+        u, _, vt = np.linalg.svd(np.einsum("tji,tjk->ik", rc, mats[:, i]))
+        d = np.sign(np.linalg.det(u @ vt))
+        align = u @ np.diag([1.0, 1.0, d]) @ vt
+        pred = rc @ align
+        rel = np.einsum("tji,tjk->tik", pred, mats[:, i])
+        ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+        med = float(np.median(ang))
+        spread[i] = med
+        if med <= MAX_ORIENT_MISFIT_DEG:
+            tgt[:, i] = pred
+            w[i] = weight
+    return tgt, w, spread
 
 
 def retarget_clip(clip, body_name: str = "vondrak18", **kwargs) -> RetargetResult:
@@ -777,10 +830,14 @@ def retarget_clip(clip, body_name: str = "vondrak18", **kwargs) -> RetargetResul
     Keyword arguments go to `retarget_points`. The clip's 15 SPEC markers
     (`clip_markers`) are the targets of ours; other canonical joints give the extra points.
     """
-    from physcap_jax.mocap.markers import canonical_positions, clip_markers
+    from physcap_jax.mocap.markers import canonical_joints, canonical_positions, clip_markers
 
     markers = np.asarray(clip_markers(clip), float)
-    points = {} if clip.skeleton == "ours" else canonical_positions(clip)
+    points, frames = {}, {}
+    if clip.skeleton != "ours":
+        points = canonical_positions(clip)
+        frames = {c: clip.rotations[:, j] for c, j in canonical_joints(clip).items()}
+    kwargs.setdefault("frames", frames)
     return retarget_points(body_name, points, markers, float(clip.fps), **kwargs)
 
 
