@@ -231,3 +231,18 @@ def test_pose2sim_views_agree_with_the_calibration(tmp_path):
             errs.append(np.linalg.norm(p.reshape(2) - uv))
     assert np.median(errs) < 4.0, np.median(errs)
     assert 0.7 < np.median(zs) < 1.3
+
+
+def test_through_physcap_main_when_registered(tmp_path, capsys):
+    """`physcap silhouettes` via cli.main (needs vision.commands to call register)."""
+    from physcap_jax import cli
+
+    sub = next(a for a in cli._parser()._actions if isinstance(a, argparse._SubParsersAction))
+    if "silhouettes" not in sub.choices:
+        pytest.skip("physcap_jax.vision.commands does not register commands_data yet")
+    bad = tmp_path / "bad.mp4"
+    bad.write_text("x")
+    assert cli.main(["silhouettes", str(bad), "--out", str(tmp_path / "cap")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("physcap silhouettes: error:") and "bad.mp4" in err
+    assert "\n" not in err and not (tmp_path / "cap").exists()
