@@ -26,6 +26,8 @@ depth <= near (behind or at the camera) is left out of the image.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -91,8 +93,11 @@ class Rasterizer:
         near: primitives with a point at camera depth <= near are not drawn (m).
     """
 
-    def __init__(self, body: BodyModel, near: float = DEFAULT_NEAR):
+    def __init__(self, body: BodyModel, near: float = DEFAULT_NEAR, unroll: int | bool = 1,
+                 chunk: int = 32):
         self.body = body
+        self.chunk = int(chunk)
+        self.unroll = unroll
         self.near = float(near)
         self.kin = Kinematics(body)
         caps, sph, boxes = [], [], []
@@ -108,17 +113,18 @@ class Rasterizer:
                 else:
                     raise ValueError(f"{body.name}: part {part.name}: unknown geom type {g.type}")
         self.ncapsule, self.nsphere, self.nbox = len(caps), len(sph), len(boxes)
-        self.cap_part = np.array([c[0] for c in caps], int)
+        self.cap_part = np.array([c[0] for c in caps], np.int32)
         self.cap_pos = np.array([c[1] for c in caps]).reshape(-1, 3)
         self.cap_half = np.array([c[2] for c in caps]).reshape(-1, 3)  # half segment vector
         self.cap_radius = np.array([c[3] for c in caps], float)
-        self.sph_part = np.array([s[0] for s in sph], int)
+        self.sph_part = np.array([s[0] for s in sph], np.int32)
         self.sph_pos = np.array([s[1] for s in sph]).reshape(-1, 3)
         self.sph_radius = np.array([s[2] for s in sph], float)
-        self.box_part = np.array([b[0] for b in boxes], int)
+        self.box_part = np.array([b[0] for b in boxes], np.int32)
         self.box_pos = np.array([b[1] for b in boxes]).reshape(-1, 3)
         self.box_rot = np.array([b[2] for b in boxes]).reshape(-1, 3, 3)
         self.box_half = np.array([b[3] for b in boxes]).reshape(-1, 3)
+        self._jit_distance = jax.jit(self._distances)
         self._jit_masks = jax.jit(self._masks, static_argnames=("hard",))
         self._jit_q = jax.jit(self._masks_q, static_argnames=("hard",))
 
@@ -231,30 +237,59 @@ class Rasterizer:
         v = jnp.arange(cams.height, dtype=dtype)[None, :, None]
         d = jnp.full((cams.nview, cams.height, cams.width), -_FAR, dtype)
 
-        def col(x, k, j):  # parameter j of primitive k as (V, 1, 1)
-            return x[:, k, j][:, None, None]
+        def cols(p, n):  # (V, n) parameters -> n arrays (V, 1, 1)
+            return [p[:, j][:, None, None] for j in range(n)]
 
-        for k in range(self.ncapsule):
-            cap = s["cap"]
-            dk = _round_cone(u, v, *(col(cap, k, j) for j in range(6)))
-            d = jnp.maximum(d, jnp.where(s["cap_visible"][:, k, None, None], dk, -_FAR))
-        for k in range(self.nsphere):
-            sp = s["sph"]
-            du, dv = u - col(sp, k, 0), v - col(sp, k, 1)
-            dk = col(sp, k, 2) - _safe_sqrt(du * du + dv * dv)
-            d = jnp.maximum(d, jnp.where(s["sph_visible"][:, k, None, None], dk, -_FAR))
-        for k in range(self.nbox):
-            lines = s["box"][:, k]  # (V, 12, 3)
+        def cap_step(d, p):  # p (V, 6)
+            return jnp.maximum(d, _round_cone(u, v, *cols(p, 6))), None
+
+        def sph_step(d, p):  # p (V, 3)
+            cu, cv, r = cols(p, 3)
+            du, dv = u - cu, v - cv
+            return jnp.maximum(d, r - _safe_sqrt(du * du + dv * dv)), None
+
+        def box_step(d, lines):  # lines (V, 6, 3)
             dk = None
             for j in range(lines.shape[1]):
-                a, b, c = (lines[:, j, i][:, None, None] for i in range(3))
+                a, b, c = cols(lines[:, j], 3)
                 lj = a * u + b * v + c
                 dk = lj if dk is None else jnp.minimum(dk, lj)
-            d = jnp.maximum(d, jnp.where(s["box_visible"][:, k, None, None], dk, -_FAR))
+            return jnp.maximum(d, dk), None
+
+        # invisible primitives: radii / line offsets pushed to -_FAR (never the maximum)
+        scan = partial(jax.lax.scan, unroll=self.unroll)
+        if self.ncapsule:
+            cap = s["cap"].at[..., 4:].set(jnp.where(s["cap_visible"][..., None],
+                                                     s["cap"][..., 4:], -_FAR))
+            d, _ = scan(cap_step, d, jnp.moveaxis(cap, 1, 0))
+        if self.nsphere:
+            sph = s["sph"].at[..., 2].set(jnp.where(s["sph_visible"], s["sph"][..., 2], -_FAR))
+            d, _ = scan(sph_step, d, jnp.moveaxis(sph, 1, 0))
+        if self.nbox:
+            box = s["box"].at[..., 2].set(jnp.where(s["box_visible"][..., None],
+                                                    s["box"][..., 2], -_FAR))
+            d, _ = scan(box_step, d, jnp.moveaxis(box, 1, 0))
         return d
 
+    def _distances(self, xpos, xquat, cams):
+        """(N, V, H, W): vmapped over poses; large batches in chunks of ``chunk`` poses (the
+        batch padded to a multiple), so that the per-primitive scan's carry stays in cache."""
+        one = jax.vmap(self._distance_one, in_axes=(0, 0, None))
+        n, chunk = xpos.shape[0], self.chunk
+        if not chunk or n <= chunk:
+            return one(xpos, xquat, cams)
+        m = -(-n // chunk)
+        pad = m * chunk - n
+
+        def split(x):
+            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x
+            return x.reshape((m, chunk) + x.shape[1:])
+
+        d = jax.lax.map(lambda a: one(a[0], a[1], cams), (split(xpos), split(xquat)))
+        return d.reshape((m * chunk,) + d.shape[2:])[:n]
+
     def _masks(self, xpos, xquat, cams, sharpness, hard=False):
-        d = jax.vmap(self._distance_one, in_axes=(0, 0, None))(xpos, xquat, cams)
+        d = self._distances(xpos, xquat, cams)
         if hard:
             return (d > 0).astype(xpos.dtype)
         return jax.nn.sigmoid(sharpness * d)
@@ -271,7 +306,7 @@ class Rasterizer:
             xpos: (N, B, 3) part positions; xquat: (N, B, 4) part orientations (wxyz).
             cams: V views (image size static).
         """
-        return jax.vmap(self._distance_one, in_axes=(0, 0, None))(xpos, xquat, cams)
+        return self._jit_distance(jnp.asarray(xpos), jnp.asarray(xquat), cams)
 
     def __call__(self, xpos, xquat, cams: CameraArrays, sharpness=DEFAULT_SHARPNESS,
                  hard: bool = False):
@@ -315,8 +350,9 @@ def random_poses(body: BodyModel, n: int, seed: int = 0, centre=(0.0, 0.0, 1.0))
 
 
 def _safe_sqrt(x):
-    ok = x > _EPS
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+    # sqrt(max(x, eps)): a finite gradient at 0. (A double-where version gave wrong
+    # gradients inside lax.scan with jax 0.10.2; tests/test_vision_raster.py checks this.)
+    return jnp.sqrt(jnp.maximum(x, _EPS))
 
 
 def _round_cone(u, v, u1, v1, u2, v2, r1, r2):

@@ -129,8 +129,21 @@ def exact_depth(body: BodyModel, xpos, xquat, camera) -> np.ndarray:
     origin = camera.center
     t = np.full(d.shape[0], np.inf)
     for typ, c, rot, size in world_geoms(body, xpos, xquat):
+        # cull: only rays that pass within the primitive's bounding sphere are tested exactly
+        if typ == SPHERE:
+            bound = size[0]
+        elif typ == CAPSULE:
+            bound = size[0] + size[1]
+        else:
+            bound = float(np.linalg.norm(size))
+        oc = c - origin
+        along = d @ oc
+        near_sq = oc @ oc - along * along
+        sel = np.flatnonzero((near_sq <= (1.0001 * bound) ** 2) & (along > -bound))
+        if sel.size == 0:
+            continue
         o_loc = rot.T @ (origin - c)
-        d_loc = d @ rot  # rows: R^T d
+        d_loc = d[sel] @ rot  # rows: R^T d
         if typ == SPHERE:
             ti = _ray_sphere(o_loc, d_loc, np.zeros(3), size[0])
         elif typ == CAPSULE:
@@ -139,7 +152,7 @@ def exact_depth(body: BodyModel, xpos, xquat, camera) -> np.ndarray:
             ti = _ray_box(o_loc, d_loc, size)
         else:
             raise ValueError(f"unknown geom type {typ}")
-        t = np.minimum(t, ti)
+        t[sel] = np.minimum(t[sel], ti)
     return (t.reshape(h, w) * zfac)
 
 
