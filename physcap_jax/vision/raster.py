@@ -421,30 +421,33 @@ def naive_ray_capsules(body: BodyModel, width: int = DEFAULT_WIDTH,
         rot = quat_to_mat(xquat)[seg_part]
         c = xpos[seg_part] + jnp.einsum("nij,nj->ni", rot, seg_pos.astype(dtype))
         hv = jnp.einsum("nij,nj->ni", rot, seg_half.astype(dtype))
-        vv, uu = jnp.meshgrid(jnp.arange(height, dtype=dtype), jnp.arange(width, dtype=dtype),
-                              indexing="ij")
-        pix = jnp.stack([uu, vv, jnp.ones_like(uu)], -1)  # (H, W, 3)
-        d_cam = jnp.einsum("vij,hwj->vhwi", jnp.linalg.inv(cams.K), pix)
-        d_w = jnp.einsum("vji,vhwj->vhwi", cams.R, d_cam)
-        d_w = d_w / jnp.linalg.norm(d_w, axis=-1, keepdims=True)
-        o = -jnp.einsum("vji,vj->vi", cams.R, cams.t)[:, None, None]  # (V, 1, 1, 3)
+        u = jnp.arange(width, dtype=dtype)[None, None, :]
+        v = jnp.arange(height, dtype=dtype)[None, :, None]
+        kinv = jnp.linalg.inv(cams.K)
+        x = kinv[:, 0, 0, None, None] * u + kinv[:, 0, 1, None, None] * v + kinv[:, 0, 2, None,
+                                                                                  None]
+        y = kinv[:, 1, 1, None, None] * v + kinv[:, 1, 2, None, None]
+        x, y = jnp.broadcast_arrays(x, y)
+        inv_n = jax.lax.rsqrt(x * x + y * y + 1.0)
+        # unit ray directions in world axes, one (V, H, W) array per component
+        R = cams.R
+        d = [(R[:, 0, i, None, None] * x + R[:, 1, i, None, None] * y + R[:, 2, i, None, None])
+             * inv_n for i in range(3)]
+        o = -jnp.einsum("vji,vj->vi", R, cams.t)  # (V, 3)
         f = jnp.sqrt(cams.K[:, 0, 0] * cams.K[:, 1, 1])[:, None, None]
-        keep = jnp.ones(d_w.shape[:3], dtype)
+        keep = jnp.ones(x.shape, dtype)
         for k in range(len(seg_part)):
-            p0 = c[k] - hv[k]
-            e = 2 * hv[k]
-            # closest points of the ray o + s d (s >= 0) and the segment p0 + t e (t in [0,1])
-            w0 = o - p0
-            b = jnp.sum(d_w * e, -1)
+            # closest points of the ray o + s d (s >= 0) and the segment p0 + t e (t in [0, 1])
+            p0, e = c[k] - hv[k], 2 * hv[k]
+            w0 = [(o[:, i] - p0[i])[:, None, None] for i in range(3)]
+            b = d[0] * e[0] + d[1] * e[1] + d[2] * e[2]
+            dd = d[0] * w0[0] + d[1] * w0[1] + d[2] * w0[2]
+            ee = w0[0] * e[0] + w0[1] * e[1] + w0[2] * e[2]
             cc = jnp.dot(e, e) + 1e-12
-            dd = jnp.sum(d_w * w0, -1)
-            ee = jnp.sum(w0 * e, -1)
-            den = jnp.maximum(cc - b * b, 1e-12)
-            t = jnp.clip((ee - b * dd) / den, 0.0, 1.0)
+            t = jnp.clip((ee - b * dd) / jnp.maximum(cc - b * b, 1e-12), 0.0, 1.0)
             s = jnp.maximum(b * t - dd, 0.0)
-            diff = o + s[..., None] * d_w - (p0 + t[..., None] * e)
-            dist = jnp.sqrt(jnp.sum(diff * diff, -1) + 1e-12)
-            px = f * (seg_r[k] - dist) / jnp.maximum(s, 1e-3)
+            dist2 = sum((w0[i] + s * d[i] - t * e[i]) ** 2 for i in range(3))
+            px = f * (seg_r[k] - jnp.sqrt(dist2 + 1e-12)) / jnp.maximum(s, 1e-3)
             keep = keep * (1.0 - jax.nn.sigmoid(sharpness * px))
         return 1.0 - keep
 

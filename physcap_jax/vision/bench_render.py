@@ -1,0 +1,167 @@
+"""`physcap bench render`: soft silhouette throughput of vondrak18 at 160x90 (thesis 5.6).
+
+Workload: random poses of vondrak18 (joint angles uniform within the limits, a uniformly
+random root orientation, the pelvis at (0, 0, 1)) seen by one camera 3.6 m away (60 degree
+horizontal field of view), rendered by :class:`physcap_jax.vision.raster.Rasterizer` from
+body states (xpos, xquat), i.e. what a particle filter with the simulator's states needs,
+to soft masks (batch, views, 90, 160) float32 at sharpness 2 px^-1.
+
+Compilation is timed on its own (``lower().compile()``); the compiled call then runs once
+untimed and is timed over repeated calls (at least ``min_time`` seconds), so
+``per_s = batch * calls / seconds``. ``peak_rss_mb`` is the process peak so far.
+
+Reference (``ratio = per_s / reference_per_s``, same run, same batch): the naive
+full-image 3-D rasterizer ``raster.naive_ray_capsules``: every pixel's ray against every
+part as a capsule (ray-to-segment distance), a sigmoid per part and pixel, union
+1 - prod(1 - m). It is fused by XLA as well (per-component arrays), so it is a fair,
+not a strawman, reference; it is also less exact (boxes as capsules).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+__all__ = ["DEFAULT_BATCHES", "add_arguments", "bench_render", "format_table", "run_from_args"]
+
+DEFAULT_BATCHES = (1, 64, 1024)
+WIDTH, HEIGHT = 160, 90
+SHARPNESS = 2.0
+REFERENCE = "naive 3-D ray-vs-capsule soft rasterizer (same run)"
+
+
+def _time_calls(fn, args, min_time: float) -> float:
+    """Seconds per call of a compiled fn, after one untimed call."""
+    fn(*args).block_until_ready()
+    calls, t0 = 0, time.perf_counter()
+    while True:
+        out = fn(*args)
+        calls += 1
+        if time.perf_counter() - t0 >= min_time:
+            out.block_until_ready()
+            elapsed = time.perf_counter() - t0
+            if elapsed >= min_time:
+                return elapsed / calls
+
+
+def bench_render(batches=DEFAULT_BATCHES, views: int = 1, seed: int = 0,
+                 min_time: float = 1.0, reference: bool = True, progress=None) -> list[dict]:
+    """Measures the rasterizer (and the naive reference) at each batch; SPEC rows."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from physcap_jax.bench.sim import peak_rss_mb
+    from physcap_jax.body.models import get_body_model
+    from physcap_jax.vision.camera import Camera, stack_cameras
+    from physcap_jax.vision.raster import Rasterizer, naive_ray_capsules, random_poses
+
+    body = get_body_model("vondrak18")
+    rz = Rasterizer(body)
+    angles = np.linspace(0, 2 * np.pi, views, endpoint=False)
+    cams = stack_cameras([Camera.look_at([3.6 * np.cos(a), 3.6 * np.sin(a), 1.3], [0, 0, 1.0],
+                                         WIDTH, HEIGHT, fov_x_deg=60.0) for a in angles])
+    sharp = jnp.float32(SHARPNESS)
+    naive = naive_ray_capsules(body, WIDTH, HEIGHT) if reference else None
+    fk = jax.jit(jax.vmap(rz.kin.forward))
+    rows = []
+    for batch in batches:
+        q = jnp.asarray(random_poses(body, batch, seed=seed), jnp.float32)
+        xpos, xquat = fk(q)
+        t0 = time.perf_counter()
+        compiled = rz._jit_masks.lower(xpos, xquat, cams, sharp, hard=False).compile()
+        compile_s = time.perf_counter() - t0
+        dt = _time_calls(compiled, (xpos, xquat, cams, sharp), min_time)
+        ref_per_s = None
+        if naive is not None:
+            t0 = time.perf_counter()
+            ref_c = naive.lower(xpos, xquat, cams, sharp).compile()
+            ref_compile = time.perf_counter() - t0
+            ref_dt = _time_calls(ref_c, (xpos, xquat, cams, sharp), min_time)
+            ref_per_s = batch / ref_dt
+            rows.append({"name": f"naive ray-capsule vondrak18 {WIDTH}x{HEIGHT} {views} view",
+                         "batch": batch, "per_s": ref_per_s, "unit": "poses",
+                         "compile_s": ref_compile, "peak_rss_mb": peak_rss_mb(),
+                         "reference": None, "reference_per_s": None, "ratio": None})
+        per_s = batch / dt
+        rows.append({"name": f"raster vondrak18 {WIDTH}x{HEIGHT} {views} view", "batch": batch,
+                     "per_s": per_s, "unit": "poses", "compile_s": compile_s,
+                     "peak_rss_mb": peak_rss_mb(),
+                     "reference": REFERENCE if ref_per_s else None,
+                     "reference_per_s": ref_per_s,
+                     "ratio": per_s / ref_per_s if ref_per_s else None})
+        if progress:
+            ratio = f" ({per_s / ref_per_s:.2f}x reference)" if ref_per_s else ""
+            print(f"bench render: batch {batch}: {per_s:.0f} poses/s{ratio}", file=progress,
+                  flush=True)
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """A readable table of the rows."""
+    head = ("name", "batch", "poses/s", "compile s", "RSS MB", "ratio")
+    lines = [(r["name"], str(r["batch"]), f"{r['per_s']:.0f}", f"{r['compile_s']:.1f}",
+              f"{r['peak_rss_mb']:.0f}", "-" if r["ratio"] is None else f"{r['ratio']:.2f}")
+             for r in rows]
+    widths = [max(len(h), *(len(x[i]) for x in lines)) if lines else len(h)
+              for i, h in enumerate(head)]
+    fmt = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w)  # noqa: E731
+                                  for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
+    return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(x) for x in lines])
+
+
+def _batches_arg(text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated integers, got {text!r}") \
+            from None
+    if not vals or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"batch sizes must be >= 1, got {text!r}")
+    return vals
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    return v
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `physcap bench render` (shared with scripts/bench_render.py)."""
+    parser.add_argument("--json", action="store_true",
+                        help="print the SPEC JSON list of rows on stdout; default: a table")
+    parser.add_argument("--batches", type=_batches_arg, default=list(DEFAULT_BATCHES),
+                        metavar="B1,B2,...", help="comma-separated batch sizes (default: "
+                        f"{','.join(str(b) for b in DEFAULT_BATCHES)})")
+    parser.add_argument("--views", type=_positive_int, default=1, metavar="V",
+                        help="cameras per pose (default: %(default)s)")
+    parser.add_argument("--min-time", type=float, default=1.0, metavar="S",
+                        help="seconds of timed calls per measurement (default: %(default)s)")
+    parser.add_argument("--no-reference", action="store_true",
+                        help="skip the naive reference (reference fields null)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the random poses (default: %(default)s)")
+
+
+def run_from_args(args) -> tuple[list[dict], str]:
+    """Runs the bench for parsed arguments, prints the rows; returns them and a summary."""
+    t0 = time.perf_counter()
+    if not (args.min_time > 0):
+        raise ValueError(f"--min-time must be > 0, got {args.min_time}")
+    rows = bench_render(args.batches, args.views, args.seed, args.min_time,
+                        reference=not args.no_reference, progress=sys.stderr)
+    print(json.dumps(rows, indent=1) if args.json else format_table(rows), flush=True)
+    ours = [r for r in rows if r["name"].startswith("raster")]
+    best = max(ours, key=lambda r: r["per_s"])
+    ratio = "" if best["ratio"] is None else f", {best['ratio']:.2f}x the naive reference"
+    summary = (f"bench render: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; best "
+               f"{best['per_s']:.0f} poses/s at batch {best['batch']} "
+               f"({WIDTH}x{HEIGHT}, {args.views} view{ratio})")
+    return rows, summary

@@ -1,0 +1,158 @@
+"""`physcap` subcommands of the vision package (loaded by physcap_jax/cli.py).
+
+``register`` adds ``calibrate`` (and ``bench render``) here and then whatever
+``physcap_jax.vision.commands_data`` registers (silhouettes, render), if that module exists.
+Heavy imports (JAX, OpenCV) happen inside the handlers so that ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import textwrap
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def _paragraphs(*texts: str) -> str:
+    return "\n\n".join(textwrap.fill(t, 79) for t in texts)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (0 < v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return v
+
+
+def register(sub, bench_sub, fmt) -> None:
+    """Adds the vision subcommands to the `physcap` parser (see physcap_jax/cli.py)."""
+    _register_core(sub, bench_sub, fmt)
+    try:
+        from physcap_jax.vision import commands_data
+    except ModuleNotFoundError as e:
+        if e.name != "physcap_jax.vision.commands_data":
+            raise
+        return
+    commands_data.register(sub, bench_sub, fmt)
+
+
+def _register_core(sub, bench_sub, fmt) -> None:
+    c = sub.add_parser(
+        "calibrate", formatter_class=fmt,
+        help="camera from >= 6 2-D/3-D correspondences -> camera.json",
+        description=_paragraphs(
+            "Estimate a camera (OpenCV convention of SPEC.md) from at least 6 "
+            "correspondences between world points (metres) and pixels, and write it as "
+            "camera.json. With known intrinsics (--K, --fx, or 'K' in the points file) "
+            "cv2.solvePnP finds R, t; otherwise the direct linear transform (non-coplanar "
+            "points) or a planar calibration (coplanar points; principal point at the image "
+            "centre, fx = fy), refined by cv2.calibrateCamera, finds K as well. Prints the "
+            "RMS and maximum reprojection error."),
+        epilog=_paragraphs(
+            "POINTS.json: {\"points\": [{\"world\": [x, y, z], \"image\": [u, v]}, ...]} or "
+            "{\"world\": [[x, y, z], ...], \"image\": [[u, v], ...]}, optionally with "
+            "\"width\", \"height\" and \"K\".",
+            "POINTS.csv: a header naming the columns x,y,z,u,v (any order, other columns "
+            "ignored), one correspondence per line.",
+            "--qualisys FILE.qca.txt converts a Qualisys calibration instead (Pose2Sim's "
+            "interpretation; cameras.json with every camera; no POINTS)."))
+    c.add_argument("points", metavar="POINTS", nargs="?", default=None,
+                   help="correspondences (.json or .csv)")
+    c.add_argument("--width", type=_positive_int, default=None,
+                   help="image width in pixels (or 'width' in POINTS.json)")
+    c.add_argument("--height", type=_positive_int, default=None,
+                   help="image height in pixels (or 'height' in POINTS.json)")
+    c.add_argument("--K", dest="K_file", metavar="CAM.json", default=None,
+                   help="known intrinsics: a camera.json whose K (resized to --width/--height "
+                        "if its size differs) is used")
+    c.add_argument("--fx", type=_positive_float, default=None, metavar="F",
+                   help="known focal length in pixels (fy = fx, principal point at the centre)")
+    c.add_argument("--distortion", action="store_true",
+                   help="also estimate k1, k2 (needs many well-spread points)")
+    c.add_argument("--qualisys", metavar="FILE.qca.txt", default=None,
+                   help="convert a Qualisys calibration file instead of calibrating")
+    c.add_argument("--out", metavar="CAMERA.json", default="camera.json",
+                   help="output file (default: %(default)s; cameras.json form unless the name "
+                        "is camera.json and there is one camera)")
+    c.set_defaults(handler=_calibrate)
+
+    from physcap_jax.vision.bench_render import add_arguments
+
+    b = bench_sub.add_parser(
+        "render", formatter_class=fmt, help="soft silhouette poses per second (160x90)",
+        description=_paragraphs(
+            "Soft silhouette rendering throughput of vondrak18 at 160x90 (thesis 5.6) for "
+            "batches of random poses, with compile time and peak RSS, against a naive "
+            "full-image 3-D ray-vs-capsule soft rasterizer measured in the same run. See "
+            "physcap_jax/vision/bench_render.py for the method."))
+    add_arguments(b)
+    b.set_defaults(handler=_bench_render)
+
+
+def _bench_render(args) -> str:
+    from physcap_jax.vision.bench_render import run_from_args
+
+    return run_from_args(args)[1]
+
+
+def _calibrate(args) -> str:
+    import numpy as np
+
+    from physcap_jax.vision.camera import import_qualisys, load_cameras, save_cameras
+
+    out = Path(args.out)
+    if args.qualisys is not None:
+        if args.points is not None:
+            raise ValueError("calibrate: give POINTS or --qualisys, not both")
+        cams = import_qualisys(args.qualisys)
+        if out.name == "camera.json" and len(cams) > 1:
+            out = out.with_name("cameras.json")
+        save_cameras(out, cams)
+        return (f"calibrate: {len(cams)} Qualisys cameras "
+                f"({', '.join(c.name for c in cams)}) from {args.qualisys} -> {out}")
+    if args.points is None:
+        raise ValueError("calibrate: POINTS (a .json or .csv correspondence file) is required")
+    from physcap_jax.vision.calibrate import calibrate, load_correspondences
+
+    world, image, extras = load_correspondences(args.points)
+    width = args.width or extras.get("width")
+    height = args.height or extras.get("height")
+    for name, v in (("width", width), ("height", height)):
+        if v is None:
+            raise ValueError(f"{args.points}: image {name} unknown: give --{name} or "
+                             f"'{name}' in the points file")
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{args.points}: field {name!r} must be a positive integer")
+    K = None
+    if args.K_file is not None:
+        if args.fx is not None:
+            raise ValueError("calibrate: give --K or --fx, not both")
+        cam0 = load_cameras(args.K_file)[0]
+        if (cam0.width, cam0.height) != (width, height):
+            cam0 = cam0.resized(width, height)
+        K = cam0.K
+    elif args.fx is not None:
+        K = np.array([[args.fx, 0, (width - 1) / 2], [0, args.fx, (height - 1) / 2], [0, 0, 1]])
+    elif "K" in extras:
+        from physcap_jax.vision.camera import _as_matrix, _check_K
+
+        K = _as_matrix(extras["K"], (3, 3), str(args.points), "K")
+        _check_K(K, str(args.points))
+    res = calibrate(world, image, width, height, K=K, distortion=args.distortion)
+    save_cameras(out, [res.camera])
+    return (f"calibrate: {len(world)} points, {res.method}: RMS reprojection error "
+            f"{res.rms:.3g} px (max {res.max_error:.3g}) -> {out}")
