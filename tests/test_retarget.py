@@ -214,3 +214,14 @@ def test_full_walks_meet_goal(path, body):
 
     res = R.retarget_clip(load_clip(path), body)
     assert res.marker_error.mean() < 0.02  # the goal: 2 cm mean
+
+
+@pytest.mark.slow
+def test_round_trip_vondrak13():
+    body = get_body_model("vondrak13")
+    q = _trajectory(body, seed=1)
+    pts, markers, mats = _synthetic(body, q)
+    res = R.retarget_points("vondrak13", pts, markers, 30.0, scale="none", calibrate=False,
+                            rotations=mats, rot_weight=np.ones(body.nbody))
+    assert res.marker_error.max() < 1e-3
+    assert np.abs(res.q[:, 3:] - q[:, 3:]).max() < 0.02

@@ -43,9 +43,9 @@ def register(sub, bench_sub, fmt) -> None:
             "segment to the clip's bone lengths), the pelvis/thorax/head markers are "
             "calibrated to the skeleton, and per-frame inverse kinematics (Levenberg-"
             "Marquardt, warm-started from the previous frame) matches our 15 markers and "
-            "extra points (toes, hand ends) and segment directions to the clip's, with a "
-            "joint-limit penalty. See physcap_jax/mocap/retarget.py and "
-            "docs/mocap_retarget.md."),
+            "extra points (toes, hand ends), segment directions and (second pass) the "
+            "clip's segment orientations, with a joint-limit penalty. See "
+            "physcap_jax/mocap/retarget.py and docs/mocap_retarget.md."),
         epilog=_p(
             "motion.npz keys: fps, body_model, joints (T,15,3: our markers), q (T,ndof), "
             "body_pos (T,B,3), body_quat (T,B,4 wxyz), contact (T,B: lowest geom point "
