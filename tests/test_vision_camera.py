@@ -102,7 +102,7 @@ def test_project_gradient_matches_finite_differences():
     with jax.enable_x64(True):
         ca = stack_cameras(cam, dtype=jnp.float64)
         w = jnp.asarray(rng.standard_normal((6, 1, 2)))
-        f = lambda p: jnp.sum(w * project(ca, p)[0])  # noqa: E731
+        f = jax.jit(lambda p: jnp.sum(w * project(ca, p)[0]))
         g = np.asarray(jax.grad(f)(jnp.asarray(pts)))
         eps = 1e-6
         fd = np.zeros_like(pts)

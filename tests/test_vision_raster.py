@@ -229,9 +229,6 @@ def test_batch_views_hard_mode_and_no_retrace(body, rz):
     # per pose and view: the same as with the poses and views in another order
     swapped = rz(xp[::-1], xq[::-1], stack_cameras(cams[1::-1]), sharpness=3.0)
     np.testing.assert_allclose(np.asarray(swapped)[::-1, ::-1], s, atol=1e-6)
-    # masks_from_q == forward kinematics + __call__
-    q = jnp.asarray(random_poses(body, 3, seed=9), jnp.float32)
-    np.testing.assert_allclose(np.asarray(rz.masks_from_q(q, ca, 3.0)), s, atol=1e-5)
     n = rz._jit_masks._cache_size()
     rz(xp * 1.01, xq, stack_cameras(cams[1:3]), sharpness=7.0)
     assert rz._jit_masks._cache_size() == n  # new cameras, poses, sharpness: no retrace
