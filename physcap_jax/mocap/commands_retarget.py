@@ -49,7 +49,9 @@ def register(sub, bench_sub, fmt) -> None:
         epilog=_p(
             "motion.npz keys: fps, body_model, joints (T,15,3: our markers), q (T,ndof), "
             "body_pos (T,B,3), body_quat (T,B,4 wxyz), contact (T,B: lowest geom point "
-            "within 3 cm of z=0 and CoM slower than 0.4 m/s), com (T,3); extras: qdot "
+            "within 3 cm of the floor and CoM slower than 0.4 m/s), com (T,3); extras: "
+            "ground_height (the floor: median over frames of the body's lowest point, within "
+            "+-5 cm of z=0), qdot "
             "(T,ndof, central differences; root angular velocity in world axes), "
             "target_joints (T,15,3: the clip's markers), marker_error (T,15, m), "
             "marker_error_mean_m, height, mass, body_scale (B,3: per-part scale of the "

@@ -41,8 +41,12 @@ Pipeline (see docs/mocap_retarget.md for the measured accuracy):
    joint angles; the root angular velocity (world axes, the `Kinematics` convention) from
    log(R_{t+1} R_{t-1}^T) / (2 dt).
 6. Contacts: a part is in contact when the lowest point of its geoms is within
-   `contact_height` (3 cm) of the ground plane z = `ground` (0) and its CoM moves slower
-   than `contact_speed` (0.4 m/s).
+   `contact_height` (3 cm) of the ground plane z = `ground` and its CoM moves slower
+   than `contact_speed` (0.4 m/s). `ground="auto"` (default) estimates the floor height
+   as the median over frames of the body's lowest geom point (the stance foot), clipped
+   to +-5 cm of z = 0 (our feet do not sit exactly on a clip's floor: 1.4 cm above it on
+   CMU 02_01; with it, at least one foot is in contact in 99 % of that walk's frames,
+   37 % with z = 0); it is written to motion.npz as `ground_height`.
 
 The output stays in the clip's own world frame (no re-centring), so our markers can be
 compared with the clip's markers directly.
@@ -73,6 +77,7 @@ from physcap_jax.body.models import (
 __all__ = [
     "RetargetResult", "Retargeter", "estimate_height", "bone_lengths", "retarget_clip",
     "retarget_points", "scale_segments", "segment_scales", "pose_velocity", "contacts",
+    "lowest_points", "resample", "fk_numpy", "rest_points", "make_problem", "get_retargeter",
 ]
 
 SIDES = ("l", "r")
@@ -647,6 +652,7 @@ class RetargetResult:
             "body_scale": self.body_scale, "target_joints": self.target,
             "marker_error": err, "marker_error_mean_m": float(err.mean()),
             "marker_offsets": np.array([o for _, o in self.body.markers]),
+            "ground_height": float(self.info.get("contact_params", (0.0,))[0]),
         }
 
 
@@ -682,7 +688,7 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
                     scale: str = "segments", height: float | None = None, mass: float = 75.0,
                     calibrate: bool = True, frames: dict | None = None,
                     orient_weight: float = 0.3, rotations: np.ndarray | None = None,
-                    rot_weight: np.ndarray | None = None, ground: float = 0.0,
+                    rot_weight: np.ndarray | None = None, ground: float | str = "auto",
                     contact_height: float = 0.03, contact_speed: float = 0.4,
                     retargeter: Retargeter | None = None, progress=None) -> RetargetResult:
     """Retargets named 3D points onto a body model.
@@ -774,11 +780,16 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
     masses = np.array([p.mass for p in body.parts])
     com = np.einsum("tbi,b->ti", pos, masses) / masses.sum()
     qdot = pose_velocity(q, fps)
+    if isinstance(ground, str):
+        if ground != "auto":
+            raise ValueError(f"ground must be a height in m or 'auto', got {ground!r}")
+        low = lowest_points(body, pos, quat).min(1)
+        ground = float(np.clip(np.percentile(low, GROUND_PERCENTILE), -0.05, 0.05))
     contact = contacts(body, pos, quat, fps, ground, contact_height, contact_speed)
     info = {"height": float(height), "scale": scale, "calibrated": bool(calibrate),
             "bone_lengths": lengths, "ik_s": ik_time, "ik_s_per_frame": ik_time / (T * n_pass),
             "orientation_misfit_deg": info_orient, "cost": cost,
-            "contact_params": (ground, contact_height, contact_speed),
+            "contact_params": (float(ground), contact_height, contact_speed),
             "points": [n for n, w in zip(prob.names, prob.weight) if w > 0]}
     return RetargetResult(body, float(fps), q, qdot, joints, markers, pos, quat, com, contact,
                           scales, info)
@@ -793,6 +804,7 @@ for _s in SIDES:
         ("hand", "wrist"), ("thigh", "hip"), ("shin", "knee"), ("foot", "ankle"),
         ("toes", "toe"))})
 MAX_ORIENT_MISFIT_DEG = 15.0
+GROUND_PERCENTILE = 50.0  # of the body's per-frame lowest point: the stance foot
 
 
 def _orientation_targets(body: BodyModel, mats: np.ndarray, frames: dict, weight: float):
@@ -912,6 +924,15 @@ def contacts(body: BodyModel, pos: np.ndarray, quat: np.ndarray, fps: float,
     """(T, B) bool: the part's lowest geom point within `height` of z = `ground` and its
     CoM speed (central differences) below `speed` m/s."""
     T, B = pos.shape[:2]
+    low = lowest_points(body, pos, quat)
+    v = np.linalg.norm(np.gradient(pos, 1.0 / fps, axis=0), axis=-1) if T > 1 else np.zeros(
+        (T, B))
+    return (low - ground < height) & (v < speed)
+
+
+def lowest_points(body: BodyModel, pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """(T, B) height of the lowest point of each part's geoms."""
+    T, B = pos.shape[:2]
     mats = quat_to_mat_np(quat)
     low = np.full((T, B), np.inf)
     for i, p in enumerate(body.parts):
@@ -926,6 +947,4 @@ def contacts(body: BodyModel, pos: np.ndarray, quat: np.ndarray, fps: float,
             else:
                 z = c[:, 2] - np.abs(gm[:, 2, :]) @ np.asarray(g.size)
             low[:, i] = np.minimum(low[:, i], z)
-    v = np.linalg.norm(np.gradient(pos, 1.0 / fps, axis=0), axis=-1) if T > 1 else np.zeros(
-        (T, B))
-    return (low - ground < height) & (v < speed)
+    return low
