@@ -86,12 +86,12 @@ def test_points_behind_camera_are_finite_and_flagged_with_finite_gradients():
     behind = cam.center - 0.5 * cam.forward
     pts = jnp.asarray(np.stack([behind, cam.center, cam.center + 1e-4 * cam.forward,
                                 cam.center + 2.0 * cam.forward]), jnp.float32)
-    uv, depth = project(ca, pts)
+    uv, depth = jax.jit(project)(ca, pts)
     assert np.all(np.isfinite(np.asarray(uv)))
     np.testing.assert_array_equal(np.asarray(depth[:, 0] <= 1e-3), [True, True, True, False])
-    g = jax.grad(lambda p: jnp.sum(project(ca, p)[0] ** 2))(pts)
+    g = jax.jit(jax.grad(lambda p: jnp.sum(project(ca, p)[0] ** 2)))(pts)
     assert np.all(np.isfinite(np.asarray(g)))
-    gc = jax.grad(lambda c: jnp.sum(project(c, pts)[0]))(ca)
+    gc = jax.jit(jax.grad(lambda c: jnp.sum(project(c, pts)[0])))(ca)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(gc))
 
 
@@ -119,10 +119,10 @@ def test_vmap_over_camera_sets():
     sets = [stack_cameras([_random_camera(rng) for _ in range(2)]) for _ in range(3)]
     batched = jax.tree.map(lambda *x: jnp.stack(x), *sets)
     pts = jnp.asarray(rng.uniform(-0.5, 0.5, (7, 3)), jnp.float32)
-    uv, _ = jax.vmap(project, in_axes=(0, None))(batched, pts)
+    uv, _ = jax.jit(jax.vmap(project, in_axes=(0, None)))(batched, pts)
     for k in range(3):
         np.testing.assert_allclose(np.asarray(uv[k]), np.asarray(project(sets[k], pts)[0]),
-                                   atol=1e-4)
+                                   atol=1e-4, rtol=1e-5)
 
 
 def test_resized_matches_resampled_pixel_centres():

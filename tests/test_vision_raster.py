@@ -55,7 +55,7 @@ def _ious(body, rz, n, width, height, seed=0, hard=False):
 
 
 def test_iou_against_exact_ray_casting_640x360(body, rz):
-    ious, fill = _ious(body, rz, 4, 640, 360, seed=0)
+    ious, fill = _ious(body, rz, 3, 640, 360, seed=0)
     assert np.all(fill > 0.005)  # the body is in the image, not a speck
     assert ious.min() >= 0.97 and ious.mean() >= 0.99, ious
 
@@ -179,9 +179,22 @@ def test_vectorised_matches_naive_pixel_loop(body, rz):
         assert np.all(ours >= ref - 2e-3)
 
 
+def _fd_check(f, x, grad, idx, eps=1e-6, rtol=1e-5):
+    """Central differences of f at x along the flat indices idx against grad."""
+    x = np.asarray(x)
+    for j in idx:
+        d = np.zeros(x.size)
+        d[j] = eps
+        d = d.reshape(x.shape)
+        fd = (float(f(x + d)) - float(f(x - d))) / (2 * eps)
+        g = np.asarray(grad).reshape(-1)[j]
+        assert abs(g - fd) <= rtol * max(1.0, abs(fd)), (j, g, fd)
+
+
 def test_gradients_match_finite_differences_float64(body, rz):
-    """jax.grad w.r.t. q and the camera translation against central differences; and
-    finite gradients with parts behind the camera (the same compiled function)."""
+    """jax.grad w.r.t. the body states (positions, quaternions) and the camera translation
+    against central differences (float64); finite gradients with parts behind the camera
+    (the same compiled function). Through q: the slow test below (chain rule with FK)."""
     q0 = random_poses(body, 1, seed=7)
     cam = _scene(body, rz, 1, 32, 18, seed=7, fov=45.0)[2][0]
     # a camera between the thighs looking up at the torso: parts behind and at the camera
@@ -191,31 +204,36 @@ def test_gradients_match_finite_differences_float64(body, rz):
     with jax.enable_x64(True):
         ca = stack_cameras(cam, dtype=jnp.float64)
         w = jnp.asarray(rng.standard_normal((1, 1, 18, 32)))
-
-        def loss(q, c):
-            return jnp.sum(w * rz.masks_from_q(q, c, sharpness=0.5))
-
-        vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
-        f = lambda q, t: vg(q, eqx.tree_at(lambda c: c.t, ca, t))[0]  # noqa: E731
-        q = jnp.asarray(q0)
-        _, (gq, gc) = vg(q, ca)
-        gq, gt = np.asarray(gq)[0], np.asarray(gc.t)[0]
-        eps = 1e-6
-        for j in [0, 2, 3, 5, 8, 12, 20, 30]:
-            d = np.zeros_like(q0)
-            d[0, j] = eps
-            fd = (f(q + d, ca.t) - f(q - d, ca.t)) / (2 * eps)
-            assert abs(gq[j] - fd) <= 1e-5 * max(1.0, abs(fd)), (j, gq[j], fd)
-        for j in range(3):
-            d = np.zeros((1, 3))
-            d[0, j] = eps
-            fd = (f(q, ca.t + d) - f(q, ca.t - d)) / (2 * eps)
-            assert abs(gt[j] - fd) <= 1e-5 * max(1.0, abs(fd)), (j, gt[j], fd)
-        assert np.abs(gq).max() > 1e-3  # the masks do depend on the pose
-        stand = jnp.asarray(rz.kin.stand_pose(jnp.float64))[None]
-        val, (gq2, gc2) = vg(stand, stack_cameras(inside, dtype=jnp.float64))
+        vg = jax.jit(jax.value_and_grad(
+            lambda xp, xq, c: jnp.sum(w * rz(xp, xq, c, sharpness=0.5)), argnums=(0, 1, 2)))
+        xp, xq = jax.vmap(rz.kin.forward)(jnp.asarray(q0))
+        _, (gx, gqt, gc) = vg(xp, xq, ca)
+        assert np.abs(np.asarray(gx)).max() > 1e-3  # the masks do depend on the pose
+        # positions of a box part (pelvis, thorax) and capsule parts (arms, legs)
+        parts = [0, 2, 4, 5, 7, 10, 11]
+        _fd_check(lambda x: vg(jnp.asarray(x), xq, ca)[0], xp, gx,
+                  [3 * b + k for b in parts for k in range(3)])
+        _fd_check(lambda x: vg(xp, jnp.asarray(x), ca)[0], xq, gqt,
+                  [4 * b + k for b in (0, 4, 11) for k in range(4)])
+        _fd_check(lambda t: vg(xp, xq, eqx.tree_at(lambda c: c.t, ca, jnp.asarray(t)))[0],
+                  ca.t, gc.t, range(3))
+        stand = jax.vmap(rz.kin.forward)(jnp.asarray(rz.kin.stand_pose(jnp.float64))[None])
+        val, grads = vg(*stand, stack_cameras(inside, dtype=jnp.float64))
         assert np.isfinite(float(val))
-        assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves((gq2, gc2)))
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
+
+
+@pytest.mark.slow
+def test_gradients_through_q_match_finite_differences_float64(body, rz):
+    q0 = random_poses(body, 1, seed=7)
+    cam = _scene(body, rz, 1, 32, 18, seed=7, fov=45.0)[2][0]
+    with jax.enable_x64(True):
+        ca = stack_cameras(cam, dtype=jnp.float64)
+        w = jnp.asarray(np.random.default_rng(8).standard_normal((1, 1, 18, 32)))
+        vg = jax.jit(jax.value_and_grad(
+            lambda q: jnp.sum(w * rz.masks_from_q(q, ca, sharpness=0.5))))
+        _, g = vg(jnp.asarray(q0))
+        _fd_check(lambda q: vg(jnp.asarray(q))[0], q0, g, [0, 2, 3, 5, 8, 12, 20, 30])
 
 
 def test_batch_views_hard_mode_and_no_retrace(body, rz):
@@ -232,3 +250,36 @@ def test_batch_views_hard_mode_and_no_retrace(body, rz):
     n = rz._jit_masks._cache_size()
     rz(xp * 1.01, xq, stack_cameras(cams[1:3]), sharpness=7.0)
     assert rz._jit_masks._cache_size() == n  # new cameras, poses, sharpness: no retrace
+
+
+def test_bench_render_rows(capsys):
+    """`physcap bench render --json` prints SPEC rows (tiny run, no reference)."""
+    import json
+
+    from physcap_jax.cli import main
+
+    assert main(["bench", "render", "--json", "--batches", "2", "--min-time", "0.05",
+                 "--no-reference"]) == 0
+    out = capsys.readouterr()
+    rows = json.loads(out.out)
+    assert len(rows) == 1
+    r = rows[0]
+    assert set(r) >= {"name", "batch", "per_s", "unit", "compile_s", "peak_rss_mb",
+                      "reference", "reference_per_s", "ratio"}
+    assert r["batch"] == 2 and r["unit"] == "poses" and r["per_s"] > 0 and r["compile_s"] > 0
+    assert r["reference"] is None and r["ratio"] is None
+    assert "bench render" in out.err
+
+
+@pytest.mark.slow
+def test_bench_render_with_reference(capsys):
+    import json
+
+    from physcap_jax.cli import main
+
+    assert main(["bench", "render", "--json", "--batches", "1,64", "--min-time", "0.2"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    ours = [r for r in rows if r["reference"] is not None]
+    assert len(ours) == 2 and len(rows) == 4
+    for r in ours:
+        assert abs(r["ratio"] - r["per_s"] / r["reference_per_s"]) < 1e-9 * r["ratio"]

@@ -240,8 +240,8 @@ class Rasterizer:
         def cols(p, n):  # (V, n) parameters -> n arrays (V, 1, 1)
             return [p[:, j][:, None, None] for j in range(n)]
 
-        def cap_step(d, p):  # p (V, 6)
-            return jnp.maximum(d, _round_cone(u, v, *cols(p, 6))), None
+        def cap_step(d, p):  # p (V, 10): _cone_params
+            return jnp.maximum(d, _cone_eval(u, v, *cols(p, 10))), None
 
         def sph_step(d, p):  # p (V, 3)
             cu, cv, r = cols(p, 3)
@@ -259,8 +259,9 @@ class Rasterizer:
         # invisible primitives: radii / line offsets pushed to -_FAR (never the maximum)
         scan = partial(jax.lax.scan, unroll=self.unroll)
         if self.ncapsule:
-            cap = s["cap"].at[..., 4:].set(jnp.where(s["cap_visible"][..., None],
-                                                     s["cap"][..., 4:], -_FAR))
+            cap = _cone_params(*(s["cap"][..., j] for j in range(6)))  # (V, nc, 10)
+            cap = cap.at[..., 8:].set(jnp.where(s["cap_visible"][..., None], cap[..., 8:],
+                                                -_FAR))
             d, _ = scan(cap_step, d, jnp.moveaxis(cap, 1, 0))
         if self.nsphere:
             sph = s["sph"].at[..., 2].set(jnp.where(s["sph_visible"], s["sph"][..., 2], -_FAR))
@@ -355,12 +356,12 @@ def _safe_sqrt(x):
     return jnp.sqrt(jnp.maximum(x, _EPS))
 
 
-def _round_cone(u, v, u1, v1, u2, v2, r1, r2):
-    """Signed distance (positive inside) to the convex hull of two circles (exact;
-    Quilez's uneven capsule). Broadcasts the pixel grid (u, v) against the parameters."""
+def _cone_params(u1, v1, u2, v2, r1, r2):
+    """Per-primitive constants of the round cone (..., 10): centre 1 (cu, cv), unit axis
+    (eu, ev), the side-normal components a, b, the axis length hh, a * hh, radii rr1, rr2.
+    Computed once per primitive, outside the per-pixel loop."""
     du, dv = u2 - u1, v2 - v1
-    h2 = du * du + dv * dv
-    h = _safe_sqrt(h2)
+    h = _safe_sqrt(du * du + dv * dv)
     # one circle inside the other (or a capsule seen end-on): just the larger circle
     contained = jnp.abs(r1 - r2) >= h - 1e-6
     big1 = r1 >= r2
@@ -369,22 +370,36 @@ def _round_cone(u, v, u1, v1, u2, v2, r1, r2):
     rr1 = jnp.where(contained, jnp.maximum(r1, r2), r1)
     rr2 = jnp.where(contained, jnp.maximum(r1, r2), r2)
     hh = jnp.where(contained, 0.0, h)
-    inv = jnp.where(contained | (h <= _EPS), 0.0, 1.0 / jnp.where(h > _EPS, h, 1.0))
-    ey_u, ey_v = du * inv, dv * inv  # axis (0 if contained)
-    ey_v = jnp.where(contained | (h <= _EPS), 1.0, ey_v)
-    # pixel in the cone frame: y along the axis from centre 1, x across (abs)
-    pu, pv = u - cu, v - cv
-    y = pu * ey_u + pv * ey_v
-    x = jnp.abs(pu * ey_v - pv * ey_u)
+    degenerate = contained | (h <= _EPS)
+    inv = jnp.where(degenerate, 0.0, 1.0 / jnp.where(h > _EPS, h, 1.0))
+    eu = du * inv
+    ev = jnp.where(degenerate, 1.0, dv * inv)
     b = jnp.where(hh > 0, (rr1 - rr2) / jnp.where(hh > 0, hh, 1.0), 0.0)
     a = jnp.sqrt(jnp.maximum(1.0 - b * b, 0.0))
-    k = -b * x + a * y
+    return jnp.stack([cu, cv, eu, ev, a, b, hh, a * hh, rr1, rr2], -1)
+
+
+def _cone_eval(u, v, cu, cv, eu, ev, a, b, hh, ah, rr1, rr2):
+    """Signed distance (positive inside) to the round cone of `_cone_params` at pixels
+    (u, v) (broadcast against the parameters)."""
+    pu, pv = u - cu, v - cv
+    # pixel in the cone frame: y along the axis from centre 1, x across (abs)
+    y = pu * eu + pv * ev
+    x = jnp.abs(pu * ev - pv * eu)
+    k = a * y - b * x
     below = k < 0.0
-    above = k > a * hh
+    above = k > ah
     yy = jnp.where(below, y, y - hh)
     corner = _safe_sqrt(x * x + yy * yy) - jnp.where(below, rr1, rr2)
     side = a * x + b * y - rr1
     return -jnp.where(below | above, corner, side)
+
+
+def _round_cone(u, v, u1, v1, u2, v2, r1, r2):
+    """Signed distance (positive inside) to the convex hull of two circles (exact;
+    Quilez's uneven capsule). Broadcasts the pixel grid (u, v) against the parameters."""
+    p = _cone_params(u1, v1, u2, v2, r1, r2)
+    return _cone_eval(u, v, *(p[..., j] for j in range(10)))
 
 
 def naive_ray_capsules(body: BodyModel, width: int = DEFAULT_WIDTH,
