@@ -20,9 +20,11 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from physcap_jax.mocap.exemplars import build_database, save_database  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from physcap_jax.mocap.exemplars import build_database, predict, save_database  # noqa: E402
 from physcap_jax.mocap.pca import fit_pca, identity_space, pose_angles, save_space  # noqa: E402
-from physcap_jax.mocap.retarget import retarget_clip  # noqa: E402
+from physcap_jax.mocap.retarget import resample, retarget_clip  # noqa: E402
 from physcap_jax.mocap.skeleton import load_clip  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "mocap")
@@ -42,6 +44,8 @@ def main(argv=None) -> int:
     ap.add_argument("--activity", action="append", default=None,
                     help="NAME=clip,clip (default: walk, jog, jump sets)")
     ap.add_argument("--frames", type=int, default=None, help="first N frames per clip")
+    ap.add_argument("--fps", type=float, default=30.0,
+                    help="common rate of the exemplar pairs (default: %(default)s)")
     args = ap.parse_args(argv)
     acts = dict(a.split("=", 1) for a in args.activity) if args.activity else DEFAULT
     os.makedirs(args.out, exist_ok=True)
@@ -56,6 +60,8 @@ def main(argv=None) -> int:
                 clip = clip.frames(0, min(args.frames, clip.n_frames))
             t0 = time.perf_counter()
             res = retarget_clip(clip, args.body)
+            res.info["source"] = rel
+            res = resample(res, args.fps)
             print(f"  {rel}: {clip.n_frames} frames, {res.marker_error.mean() * 1e3:.1f} mm, "
                   f"{time.perf_counter() - t0:.1f} s", flush=True)
             qs.append(res.q)
@@ -72,6 +78,17 @@ def main(argv=None) -> int:
     db = build_database(motions)
     save_database(os.path.join(args.out, "exemplars.npz"), db)
     print(f"exemplars: {db.size} pairs, sigma {float(db.sigma):.3f} -> {args.out}")
+    # held-out check: each clip's next joint angles predicted (eq. 4.4, k = 8) by a
+    # database of the other clips, against holding the current pose
+    print(f"{'held-out clip':34s} {'pred rad':>9s} {'hold rad':>9s}  (mean |q_t+1 - .| "
+          "over joint angles)")
+    for i, res in enumerate(motions):
+        others = build_database([m for j, m in enumerate(motions) if j != i])
+        q, qd = jnp.asarray(res.q[:-1], jnp.float32), jnp.asarray(res.qdot[:-1], jnp.float32)
+        pred = np.asarray(predict(others, q, qd, k=8))
+        e_pred = np.mean(np.abs(pred[:, 6:] - res.q[1:, 6:]))
+        e_hold = np.mean(np.abs(res.q[:-1, 6:] - res.q[1:, 6:]))
+        print(f"{res.info.get('source', str(i)):34s} {e_pred:9.4f} {e_hold:9.4f}")
     return 0
 
 

@@ -158,3 +158,6 @@ def test_save_load_and_bad_input(tmp_path, db_and_clips):
         training_pairs(np.zeros((1, NDOF)), np.zeros((1, NDOF)))
     with pytest.raises(FileNotFoundError):
         load_database(tmp_path / "missing.npz")
+    q, qd = _clip(0, T=5)
+    with pytest.raises(ValueError, match="frame rates"):
+        build_database([{"q": q, "qdot": qd, "fps": 30.0}, {"q": q, "qdot": qd, "fps": 120.0}])

@@ -158,7 +158,8 @@ def build_database(clips, w: float = W_POSE, sigma: float | None = None, reg: fl
 
     Args:
         clips: iterable of (q, qdot) pairs of arrays (T, ndof) (retargeted motions), or
-            `RetargetResult`s / motion dicts with q and qdot.
+            `RetargetResult`s / motion dicts with q and qdot (and fps: all clips must share
+            one frame rate, the rate of the filter that queries the database).
         w: pose-term weight of eq. 4.5 (thesis 0.9).
         sigma: Gaussian kernel width; None: median nearest-other-exemplar distance of up to
             500 random exemplars.
@@ -167,12 +168,16 @@ def build_database(clips, w: float = W_POSE, sigma: float | None = None, reg: fl
     Returns:
         The database (float32).
     """
-    ps, vs, os_ = [], [], []
+    ps, vs, os_, rates = [], [], [], set()
     for c in clips:
         if isinstance(c, dict):
             q, qd = c["q"], c["qdot"]
+            if "fps" in c:
+                rates.add(float(c["fps"]))
         elif hasattr(c, "q") and hasattr(c, "qdot"):
             q, qd = c.q, c.qdot
+            if hasattr(c, "fps"):
+                rates.add(float(c.fps))
         else:
             q, qd = c
         p, v, o = training_pairs(q, qd)
@@ -181,6 +186,10 @@ def build_database(clips, w: float = W_POSE, sigma: float | None = None, reg: fl
         os_.append(o)
     if not ps:
         raise ValueError("build_database: no training clips")
+    if len(rates) > 1:
+        # successors q_{t+1} are one frame ahead: mixing rates mixes time steps
+        raise ValueError(f"build_database: clips have different frame rates {sorted(rates)}; "
+                         "resample them to one rate (retarget.resample)")
     pose, vel, out = (np.concatenate(a, 0) for a in (ps, vs, os_))
     if pose.shape[0] < 2:
         raise ValueError("build_database: need at least 2 exemplars")
