@@ -78,16 +78,20 @@ def main(argv=None) -> int:
     db = build_database(motions)
     save_database(os.path.join(args.out, "exemplars.npz"), db)
     print(f"exemplars: {db.size} pairs, sigma {float(db.sigma):.3f} -> {args.out}")
-    # held-out check: each clip's next joint angles predicted (eq. 4.4, k = 8) by a
-    # database of the other clips, against holding the current pose
-    print(f"{'held-out clip':34s} {'pred rad':>9s} {'hold rad':>9s}  (mean |q_t+1 - .| "
+    # held-out check: the second half of each clip, its next joint angles predicted by
+    # kernel regression (eq. 4.4, k = 8) from a database of the other clips plus the clip's
+    # first half, against holding the current pose (q_{t+1} = q_t)
+    print(f"{'held-out 2nd half of':34s} {'pred rad':>9s} {'hold rad':>9s}  (mean |q_t+1 - .| "
           "over joint angles)")
     for i, res in enumerate(motions):
-        others = build_database([m for j, m in enumerate(motions) if j != i])
-        q, qd = jnp.asarray(res.q[:-1], jnp.float32), jnp.asarray(res.qdot[:-1], jnp.float32)
+        h = res.q.shape[0] // 2
+        train = [m for j, m in enumerate(motions) if j != i] + [(res.q[:h], res.qdot[:h])]
+        others = build_database(train)
+        q = jnp.asarray(res.q[h:-1], jnp.float32)
+        qd = jnp.asarray(res.qdot[h:-1], jnp.float32)
         pred = np.asarray(predict(others, q, qd, k=8))
-        e_pred = np.mean(np.abs(pred[:, 6:] - res.q[1:, 6:]))
-        e_hold = np.mean(np.abs(res.q[:-1, 6:] - res.q[1:, 6:]))
+        e_pred = np.mean(np.abs(pred[:, 6:] - res.q[h + 1:, 6:]))
+        e_hold = np.mean(np.abs(res.q[h:-1, 6:] - res.q[h + 1:, 6:]))
         print(f"{res.info.get('source', str(i)):34s} {e_pred:9.4f} {e_hold:9.4f}")
     return 0
 

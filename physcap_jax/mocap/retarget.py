@@ -727,8 +727,14 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
     if not (fps > 0 and np.isfinite(fps)):
         raise ValueError(f"fps must be positive, got {fps}")
     pts = {n: markers[:, i] for i, n in enumerate(MARKER_NAMES)}
-    pts.update({k: np.asarray(v, float) for k, v in points.items()
-                if k not in ("head",) and k not in MARKER_NAMES})
+    for k, v in points.items():
+        if k == "head" or k in MARKER_NAMES:
+            continue
+        v = np.asarray(v, float)
+        if v.shape != (T, 3) or not np.all(np.isfinite(v)):
+            raise ValueError(f"points: {k}: expected finite ({T}, 3) positions, got shape "
+                             f"{v.shape}")
+        pts[k] = v
     for k in ("l_hip", "r_hip", "l_knee", "r_knee", "l_shoulder", "r_shoulder"):
         pts.setdefault(k, markers[:, MARKER_NAMES.index(k)])
     lengths = bone_lengths(pts)
