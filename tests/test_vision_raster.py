@@ -283,3 +283,22 @@ def test_bench_render_with_reference(capsys):
     assert len(ours) == 2 and len(rows) == 4
     for r in ours:
         assert abs(r["ratio"] - r["per_s"] / r["reference_per_s"]) < 1e-9 * r["ratio"]
+
+
+def test_spheres_and_vondrak13_against_exact():
+    """The sphere path (vondrak13 with a spherical head and a sphere on the pelvis) and
+    rotated capsules (the clavicles)."""
+    import dataclasses
+
+    from physcap_jax.body.models import SPHERE, Geom
+
+    base = get_body_model("vondrak13")
+    parts = list(base.parts)
+    parts[2] = dataclasses.replace(parts[2], geoms=(Geom(SPHERE, (0.11, 0, 0), (0.01, 0, 0)),))
+    parts[0] = dataclasses.replace(parts[0], geoms=parts[0].geoms + (
+        Geom(SPHERE, (0.12, 0, 0), (0, 0.05, 0)),))
+    body = dataclasses.replace(base, parts=tuple(parts))
+    rz = Rasterizer(body)
+    assert (rz.nsphere, rz.ncapsule, rz.nbox) == (2, 10, 2)
+    ious, _ = _ious(body, rz, 6, 160, 90, seed=21, hard=True)
+    assert ious.min() >= 0.95 and ious.mean() >= 0.98, ious

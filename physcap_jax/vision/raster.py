@@ -144,9 +144,9 @@ class Rasterizer:
         f = jnp.sqrt(cams.K[:, 0, 0] * cams.K[:, 1, 1])  # (V,)
         centre = -jnp.einsum("vji,vj->vi", cams.R, cams.t)  # camera centres (V, 3)
 
-        def ellipse_radius(c_world, r, across):
-            """Half-width across direction ``across`` (V, n, 2 unit) of the ellipse that a
-            sphere (n, 3) of radius r (n,) projects to; (V, n)."""
+        def ellipse_axes(c_world, r):
+            """Radial and tangential semi-axes (V, n) of the ellipse that a sphere (n, 3) of
+            radius r (n,) projects to, and the camera-frame centres (V, n, 3)."""
             pc = jnp.einsum("vij,nj->vni", cams.R, c_world) + cams.t[:, None]
             z = pc[..., 2]
             dd = jnp.sum(pc * pc, -1)
@@ -154,6 +154,13 @@ class Rasterizer:
             zr = jnp.maximum(z * z - r2, _EPS)
             b = f[:, None] * r / jnp.sqrt(zr)  # tangential semi-axis
             a = b * jnp.sqrt(jnp.maximum(dd - r2, _EPS) / zr)  # radial semi-axis
+            return a, b, pc
+
+        def ellipse_radius(c_world, r, across):
+            """Half-width across direction ``across`` (V, n, 2 unit) of the ellipse that a
+            sphere (n, 3) of radius r (n,) projects to; (V, n)."""
+            a, b, pc = ellipse_axes(c_world, r)
+            z = pc[..., 2]
             # radial direction in the image: from the principal point toward the centre
             radial = pc[..., :2] / jnp.maximum(z, _EPS)[..., None]
             rn = jnp.sum(radial * radial, -1, keepdims=True)
@@ -188,9 +195,8 @@ class Rasterizer:
             uv, depth = project(cams, c, self.near)  # (ns, V, 2)
             rad = jnp.asarray(self.sph_radius, dtype)
             # area-preserving circle of the projected ellipse: sqrt(a b)
-            r_a, _ = ellipse_radius(c, rad, jnp.zeros((1, 1, 2), dtype).at[..., 0].set(1.0))
-            r_b, _ = ellipse_radius(c, rad, jnp.zeros((1, 1, 2), dtype).at[..., 1].set(1.0))
-            r = jnp.sqrt(r_a * r_b)
+            a, b, _ = ellipse_axes(c, rad)
+            r = jnp.sqrt(a * b)
             out["sph"] = jnp.concatenate([jnp.moveaxis(uv, 1, 0), r[..., None]], -1)
             out["sph_visible"] = depth.T > self.near + rad
         if self.nbox:
