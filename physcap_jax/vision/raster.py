@@ -88,9 +88,17 @@ class Rasterizer:
     Build once; calls with the same shapes reuse the compiled function (the cameras are
     traced, only their image size and number of views are static).
 
+    The per-pixel stage is a ``lax.scan`` over the primitives of each kind (one compiled
+    step per kind: compile time and the gradient graph stay small) and batches larger
+    than ``chunk`` poses run as ``lax.map`` over chunks (the scan's carry stays in cache);
+    docs/vision_core.md has the measurements behind these choices.
+
     Args:
         body: the body model (its capsules, boxes and spheres).
         near: primitives with a point at camera depth <= near are not drawn (m).
+        unroll: ``lax.scan`` unroll of the primitive loop (True: fully unrolled, ~10-50 %
+            faster forward at large batches, several times the compile time).
+        chunk: poses per ``lax.map`` chunk (0: one vmap over the whole batch).
     """
 
     def __init__(self, body: BodyModel, near: float = DEFAULT_NEAR, unroll: int | bool = 1,
