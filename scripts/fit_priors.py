@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=None, help="first N frames per clip")
     ap.add_argument("--fps", type=float, default=30.0,
                     help="common rate of the exemplar pairs (default: %(default)s)")
+    ap.add_argument("--k", type=int, default=8, help="neighbours in the held-out check")
     args = ap.parse_args(argv)
     acts = dict(a.split("=", 1) for a in args.activity) if args.activity else DEFAULT
     os.makedirs(args.out, exist_ok=True)
@@ -79,20 +80,22 @@ def main(argv=None) -> int:
     save_database(os.path.join(args.out, "exemplars.npz"), db)
     print(f"exemplars: {db.size} pairs, sigma {float(db.sigma):.3f} -> {args.out}")
     # held-out check: the second half of each clip, its next joint angles predicted by
-    # kernel regression (eq. 4.4, k = 8) from a database of the other clips plus the clip's
+    # kernel regression (eq. 4.4, k = --k) from a database of the other clips plus the clip's
     # first half, against holding the current pose (q_{t+1} = q_t)
-    print(f"{'held-out 2nd half of':34s} {'pred rad':>9s} {'hold rad':>9s}  (mean |q_t+1 - .| "
-          "over joint angles)")
+    print(f"{'held-out 2nd half of':34s} {'pred rad':>9s} {'delta rad':>9s} {'hold rad':>9s}  "
+          "(mean |q_t+1 - .| over joint angles)")
     for i, res in enumerate(motions):
         h = res.q.shape[0] // 2
         train = [m for j, m in enumerate(motions) if j != i] + [(res.q[:h], res.qdot[:h])]
         others = build_database(train)
         q = jnp.asarray(res.q[h:-1], jnp.float32)
         qd = jnp.asarray(res.qdot[h:-1], jnp.float32)
-        pred = np.asarray(predict(others, q, qd, k=8))
+        pred = np.asarray(predict(others, q, qd, k=args.k))
         e_pred = np.mean(np.abs(pred[:, 6:] - res.q[h + 1:, 6:]))
+        pred_d = np.asarray(predict(others, q, qd, k=args.k, delta=True))
+        e_delta = np.mean(np.abs(pred_d[:, 6:] - res.q[h + 1:, 6:]))
         e_hold = np.mean(np.abs(res.q[h:-1, 6:] - res.q[h + 1:, 6:]))
-        print(f"{res.info.get('source', str(i)):34s} {e_pred:9.4f} {e_hold:9.4f}")
+        print(f"{res.info.get('source', str(i)):34s} {e_pred:9.4f} {e_delta:9.4f} {e_hold:9.4f}")
     return 0
 
 

@@ -67,7 +67,7 @@ def test_query_equals_naive_loop(db_and_clips):
     db, clips = db_and_clips
     pose = np.concatenate([_naive_features(q[:-1], qd[:-1])[0] for q, qd in clips])
     vel = np.concatenate([_naive_features(q[:-1], qd[:-1])[1] for q, qd in clips])
-    reg = 1e-3
+    reg = 0.1
     cp = np.cov(pose, rowvar=False)
     cp += reg * np.trace(cp) / cp.shape[0] * np.eye(cp.shape[0])
     cv = np.cov(vel, rowvar=False)
@@ -126,6 +126,14 @@ def test_training_frame_finds_itself_and_predicts_its_successor(db_and_clips):
     assert int(idx[0, 0]) == n_before + t and float(dist[0, 0]) < 1e-2
     pred = np.asarray(predict(db, f32(q[t:t + 1]), f32(qd[t:t + 1]), k=1))[0]
     np.testing.assert_allclose(pred, q[t + 1], atol=1e-4)
+    # delta mode: the neighbour's change added to the query's pose
+    off = q[t:t + 1].copy()
+    off[:, 8] += 0.01
+    pd = np.asarray(predict(db, f32(off), f32(qd[t:t + 1]), k=1, delta=True))[0]
+    idx1, _, _ = query(db, f32(off), f32(qd[t:t + 1]), k=1)
+    j = int(idx1[0, 0])
+    want = off[0, 4:] + np.asarray(db.out)[j, 4:] - np.asarray(db.cur)[j]
+    np.testing.assert_allclose(pd[4:], want, atol=1e-4)
 
 
 def test_sampling_reproduces_neighbours_successors(db_and_clips):

@@ -13,7 +13,7 @@ invariance to global position and heading the corresponding DOFs are removed
   `successor_to_world` maps them back to a query's world frame.
 
 Similarity (eq. 4.5): d = w d_M(q, q*) + (1 - w) d_M(qdot, qdot*), w = 0.9, with Mahalanobis
-distances whose covariances are the (slightly regularised) covariances of the database's
+distances whose covariances are the (ridge-regularised, `reg`) covariances of the database's
 pose and velocity features; d_M(x, y) = |L^-1 (x - y)| with L the Cholesky factor, so the
 database stores whitened features. Kernel: Gaussian K(d) = exp(-d^2 / (2 sigma^2)); sigma
 defaults to the median distance of a database sample to its nearest other exemplar
@@ -113,6 +113,7 @@ class ExemplarDB(eqx.Module):
         zp, zv: (N, Dp), (N, Dv) whitened pose / velocity features L^-1 (x - mean).
         zp_sq, zv_sq: (N,) their squared norms.
         out: (N, ndof) local successors q_{t+1}.
+        cur: (N, ndof - 4) the exemplars' own q_t[4:] (for delta predictions).
         mean_p, mean_v: feature means; chol_p, chol_v: Cholesky factors of the covariances.
         w: pose weight (0.9); sigma: kernel width.
     """
@@ -122,6 +123,7 @@ class ExemplarDB(eqx.Module):
     zp_sq: jnp.ndarray
     zv_sq: jnp.ndarray
     out: jnp.ndarray
+    cur: jnp.ndarray
     mean_p: jnp.ndarray
     mean_v: jnp.ndarray
     chol_p: jnp.ndarray
@@ -152,7 +154,7 @@ def _cholesky(x: np.ndarray, reg: float) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.linalg.cholesky(cov)
 
 
-def build_database(clips, w: float = W_POSE, sigma: float | None = None, reg: float = 1e-3,
+def build_database(clips, w: float = W_POSE, sigma: float | None = None, reg: float = 0.1,
                    seed: int = 0) -> ExemplarDB:
     """Exemplar database from training clips.
 
@@ -163,7 +165,9 @@ def build_database(clips, w: float = W_POSE, sigma: float | None = None, reg: fl
         w: pose-term weight of eq. 4.5 (thesis 0.9).
         sigma: Gaussian kernel width; None: median nearest-other-exemplar distance of up to
             500 random exemplars.
-        reg: covariance ridge, relative to the mean feature variance.
+        reg: covariance ridge, relative to the mean feature variance. Full-covariance
+            whitening amplifies near-constant directions (noise); 0.1 halves the held-out
+            one-step error of 1e-3 on the walks (docs/mocap_retarget.md).
 
     Returns:
         The database (float32).
@@ -195,13 +199,15 @@ def build_database(clips, w: float = W_POSE, sigma: float | None = None, reg: fl
         raise ValueError("build_database: need at least 2 exemplars")
     if not (0.0 <= w <= 1.0):
         raise ValueError(f"build_database: w must be in [0, 1], got {w}")
+    cur = pose.copy()
     mp, lp = _cholesky(pose, reg)
     mv, lv = _cholesky(vel, reg)
     zp = np.linalg.solve(lp, (pose - mp).T).T
     zv = np.linalg.solve(lv, (vel - mv).T).T
     f = lambda x: jnp.asarray(x, jnp.float32)
     db = ExemplarDB(zp=f(zp), zv=f(zv), zp_sq=f(np.sum(zp ** 2, 1)),
-                    zv_sq=f(np.sum(zv ** 2, 1)), out=f(out), mean_p=f(mp), mean_v=f(mv),
+                    zv_sq=f(np.sum(zv ** 2, 1)), out=f(out), cur=f(cur), mean_p=f(mp),
+                    mean_v=f(mv),
                     chol_p=f(lp), chol_v=f(lv), w=f(w), sigma=f(1.0))
     if sigma is None:
         rng = np.random.default_rng(seed)
@@ -268,11 +274,20 @@ def query(db: ExemplarDB, q, qdot, k: int = 8, chunk: int = 8192):
     return idx, dist, wgt / jnp.sum(wgt, 1, keepdims=True)
 
 
-def predict(db: ExemplarDB, q, qdot, k: int = 8, chunk: int = 8192, world: bool = True):
+def predict(db: ExemplarDB, q, qdot, k: int = 8, chunk: int = 8192, world: bool = True,
+            delta: bool = False):
     """Kernel regression q_d (eq. 4.4) for a batch (P, ndof): weighted mean of the
-    neighbours' successors, in the queries' world frames (or local with world=False)."""
+    neighbours' successors, in the queries' world frames (or local with world=False).
+
+    delta=True (an extension, not the thesis) averages the neighbours' changes
+    q*_{t+1}[4:] - q*_t[4:] and adds them to the query's own q[4:], which keeps the query's
+    pose offset from the exemplars instead of snapping to their poses.
+    """
     idx, _, wgt = query(db, q, qdot, k, chunk)
     local = jnp.einsum("pk,pkd->pd", wgt, db.out[idx])
+    if delta:
+        step = jnp.einsum("pk,pkd->pd", wgt, db.out[idx][..., 4:] - db.cur[idx])
+        local = local.at[..., 4:].set(jnp.asarray(q)[..., 4:] + step)
     return successor_to_world(local, q) if world else local
 
 
@@ -286,13 +301,13 @@ def sample(db: ExemplarDB, key, q, qdot, k: int = 8, chunk: int = 8192, world: b
     return (successor_to_world(local, q) if world else local), pick
 
 
-_KEYS = ("zp", "zv", "zp_sq", "zv_sq", "out", "mean_p", "mean_v", "chol_p", "chol_v", "w",
+_KEYS = ("zp", "zv", "zp_sq", "zv_sq", "out", "cur", "mean_p", "mean_v", "chol_p", "chol_v", "w",
          "sigma")
 
 
 def save_database(path: str | os.PathLike, db: ExemplarDB) -> Path:
     """Writes the database to an .npz atomically."""
-    arrays = {"format": np.str_("physcap-exemplars/1")}
+    arrays = {"format": np.str_("physcap-exemplars/2")}
     arrays.update({k: np.asarray(getattr(db, k)) for k in _KEYS})
     with atomic_open(path, "wb") as fh:
         np.savez(fh, **arrays)
@@ -312,6 +327,6 @@ def load_database(path: str | os.PathLike) -> ExemplarDB:
         for k in ("format",) + _KEYS:
             if k not in z.files:
                 raise ValueError(f"{p}: {k}: missing key")
-        if str(z["format"]) != "physcap-exemplars/1":
-            raise ValueError(f"{p}: format: expected physcap-exemplars/1")
+        if str(z["format"]) != "physcap-exemplars/2":
+            raise ValueError(f"{p}: format: expected physcap-exemplars/2")
         return ExemplarDB(**{k: jnp.asarray(z[k]) for k in _KEYS})
