@@ -225,3 +225,19 @@ def test_round_trip_vondrak13():
                             rotations=mats, rot_weight=np.ones(body.nbody))
     assert res.marker_error.max() < 1e-3
     assert np.abs(res.q[:, 3:] - q[:, 3:]).max() < 0.02
+
+
+def test_resample_halves_the_rate(synthetic):
+    body, q, _, markers, _ = synthetic
+    pos, quat, joints = R._states(body, q)
+    res = R.RetargetResult(body, 30.0, q, R.pose_velocity(q, 30.0), joints, markers, pos, quat,
+                           pos[:, 0], np.zeros(pos.shape[:2], bool), np.ones((body.nbody, 3)))
+    half = R.resample(res, 15.0)
+    np.testing.assert_allclose(half.q, q[::2], atol=1e-12)
+    np.testing.assert_allclose(half.joints, joints[::2], atol=1e-9)
+    np.testing.assert_allclose(half.target, markers[::2], atol=1e-12)
+    assert half.fps == 15.0 and half.qdot.shape == half.q.shape
+    mid = R.resample(res, 60.0)  # in-between frames: linear in q
+    np.testing.assert_allclose(mid.q[1], 0.5 * (q[0] + q[1]), atol=1e-12)
+    with pytest.raises(ValueError):
+        R.resample(res, 0.0)
