@@ -177,6 +177,11 @@ def main(argv: list[str] | None = None) -> int:
         ``--help`` raise SystemExit (status 2 and 0).
     """
     args = _parser().parse_args(argv)
+    # one CPU device per core, so batched rollouts can use them all (sim.parallel); must
+    # happen before JAX starts, which the commands' lazy imports allow
+    from physcap_jax.sim.parallel import use_cpu_cores
+
+    use_cpu_cores(getattr(args, "cpu_devices", None), quiet=True)
     commands = {"simulate": _simulate, "demo": _demo, "bench": _bench}
     handler = getattr(args, "handler", None) or commands[args.command]
     try:

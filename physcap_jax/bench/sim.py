@@ -182,6 +182,15 @@ def _batched_fn(nsteps: int, method: str):
     raise ValueError(f"unknown method {method!r}")
 
 
+def _devices_used(method: str, batch: int) -> int:
+    """Devices a method's rollout runs on (step_batch splits worlds over local devices)."""
+    if not method.startswith("step_batch"):
+        return 1
+    from physcap_jax.sim.step import _pick_devices
+
+    return max(1, len(_pick_devices("auto", batch, _method_size(method))))
+
+
 def _method_size(method: str) -> int | None:
     """N of "name(batch_size=N)" / "name(chunk=N)"; None without a size."""
     if "=" not in method:
@@ -308,6 +317,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
                     "unit": "steps", "compile_s": compile_s, "peak_rss_mb": peak_rss_mb(),
                     "reference": None, "reference_per_s": None, "ratio": None,
                     "method": method, "steps": steps, "nonfinite_worlds": bad,
+                    "devices": _devices_used(method, batch),
                 })
                 if batch == COMPARE_BATCH:
                     compare.setdefault(method, []).append(per_s)
@@ -328,6 +338,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
                 "compile_s": res["compile_s"], "peak_rss_mb": res["peak_rss_mb"],
                 "reference": None, "reference_per_s": None, "ratio": None,
                 "method": method or res.get("method"), "steps": None, "nonfinite_worlds": None,
+                "devices": 1,
             })
 
     def ref(row, key):
@@ -395,6 +406,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip MuJoCo C / MJX on humanoid_floorall.xml (references null)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the per-world perturbations (default: %(default)s)")
+    parser.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                        help="JAX CPU devices to split batched rollouts over (default: one "
+                             "per core; sim.parallel.use_cpu_cores)")
 
 
 def run_from_args(args) -> tuple[list[dict], str]:

@@ -145,13 +145,80 @@ def batch_axes(model: Model, batched=()):
 
 
 def rollout_batch(model: Model, states: State, ctrl: Control, nsteps: int, model_axes=None,
-                  ctrl_axes=None, chunk: int | None = None, collect: bool = False):
+                  ctrl_axes=None, chunk: int | None = None, collect: bool = False,
+                  devices="auto"):
     """`nsteps` steps of a batch of worlds, optionally in chunks of `chunk` worlds (each
-    chunk runs its whole rollout while its working set stays in cache).
+    chunk runs its whole rollout while its working set stays in cache), split over
+    devices.
+
+    devices: "auto" (every local device when there are several and the batch divides
+        evenly into chunks on each; see `physcap_jax.sim.parallel.use_cpu_cores` for
+        several CPU devices), None (one device), or a sequence of devices. The worlds are
+        split with `jax.shard_map`; each device runs its share in chunks.
 
     Returns (final states, infos (T, B, ...)) if collect else (final states, nonfinite
     flags (T, B)).
     """
+    nb = jax.tree_util.tree_leaves(states)[0].shape[0]
+    devs = _pick_devices(devices, nb, chunk)
+    if len(devs) > 1:
+        return _rollout_sharded(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk,
+                                collect, devs)
+    return _rollout_local(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, collect)
+
+
+def _pick_devices(devices, nb, chunk):
+    if devices is None:
+        return []
+    if isinstance(devices, str):
+        if devices != "auto":
+            raise ValueError(f"devices must be 'auto', None or a list, got {devices!r}")
+        devs = jax.local_devices()
+        per = chunk or 1
+        if len(devs) < 2 or nb % (len(devs) * per):
+            return []
+        return devs
+    devs = list(devices)
+    if nb % len(devs) or (chunk and (nb // len(devs)) % chunk):
+        raise ValueError(f"batch {nb} does not split into {len(devs)} devices"
+                         + (f" x chunks of {chunk}" if chunk else ""))
+    return devs
+
+
+def _specs(tree, axes, spec_batched):
+    from jax.sharding import PartitionSpec as P
+
+    if axes is None:
+        return jax.tree_util.tree_map(lambda _: P(), tree)
+    if axes == 0:
+        return jax.tree_util.tree_map(lambda _: spec_batched, tree)
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    ax = treedef.flatten_up_to(axes)
+    return jax.tree_util.tree_unflatten(
+        treedef, [P() if a is None else spec_batched for a in ax])
+
+
+def _rollout_sharded(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, collect,
+                     devs):
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(np.asarray(devs), ("worlds",))
+    w = P("worlds")
+    in_specs = (_specs(model, model_axes, w), _specs(states, 0, w), _specs(ctrl, ctrl_axes, w))
+
+    def local(m, s, c):
+        return _rollout_local(m, s, c, nsteps, model_axes, ctrl_axes, chunk, collect)
+
+    out_shape = jax.eval_shape(local, model, states, ctrl)
+    out_specs = (_specs(out_shape[0], 0, w), jax.tree_util.tree_map(
+        lambda _: P(None, "worlds"), out_shape[1]))
+    f = jax.shard_map(local, mesh=mesh, in_specs=in_specs, out_specs=out_specs,
+                      check_vma=False)
+    return f(model, states, ctrl)
+
+
+def _rollout_local(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, collect):
     def run(m, s, c):
         def body(st, _):
             st2, info = step_batch(m, st, c, model_axes, ctrl_axes)
@@ -165,19 +232,10 @@ def rollout_batch(model: Model, states: State, ctrl: Control, nsteps: int, model
         raise ValueError(f"batch {nb} is not a multiple of chunk {chunk}")
     k = nb // chunk
 
-    def split(tree, axes):
-        if axes is None:
-            return None, tree
-        return jax.tree_util.tree_map(
-            lambda x, a: None if a is None else x.reshape((k, chunk) + x.shape[1:]), tree, axes,
-            is_leaf=lambda x: x is None), tree
-
     sp = lambda x: x.reshape((k, chunk) + x.shape[1:])
     s_chunks = jax.tree_util.tree_map(sp, states)
-    m_b = jax.tree_util.tree_map(lambda a: a is not None, model_axes) if model_axes else None
     m_chunks = _split_axes(model, model_axes, k, chunk)
     c_chunks = _split_axes(ctrl, ctrl_axes, k, chunk)
-    del split, m_b
 
     def one(args):
         mc, sc, cc = args
