@@ -169,3 +169,18 @@ def safe_normalize(x, fallback, axis=-1, eps=1e-12):
     ok = sq > eps
     inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
     return jnp.where(ok, x * inv, fallback)
+
+
+def quat_to_mat_np(q) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of wxyz quaternions (..., 4), numpy float64 (host-side
+    work: I/O, rendering, ray casting). Quaternions are normalised first (zero stays
+    zero-safe)."""
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    q = q / np.where(n > 0, n, 1.0)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)

@@ -14,20 +14,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from physcap_jax.math.rotations import quat_to_mat_np as _quat_to_mat_np
 from physcap_jax.mocap.skeleton import Clip
 
 __all__ = ["body_clip", "body_from_offsets", "clip_body_states", "infer_height",
            "joint_positions", "motion_body", "part_scales_from_offsets"]
 
 
-def _quat_to_mat_np(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    r = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                  2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                  2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
-    return r.reshape(q.shape[:-1] + (3, 3))
 
 
 def _mat_to_quat_np(m: np.ndarray) -> np.ndarray:

@@ -73,6 +73,7 @@ from physcap_jax.body.models import (
     BodyModel,
     get_body_model,
 )
+from physcap_jax.math.rotations import quat_to_mat_np
 
 __all__ = [
     "RetargetResult", "Retargeter", "estimate_height", "bone_lengths", "retarget_clip",
@@ -502,14 +503,6 @@ class Retargeter:
         return pos, mat_to_quat_np(mats)
 
 
-def quat_to_mat_np(q) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of unit wxyz quaternions (..., 4), numpy."""
-    q = np.asarray(q, float)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    r = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                  2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                  2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
-    return r.reshape(q.shape[:-1] + (3, 3))
 
 
 def mat_to_quat_np(m) -> np.ndarray:

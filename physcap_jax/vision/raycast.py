@@ -18,19 +18,11 @@ from __future__ import annotations
 import numpy as np
 
 from physcap_jax.body.models import BOX, CAPSULE, SPHERE, BodyModel
+from physcap_jax.math.rotations import quat_to_mat_np as _quat_to_mat
 
 __all__ = ["exact_depth", "exact_silhouettes", "pixel_rays", "world_geoms"]
 
 
-def _quat_to_mat(q) -> np.ndarray:
-    """(..., 4) wxyz -> (..., 3, 3), numpy."""
-    q = np.asarray(q, float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    m = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                  2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                  2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
-    return m.reshape(q.shape[:-1] + (3, 3))
 
 
 def world_geoms(body: BodyModel, xpos, xquat) -> list:

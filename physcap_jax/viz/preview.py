@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from physcap_jax.io.atomic import atomic_path
+from physcap_jax.math.rotations import quat_to_mat_np
 from physcap_jax.sim.scene import Environment, FreeObject
 
 __all__ = [
@@ -71,23 +72,8 @@ _MAX_PX = 1e5  # clamp projected coordinates so that int32 drawing cannot overfl
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices of (w, x, y, z) quaternions (normalised first).
-
-    Args:
-        q: (..., 4).
-
-    Returns:
-        (..., 3, 3).
-    """
-    q = np.asarray(q, dtype=np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    q = q / np.where(n > 0, n, 1.0)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    """Rotation matrices (..., 3, 3) of (w, x, y, z) quaternions (normalised first)."""
+    return quat_to_mat_np(q)
 
 
 def _intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:

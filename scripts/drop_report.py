@@ -1,0 +1,88 @@
+"""Accuracy figures of the physics core on vondrak18 (the README's "Measured accuracy"):
+
+- a 5 s passive drop from 0.3 m with a sideways and a spinning velocity: joint-anchor gaps
+  (RMS and worst), hinge/saddle axis errors, joint-limit overshoot, largest impact speed;
+- a 2 s stand with hold motors: penetration of the supporting contacts into the ground.
+
+Usage::
+
+    python scripts/drop_report.py [--sweeps 20] [--box-contacts 4] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sweeps", type=int, default=20, help="PGS sweeps (default: 20)")
+    p.add_argument("--box-contacts", type=int, default=4,
+                   help="contact rows per box: its deepest corners (default: 4)")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    a = p.parse_args()
+
+    import jax
+    import jax.numpy as jnp
+
+    from physcap_jax.body.models import get_body_model
+    from physcap_jax.sim.diagnostics import axis_errors, joint_gaps
+    from physcap_jax.sim.model import (
+        SolverOptions,
+        State,
+        build_model,
+        hold_control,
+        initial_state,
+        joint_angles,
+        passive_control,
+        stand_on_ground,
+    )
+    from physcap_jax.sim.step import rollout
+
+    opt = SolverOptions(nsweeps=a.sweeps, box_contacts=a.box_contacts)
+    body = get_body_model("vondrak18")
+    model, info = build_model(body, options=opt)
+    s = initial_state(model, info)
+    s = State(s.xpos.at[:, 2].add(0.3), s.xquat, s.vel.at[:, 1].add(0.3),
+              s.angvel.at[:, 0].add(0.5), s.time, s.lam)
+    ctrl = passive_control(model)
+    sf, (traj, inf) = jax.jit(lambda s: rollout(model, s, ctrl, 600))(s)
+    gaps = jax.vmap(lambda x, q: joint_gaps(model, x, q))(traj.xpos, traj.xquat)
+    ax = jax.vmap(lambda q: axis_errors(model, q))(traj.xquat)
+    ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, sf.lam)))(
+        traj.xpos, traj.xquat)
+    lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
+    ov = jnp.maximum(jnp.maximum(lo - ang, ang - hi), 0)
+    hs = [j for j, t in enumerate(model.topo.jnt_type) if t != "ball"]
+    deg = 180 / jnp.pi
+
+    q = stand_on_ground(model, info)
+    s0 = initial_state(model, info, q)
+    hold = hold_control(model, joint_angles(model, s0))
+    _, (_, sinf) = jax.jit(lambda s: rollout(model, s, hold, 240))(s0)
+    pressed = sinf.contact_force[-120:] > 0
+    depth = jnp.where(pressed, -sinf.contact_point[-120:, :, 2], 0.0)
+    out = {
+        "sweeps": a.sweeps, "box_contacts": a.box_contacts,
+        "drop_gap_rms_mm": 1e3 * float(jnp.sqrt(jnp.mean(gaps ** 2))),
+        "drop_gap_worst_mm": 1e3 * float(gaps.max()),
+        "drop_axis_rms_deg": float(deg * jnp.sqrt(jnp.mean(ax[:, hs] ** 2))),
+        "drop_axis_worst_deg": float(deg * ax.max()),
+        "drop_limit_rms_deg": float(deg * jnp.sqrt(jnp.mean(ov ** 2))),
+        "drop_limit_worst_deg": float(deg * ov.max()),
+        "drop_steps_limit_over_1deg": int(jnp.sum(ov.max(1) > jnp.pi / 180)),
+        "drop_impact_max_m_s": float(inf.impact_speed.max()),
+        "drop_nonfinite": bool(inf.nonfinite.any()),
+        "stand_penetration_mean_mm": 1e3 * float(depth.sum() / jnp.maximum(pressed.sum(), 1)),
+        "stand_penetration_max_mm": 1e3 * float(depth.max()),
+    }
+    if a.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:28s} {v:.3g}" if isinstance(v, float) else f"{k:28s} {v}")
+
+
+if __name__ == "__main__":
+    main()
