@@ -6,7 +6,8 @@
 
 Usage::
 
-    python scripts/drop_report.py [--sweeps 20] [--box-contacts 4] [--json]
+    python scripts/drop_report.py [--sweeps 20] [--box-contacts 4] [--omega 1] [--warm 0.8]
+                                  [--json]
 """
 
 from __future__ import annotations
@@ -20,6 +21,10 @@ def main() -> None:
     p.add_argument("--sweeps", type=int, default=20, help="PGS sweeps (default: 20)")
     p.add_argument("--box-contacts", type=int, default=4,
                    help="contact rows per box: its deepest corners (default: 4)")
+    p.add_argument("--omega", type=float, default=1.0,
+                   help="PGS over-relaxation (default: 1.0)")
+    p.add_argument("--warm", type=float, default=0.8,
+                   help="warm-start fraction of last step's impulses (default: 0.8)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     a = p.parse_args()
 
@@ -40,7 +45,8 @@ def main() -> None:
     )
     from physcap_jax.sim.step import rollout
 
-    opt = SolverOptions(nsweeps=a.sweeps, box_contacts=a.box_contacts)
+    opt = SolverOptions(nsweeps=a.sweeps, box_contacts=a.box_contacts, omega=a.omega,
+                        warm_factor=a.warm)
     body = get_body_model("vondrak18")
     model, info = build_model(body, options=opt)
     s = initial_state(model, info)
@@ -64,7 +70,8 @@ def main() -> None:
     pressed = sinf.contact_force[-120:] > 0
     depth = jnp.where(pressed, -sinf.contact_point[-120:, :, 2], 0.0)
     out = {
-        "sweeps": a.sweeps, "box_contacts": a.box_contacts,
+        "sweeps": a.sweeps, "box_contacts": a.box_contacts, "omega": a.omega,
+        "warm": a.warm,
         "drop_gap_rms_mm": 1e3 * float(jnp.sqrt(jnp.mean(gaps ** 2))),
         "drop_gap_worst_mm": 1e3 * float(gaps.max()),
         "drop_axis_rms_deg": float(deg * jnp.sqrt(jnp.mean(ax[:, hs] ** 2))),
