@@ -194,3 +194,15 @@ def test_demo_quick(tmp_path):
     assert (out / "preview.mp4").is_file() and (out / "scene.yaml").is_file()
     # pushed towards +y, motors off: it has fallen sideways towards the stairs
     assert m["com"][-1, 1] > 0.3 and m["com"][-1, 2] < 0.8
+
+
+def test_python_dash_m_is_the_physcap_command():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "physcap_jax", "--help"], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and "usage: physcap" in out.stdout
+    bad = subprocess.run([sys.executable, "-m", "physcap_jax", "simulate", "missing.yaml"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "missing.yaml" in bad.stderr

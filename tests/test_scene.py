@@ -87,6 +87,15 @@ def test_defaults_filled():
     assert s.n_steps == 600
 
 
+@pytest.mark.parametrize("dt,duration,steps", [
+    (0.0083333, 5.0, 600),  # SPEC's rounded 1/120 s: 600.0024 steps -> 600
+    (1 / 120, 5.0, 600), (0.01, 1.0, 100), (0.01, 1.005, 101), (0.03, 1.0, 34),
+    (0.05, 0.01, 1)])
+def test_step_count_rounds_only_within_a_hundredth_of_a_step(dt, duration, steps):
+    s = parse_scene({"dt": dt, "duration": duration}, "steps.yaml")
+    assert s.n_steps == steps
+
+
 def test_item_defaults():
     s = parse_scene({
         "environment": {"boxes": [{"size": [1, 1, 1]}]},

@@ -263,9 +263,14 @@ class Scene:
 
     @property
     def n_steps(self) -> int:
-        """Number of simulation steps covering ``duration`` (at least 1)."""
-        # The epsilon keeps e.g. 5.0 / (1/120) from rounding up to 601.
-        return max(1, int(math.ceil(self.duration / self.dt - 1e-9)))
+        """Number of simulation steps covering ``duration`` (at least 1).
+
+        A duration within 1 % of a step of a whole number of steps gets that number, so a
+        rounded dt such as SPEC's 0.0083333 s gives 600 steps for 5 s (not 601)."""
+        n = self.duration / self.dt
+        if abs(n - round(n)) < 0.01:
+            return max(1, int(round(n)))
+        return max(1, int(math.ceil(n)))
 
     def to_dict(self) -> dict[str, Any]:
         """Returns a plain dict in the scene-file format (without ``source``)."""
