@@ -25,13 +25,15 @@ Methods (the row's ``method`` key):
   solver (every row update one vector operation over the worlds), optionally run in
   chunks of 64 worlds.
 
-Batch 1 measures vmap; batch 64 vmap and step_batch; batch 1024 vmap, lax.map(256) and
-step_batch(chunk=64); larger batches use whichever was fastest at 1024. What we found on
-this project's 2-core VM (jax 0.10.2, motor_stand, a loaded machine, so +-30 %): at batch
-1024 a full vmap ran 1.9-2.0k steps/s, lax.map chunks of vmapped worlds 1.9k (64), 2.7k
-(128), 3.2-3.5k (256), 3.8k (512) (chunks whose working set fits the cache win), and
-step_batch 2.9k unchunked, 2.8k in chunks of 128 and 4.5k in chunks of 64 (about its
-batch-64 rate, 4.8k): chunked step_batch is the fastest.
+Batch 1 measures vmap; batch 64 vmap, step_batch and step_batch(chunk=16); batch 1024
+vmap, lax.map(256), step_batch(chunk=64) and step_batch(chunk=16); larger batches use
+whichever was fastest at 1024. step_batch splits the worlds over all local devices (the
+`physcap` command makes one CPU device per core; the row's ``devices``). What we found on
+this project's 2-core VM (jax 0.10.2, motor_stand, idle, 2 CPU devices): at batch 1024
+rollout_batch in chunks of 8 / 16 / 32 / 64 / 128 / 256 worlds ran 9-11k / 18.5k /
+17-18k / 15.7k / 14.7k / 15.3k steps/s (chunks of 16 fill a few vector registers per row
+update and stay in cache); vmap and lax.map are 3-4x slower (the batch-first layout
+makes every row update a small strided operation).
 
 References (same run, ``ratio = per_s / reference_per_s``), measured on MuJoCo's
 ``humanoid_floorall.xml`` (the closest MuJoCo analogue: every body geom collides with the
@@ -66,6 +68,7 @@ DEFAULT_BATCHES = (1, 64, 1024, 4096)
 DEFAULT_STEPS = 10
 MAP_BATCH = 256  # lax.map chunk of vmapped worlds (see the module docstring)
 STEP_BATCH_CHUNK = 64  # rollout_batch chunk of batch-last worlds
+SMALL_CHUNK = 16  # a chunk of 16 worlds (two AVX-512 / four AVX2 vectors) runs fastest now
 COMPARE_BATCH = 1024  # batch at which vmap and lax.map are compared
 PEER_BATCH = 1024
 FALL_HEIGHT = 0.3  # m
@@ -203,10 +206,11 @@ def _methods(batch: int, best_large: str | None) -> list[str]:
     if batch == 1:
         return ["vmap"]
     if batch < COMPARE_BATCH:
-        return ["vmap", "step_batch"]
+        small = [f"step_batch(chunk={SMALL_CHUNK})"] if batch % SMALL_CHUNK == 0 else []
+        return ["vmap", "step_batch"] + small
     if batch == COMPARE_BATCH:
         return ["vmap", f"lax.map(batch_size={MAP_BATCH})",
-                f"step_batch(chunk={STEP_BATCH_CHUNK})"]
+                f"step_batch(chunk={STEP_BATCH_CHUNK})", f"step_batch(chunk={SMALL_CHUNK})"]
     method = best_large or f"step_batch(chunk={STEP_BATCH_CHUNK})"
     size = _method_size(method)
     if method.startswith("step_batch") and size and batch % size:
