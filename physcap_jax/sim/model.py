@@ -43,6 +43,8 @@ class Topology:
     # `keep` deepest of a box's corners, chosen each step)
     cp_body: tuple
     cp_groups: tuple  # per geom: (candidate indices tuple, keep)
+    # self-collision: capsule pairs of non-adjacent character parts, one contact each
+    self_pairs: tuple
     nplane: int
     nbox: int
     # row layout
@@ -76,6 +78,11 @@ class Topology:
     def slot_body(self) -> tuple:
         """Body of every contact slot (one slot = one contact with 3 rows)."""
         return tuple(self.cp_body[g[0][0]] for g in self.cp_groups for _ in range(g[1]))
+
+    @property
+    def nself(self) -> int:
+        """Self-collision contacts (3 rows each, after the environment contacts)."""
+        return len(self.self_pairs)
 
     @property
     def ncp(self) -> int:
@@ -116,6 +123,9 @@ class Model(eqx.Module):
     jnt_axis_p: jax.Array  # (nj, 3) saddle: parent axis; hinge: axis (parent frame)
     jnt_axis_c: jax.Array  # (nj, 3) saddle: child axis; hinge: axis (child frame)
     dof_limits: jax.Array  # (nang, 2)
+    self_seg: jax.Array  # (npair, 2, 2, 3) capsule segment ends (part A, part B) in body frames
+    self_radius: jax.Array  # (npair, 2)
+    self_friction: jax.Array  # (npair,)
     cp_local: jax.Array  # (ncp, 3) candidate point in its body frame
     cp_radius: jax.Array  # (ncp,)
     cp_friction: jax.Array  # (ncp,)
@@ -211,6 +221,7 @@ class SolverOptions:
     gyroscopic: bool = True
     split_impulse: bool = False
     box_contacts: int = 4  # corners of a box that get contact rows (its deepest; 8 = all)
+    self_collision: bool = False  # capsule-capsule contacts between non-adjacent parts
     omega: float = 1.0
     warm_factor: float = 0.8
     joint_erp: float = 0.5
@@ -286,6 +297,49 @@ def _object_geom(obj):
         m = obj.mass
         inertia = (m * (y * y + z * z) / 12, m * (x * x + z * z) / 12, m * (x * x + y * y) / 12)
     return shape, size, inertia
+
+
+SELF_MIN_GAP = 0.01  # m: capsule pairs closer than this in the rest pose are not checked
+
+
+def _segment_distance_np(p1, q1, p2, q2):
+    """Distance between segments [p1, q1] and [p2, q2] (numpy, by dense sampling of one
+    segment and exact projection onto the other: build time only)."""
+    s = np.linspace(0.0, 1.0, 201)[:, None]
+    a = p1 + s * (q1 - p1)
+    d = q2 - p2
+    t = np.clip(((a - p2) @ d) / max(d @ d, 1e-12), 0.0, 1.0)[:, None]
+    return float(np.min(np.linalg.norm(a - (p2 + t * d), axis=1)))
+
+
+def _self_pairs(body, kin):
+    """Capsule pairs of parts that are not parent and child, apart by at least
+    SELF_MIN_GAP in the rest pose; their segment ends in the part frames and radii."""
+    caps = []
+    for i, p in enumerate(body.parts):
+        for g in p.geoms:
+            if g.type != CAPSULE:
+                continue
+            rot = np.asarray(quat_to_mat(jnp.asarray(g.quat, jnp.float32)), float)
+            ax = rot[:, 2] * g.size[1]
+            pos = np.asarray(g.pos, float)
+            caps.append((i, np.stack([pos + ax, pos - ax]), float(g.size[0]),
+                         np.asarray(p.com, float)))
+    pairs, segs, rads = [], [], []
+    for ia in range(len(caps)):
+        for ib in range(ia + 1, len(caps)):
+            a, sa, ra, ca = caps[ia]
+            b, sb, rb, cb = caps[ib]
+            if a == b or body.parts[a].parent == b or body.parts[b].parent == a:
+                continue
+            # rest pose: part frames are world-aligned, origins at the part CoMs
+            gap = _segment_distance_np(ca + sa[0], ca + sa[1], cb + sb[0], cb + sb[1]) - ra - rb
+            if gap < SELF_MIN_GAP:
+                continue
+            pairs.append((a, b))
+            segs.append(np.stack([sa, sb]))
+            rads.append((ra, rb))
+    return tuple(pairs), segs, rads
 
 
 def _colour_blocks(blocks, nbody):
@@ -499,11 +553,23 @@ def build_model(
         r += 3
     for b, rows in sorted(per_body.items()):
         blocks.append((b, world, rows, "contact"))
+    pairs, pair_seg, pair_rad = (_self_pairs(body, kin) if options.self_collision
+                                 and body is not None else ((), [], []))
+    for a, b in pairs:  # normal + two friction rows on two dynamic bodies
+        rows = [r, r + 1, r + 2]
+        for q in range(3):
+            row_bx.append(a)
+            row_by.append(b)
+            row_fr.append(-1 if q == 0 else r)
+            row_warm.append(1 if q == 0 else 0)
+        blocks.append((a, b, rows, "self"))
+        r += 3
     nrows = r
     colours = []
     # contacts first, joints last: the rows solved last in a sweep hold best, and a broken
     # joint or limit is worse than a contact that is a little soft
-    ordered = sorted(_colour_blocks(blocks, nbody), key=lambda c: c["kind"] != "contact")
+    order = {"contact": 0, "self": 1, "joint": 2}
+    ordered = sorted(_colour_blocks(blocks, nbody), key=lambda c: order[c["kind"]])
     for col in ordered:
         blks = col["blocks"]
         m = max(len(b[2]) for b in blks)
@@ -520,7 +586,7 @@ def build_model(
     topo = Topology(
         nbody=nbody, nchar=nchar, jnt_parent=tuple(jp), jnt_child=tuple(jc), jnt_type=tuple(jt),
         jnt_order=tuple(jo), jnt_dof_start=tuple(jds), jnt_ndof=tuple(jnd), nang=nang,
-        cp_body=tuple(cp_body), cp_groups=tuple(cp_groups),
+        cp_body=tuple(cp_body), cp_groups=tuple(cp_groups), self_pairs=tuple(pairs),
         nplane=len(planes), nbox=len(boxes), nrows=nrows, row_bx=tuple(row_bx),
         row_by=tuple(row_by), row_friction_of=tuple(row_fr), row_warm=tuple(row_warm),
         colours=tuple(colours), nsweeps=int(options.nsweeps), warmstart=bool(options.warmstart),
@@ -544,6 +610,8 @@ def build_model(
         jnt_anchor_p=arr(anc_p, (len(jc), 3)), jnt_anchor_c=arr(anc_c, (len(jc), 3)),
         jnt_axis_p=arr(ax_p, (len(jc), 3)), jnt_axis_c=arr(ax_c, (len(jc), 3)),
         dof_limits=arr(limits, (nang, 2)),
+        self_seg=arr(pair_seg, (len(pairs), 2, 2, 3)), self_radius=arr(pair_rad, (len(pairs), 2)),
+        self_friction=arr([body_friction] * len(pairs)),
         cp_local=arr(cp_local, (len(cp_body), 3)), cp_radius=arr(cp_radius),
         cp_friction=arr(cp_fric), cp_restitution=arr(cp_rest),
         plane_normal=arr([p[0] for p in planes], (len(planes), 3)),

@@ -211,6 +211,60 @@ def contact_rows(model, state, vel, angvel, mats):
     return jx, rhs, prhs, con, vn
 
 
+def closest_segment_points(p1, q1, p2, q2, eps=1e-9):
+    """Closest points of segments [p1, q1] and [p2, q2] (..., 3): returns (c1, c2).
+
+    The clamped two-parameter minimisation (Ericson, Real-Time Collision Detection 5.1.9),
+    branch-free so it vmaps; both segments must have non-zero length."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = jnp.sum(d1 * d1, -1)
+    e = jnp.sum(d2 * d2, -1)
+    f = jnp.sum(d2 * r, -1)
+    c = jnp.sum(d1 * r, -1)
+    b = jnp.sum(d1 * d2, -1)
+    den = a * e - b * b
+    s = jnp.where(den > eps * a * e, jnp.clip((b * f - c * e) / jnp.maximum(den, eps), 0, 1),
+                  0.0)
+    t = (b * s + f) / e
+    s = jnp.where(t < 0, jnp.clip(-c / a, 0, 1), jnp.where(t > 1, jnp.clip((b - c) / a, 0, 1),
+                                                          s))
+    t = jnp.clip(t, 0.0, 1.0)
+    return p1 + s[..., None] * d1, p2 + t[..., None] * d2
+
+
+def self_rows(model, state, vel, angvel, mats):
+    """Self-collision rows between capsules of non-adjacent parts (X = part A, Y = part B):
+    one contact per pair at the closest points of the two segments, a speculative normal
+    row and two friction rows bounded by mu lambda_n (the rows of 3.4.2-3.4.4 with a
+    second dynamic body). Returns jx, jy (npair, 3, 6), rhs, prhs (npair, 3), dist."""
+    t = model.topo
+    dt = model.dt
+    pa = np.asarray([p[0] for p in t.self_pairs], int)
+    pb = np.asarray([p[1] for p in t.self_pairs], int)
+    seg = model.self_seg
+    wa = state.xpos[pa][:, None] + jnp.einsum("nij,nkj->nki", mats[pa], seg[:, 0])
+    wb = state.xpos[pb][:, None] + jnp.einsum("nij,nkj->nki", mats[pb], seg[:, 1])
+    ca, cb = closest_segment_points(wa[:, 0], wa[:, 1], wb[:, 0], wb[:, 1])
+    diff = ca - cb
+    up = jnp.zeros_like(diff).at[:, 2].set(1.0)
+    n = safe_normalize(diff, up, eps=1e-9)  # from B towards A
+    ra, rb = model.self_radius[:, 0], model.self_radius[:, 1]
+    dist = jnp.sum(diff * n, -1) - ra - rb
+    xa = ca - ra[:, None] * n - state.xpos[pa]
+    xb = cb + rb[:, None] * n - state.xpos[pb]
+    vrel = (vel[pa] + jnp.cross(angvel[pa], xa)) - (vel[pb] + jnp.cross(angvel[pb], xb))
+    vt = vrel - jnp.sum(vrel * n, -1)[:, None] * n
+    t1a, _ = _orthonormal(n)
+    t1 = safe_normalize(vt, t1a, eps=1e-8)
+    t2 = jnp.cross(n, t1)
+    jx = jnp.stack([jnp.concatenate([d, jnp.cross(xa, d)], -1) for d in (n, t1, t2)], 1)
+    jy = jnp.stack([jnp.concatenate([-d, -jnp.cross(xb, d)], -1) for d in (n, t1, t2)], 1)
+    z = jnp.zeros_like(dist)
+    rhs = jnp.stack([jnp.where(dist > 0, -dist / dt, 0.0), z, z], 1)
+    prhs = jnp.stack([jnp.where(dist > 0, 0.0, -model.contact_erp / dt * dist), z, z], 1)
+    return jx, jy, rhs, prhs, dist
+
+
 def build_rows(model, state, vel, angvel, ctrl):
     """All rows of the current state in the flat layout of `model.topo`.
 
@@ -244,6 +298,22 @@ def build_rows(model, state, vel, angvel, ctrl):
     plo = jnp.concatenate([-big, zl, zl, jnp.zeros(3 * ncp, dtype)])
     phi = jnp.concatenate([big, zl + INF, zl,
                            jnp.tile(jnp.array([INF, 0.0, 0.0], dtype), ncp)])
+    if t.nself:  # self-collision rows after the environment contacts
+        ns = t.nself
+        sjx, sjy, srhs, sprhs, _ = self_rows(model, state, vel, angvel, mats)
+        tri = lambda a, b, c: jnp.tile(jnp.array([a, b, c], dtype), ns)
+        jx = jnp.concatenate([jx, sjx.reshape(3 * ns, 6)], 0)
+        jy = jnp.concatenate([jy, sjy.reshape(3 * ns, 6)], 0)
+        rhs = jnp.concatenate([rhs, srhs.reshape(-1)])
+        prhs = jnp.concatenate([prhs, sprhs.reshape(-1)])
+        cfm = jnp.concatenate([cfm, jnp.full((3 * ns,), 1.0, dtype) * model.contact_cfm
+                               / model.dt])
+        lo = jnp.concatenate([lo, jnp.zeros(3 * ns, dtype)])
+        hi = jnp.concatenate([hi, tri(INF, 0.0, 0.0)])
+        mu = jnp.concatenate([mu, (model.self_friction[:, None]
+                                   * jnp.array([0.0, 1.0, 1.0], dtype)).reshape(-1)])
+        plo = jnp.concatenate([plo, jnp.zeros(3 * ns, dtype)])
+        phi = jnp.concatenate([phi, tri(INF, 0.0, 0.0)])
     if not t.split_impulse:  # Baumgarte: the correction goes into the real velocities
         rhs = rhs + prhs
         prhs = jnp.zeros_like(prhs)
