@@ -13,9 +13,11 @@ import argparse
 import copy
 import dataclasses
 import sys
-import textwrap
 from importlib import resources
 from pathlib import Path
+
+from physcap_jax.cli_args import paragraphs as _paragraphs
+from physcap_jax.cli_args import positive_float as _positive_float
 
 __all__ = ["demo_scene_path", "main"]
 
@@ -26,20 +28,6 @@ QUICK_DURATION = 1.5  # s: the push and the fall onto the stairs, without the se
 def demo_scene_path() -> Path:
     """Path of the bundled demo scene (package data physcap_jax/configs/demo.yaml)."""
     return Path(str(resources.files("physcap_jax") / "configs" / DEMO_SCENE))
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return v
-
-
-def _paragraphs(*texts: str) -> str:
-    return "\n\n".join(textwrap.fill(t, 79) for t in texts)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -60,6 +60,9 @@ import sys
 import time
 from functools import partial
 
+from physcap_jax.cli_args import int_list as _batches_arg
+from physcap_jax.cli_args import text_table
+
 __all__ = ["DEFAULT_BATCHES", "SCENARIOS", "add_arguments", "bench_sim", "format_table",
            "run_from_args"]
 
@@ -376,22 +379,7 @@ def format_table(rows: list[dict]) -> str:
         lines.append((r["name"], str(r["batch"]), str(r.get("method") or "-"),
                       f"{r['per_s']:.0f}", f"{r['compile_s']:.1f}", f"{r['peak_rss_mb']:.0f}",
                       ratio, r["reference"] or "-"))
-    widths = [max(len(h), *(len(x[i]) for x in lines)) if lines else len(h)
-              for i, h in enumerate(head)]
-    fmt = lambda cells: "  ".join(c.ljust(w) if i in (0, 2, 7) else c.rjust(w)
-                                  for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
-    return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(x) for x in lines])
-
-
-def _batches_arg(text: str) -> list[int]:
-    try:
-        vals = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"must be comma-separated integers, e.g. 1,64,1024, got {text!r}") from None
-    if not vals or min(vals) < 1:
-        raise argparse.ArgumentTypeError(f"must be integers >= 1, got {text!r}")
-    return vals
+    return text_table(head, lines, left=(0, 2, 7))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -34,13 +34,14 @@ import math
 import os
 import shutil
 import tempfile
-import zipfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from physcap_jax.io.motion import read_npz
 
 __all__ = [
     "CAPTURE_FILES",
@@ -179,25 +180,6 @@ def load_init(path: str | os.PathLike) -> np.ndarray:
     return validate_joints(d["joints"], src, "joints", frames=False)
 
 
-def _load_npz(src: str) -> dict[str, np.ndarray]:
-    try:
-        z = np.load(src, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
-        raise ValueError(f"{src}: not a valid .npz file") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise ValueError(f"{src}: not a valid .npz file (found a single .npy array)")
-    out = {}
-    with z:
-        for k in z.files:
-            try:
-                out[k] = z[k]
-            except ValueError:
-                raise ValueError(f"{src}: {k}: object arrays are not allowed") from None
-            except (OSError, EOFError, zipfile.BadZipFile):
-                raise ValueError(f"{src}: {k}: cannot read array (corrupt file?)") from None
-    return out
-
-
 def _camera_file(d: Path) -> Path:
     single, multi = d / "camera.json", d / "cameras.json"
     if single.is_file() and multi.is_file():
@@ -235,7 +217,7 @@ def load_capture(path: str | os.PathLike, require_init: bool = True) -> Capture:
     mpath = d / "masks.npz"
     if not mpath.is_file():
         raise FileNotFoundError(f"{mpath}: file not found")
-    z = _load_npz(str(mpath))
+    z = read_npz(str(mpath))
     for k in ("masks", "fps"):
         if k not in z:
             raise ValueError(f"{mpath}: {k}: missing required key")
@@ -253,7 +235,7 @@ def load_capture(path: str | os.PathLike, require_init: bool = True) -> Capture:
     tj = tf = None
     tpath = d / "truth.npz"
     if tpath.exists():
-        t = _load_npz(str(tpath))
+        t = read_npz(str(tpath))
         for k in ("joints", "fps"):
             if k not in t:
                 raise ValueError(f"{tpath}: {k}: missing required key")

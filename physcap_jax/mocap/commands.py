@@ -9,14 +9,11 @@ from __future__ import annotations
 
 import json
 import sys
-import textwrap
 from pathlib import Path
 
+from physcap_jax.cli_args import paragraphs as _p
+
 __all__ = ["register"]
-
-
-def _p(*texts: str) -> str:
-    return "\n\n".join(textwrap.fill(t, 79) for t in texts)
 
 
 def register(sub, bench_sub, fmt) -> None:

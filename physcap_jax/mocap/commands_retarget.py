@@ -7,28 +7,13 @@ Heavy modules (JAX) are imported inside the handler so ``physcap --help`` stays 
 from __future__ import annotations
 
 import sys
-import textwrap
 import time
 from pathlib import Path
 
+from physcap_jax.cli_args import paragraphs as _p
+from physcap_jax.cli_args import positive_float as _positive_float
+
 __all__ = ["register", "retarget_command"]
-
-
-def _p(*texts: str) -> str:
-    return "\n\n".join(textwrap.fill(t, 79) for t in texts)
-
-
-def _positive_float(text: str) -> float:
-    import argparse
-    import math
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
 
 
 def register(sub, bench_sub, fmt) -> None:

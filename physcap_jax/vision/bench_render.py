@@ -24,6 +24,10 @@ import json
 import sys
 import time
 
+from physcap_jax.cli_args import int_list as _batches_arg
+from physcap_jax.cli_args import positive_int as _positive_int
+from physcap_jax.cli_args import text_table
+
 __all__ = ["DEFAULT_BATCHES", "add_arguments", "bench_render", "format_table", "run_from_args"]
 
 DEFAULT_BATCHES = (1, 64, 1024)
@@ -105,32 +109,7 @@ def format_table(rows: list[dict]) -> str:
     lines = [(r["name"], str(r["batch"]), f"{r['per_s']:.0f}", f"{r['compile_s']:.1f}",
               f"{r['peak_rss_mb']:.0f}", "-" if r["ratio"] is None else f"{r['ratio']:.2f}")
              for r in rows]
-    widths = [max(len(h), *(len(x[i]) for x in lines)) if lines else len(h)
-              for i, h in enumerate(head)]
-    fmt = lambda cells: "  ".join(c.ljust(w) if i == 0 else c.rjust(w)  # noqa: E731
-                                  for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
-    return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(x) for x in lines])
-
-
-def _batches_arg(text: str) -> list[int]:
-    try:
-        vals = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be comma-separated integers, got {text!r}") \
-            from None
-    if not vals or min(vals) < 1:
-        raise argparse.ArgumentTypeError(f"batch sizes must be >= 1, got {text!r}")
-    return vals
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
-    return v
+    return text_table(head, lines)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

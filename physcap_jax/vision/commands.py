@@ -7,35 +7,13 @@ Heavy imports (JAX, OpenCV) happen inside the handlers so that ``--help`` stays 
 
 from __future__ import annotations
 
-import argparse
-import textwrap
 from pathlib import Path
 
+from physcap_jax.cli_args import paragraphs as _paragraphs
+from physcap_jax.cli_args import positive_float as _positive_float
+from physcap_jax.cli_args import positive_int as _positive_int
+
 __all__ = ["register"]
-
-
-def _paragraphs(*texts: str) -> str:
-    return "\n\n".join(textwrap.fill(t, 79) for t in texts)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not (0 < v < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return v
 
 
 def register(sub, bench_sub, fmt) -> None:

@@ -7,14 +7,14 @@ modules (OpenCV, JAX) are imported inside the handlers so that ``--help`` stays 
 from __future__ import annotations
 
 import argparse
-import math
-import textwrap
+
+from physcap_jax.cli_args import nonneg_int as _nonneg_int
+from physcap_jax.cli_args import paragraphs as _paragraphs
+from physcap_jax.cli_args import positive_float as _positive_float
+from physcap_jax.cli_args import positive_int as _positive_int
+from physcap_jax.cli_args import unit_interval as _unit_interval
 
 __all__ = ["register", "run_render", "run_silhouettes"]
-
-
-def _paragraphs(*texts: str) -> str:
-    return "\n\n".join(textwrap.fill(t, 79) for t in texts)
 
 
 def _roi(text: str) -> tuple[int, int, int, int]:
@@ -36,38 +36,6 @@ def _size(text: str) -> tuple[int, int]:
     if w < 2 or h < 2:
         raise argparse.ArgumentTypeError(f"width and height must be >= 2, got {text!r}")
     return w, h
-
-
-def _positive(kind):
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-        if not (v > 0 and math.isfinite(v)):
-            raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-        return v
-    return parse
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return v
-
-
-def _unit_interval(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {text!r}")
-    return v
 
 
 def register(sub, bench_sub, fmt) -> None:
@@ -101,7 +69,7 @@ def register(sub, bench_sub, fmt) -> None:
                         "the order of the videos (default: an assumed level camera)")
     s.add_argument("--method", choices=("thesis", "mog2", "knn"), default="thesis",
                    help="background subtraction method (default: %(default)s)")
-    s.add_argument("--threshold", type=_positive(float), default=None, metavar="X",
+    s.add_argument("--threshold", type=_positive_float, default=None, metavar="X",
                    help="thesis: Mahalanobis distance (default 12); mog2: varThreshold "
                         "(default 64); knn: dist2Threshold (default 1600)")
     s.add_argument("--background", nargs="+", metavar="IMG", default=None,
@@ -119,25 +87,25 @@ def register(sub, bench_sub, fmt) -> None:
     s.add_argument("--close", type=_nonneg_int, default=7, metavar="PX", dest="close_px",
                    help="morphological closing kernel (default: %(default)s; 0 off)")
     s.add_argument("--no-fill", action="store_true", help="do not fill holes in silhouettes")
-    s.add_argument("--proc-width", type=_positive(int), default=640, metavar="PX",
+    s.add_argument("--proc-width", type=_positive_int, default=640, metavar="PX",
                    help="width at which the subtraction runs (default: %(default)s, "
                         "never upscaled)")
-    s.add_argument("--width", type=_positive(int), default=160, metavar="W",
+    s.add_argument("--width", type=_positive_int, default=160, metavar="W",
                    help="working (mask) width; the height keeps the ROI's aspect ratio "
                         "(default: %(default)s, i.e. 160x90 for 16:9)")
     s.add_argument("--size", type=_size, default=None, metavar="WxH",
                    help="exact working size instead of --width (K scaled per axis)")
-    s.add_argument("--fps", type=_positive(float), default=None,
+    s.add_argument("--fps", type=_positive_float, default=None,
                    help="frame rate (default: the video's)")
     s.add_argument("--start", type=_nonneg_int, default=0, help="first frame (default 0)")
-    s.add_argument("--max-frames", type=_positive(int), default=None, metavar="N",
+    s.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
                    help="at most N frames (default: all)")
     s.add_argument("--init", metavar="INIT.json", default=None,
                    help="first-frame pose {\"joints\": 15 x [x, y, z]} to copy into the "
                         "capture (validated)")
-    s.add_argument("--hfov", type=_positive(float), default=60.0, metavar="DEG",
+    s.add_argument("--hfov", type=_positive_float, default=60.0, metavar="DEG",
                    help="assumed horizontal field of view without --camera (default 60)")
-    s.add_argument("--camera-height", type=_positive(float), default=1.6, metavar="M",
+    s.add_argument("--camera-height", type=_positive_float, default=1.6, metavar="M",
                    help="assumed camera height without --camera (default 1.6 m)")
     s.add_argument("--frames", action="store_true",
                    help="also write frames/ at the working resolution")
@@ -165,7 +133,7 @@ def register(sub, bench_sub, fmt) -> None:
                    help="camera.json or cameras.json (one view per camera; masks at each "
                         "camera's width x height)")
     r.add_argument("--out", required=True, metavar="CAPTURE", help="capture directory")
-    r.add_argument("--fps", type=_positive(float), default=None,
+    r.add_argument("--fps", type=_positive_float, default=None,
                    help="resample the motion by time to this rate (linear positions, "
                         "slerp orientations; default: the motion's fps)")
     r.add_argument("--corrupt", type=_unit_interval, default=0.0, metavar="SEVERITY",
