@@ -150,18 +150,33 @@ def motor_rows(model, angles, axes, ctrl, par, chi):
 def contact_slots(topo, dist):
     """Candidate index of every contact slot (ncp,): all candidates of a capsule or sphere,
     the `keep` deepest corners of a box (in corner order, so a resting box keeps its slots
-    and their warm-start impulses from step to step)."""
-    parts = []
-    for cand, keep in topo.cp_groups:
-        cand = np.asarray(cand, int)
-        if keep == len(cand):
-            parts.append(jnp.asarray(cand))
-        else:
-            _, top = jax.lax.top_k(-dist[cand], keep)
-            parts.append(jnp.asarray(cand)[jnp.sort(top)])
-    if not parts:
+    and their warm-start impulses from step to step). Boxes of the same size class are
+    selected with one top_k."""
+    if not topo.cp_groups:
         return jnp.zeros((0,), int)
-    return jnp.concatenate(parts)
+    fixed, picked = [], {}  # picked: (n, keep) -> list of (group index, candidates)
+    for g, (cand, keep) in enumerate(topo.cp_groups):
+        if keep == len(cand):
+            fixed.append((g, cand))
+        else:
+            picked.setdefault((len(cand), keep), []).append((g, cand))
+    pieces, where = [], {}  # where: group index -> (piece, row)
+    if fixed:
+        pieces.append(jnp.asarray([c for _, cand in fixed for c in cand], int))
+        off = 0
+        for g, cand in fixed:
+            where[g] = (0, off, len(cand))
+            off += len(cand)
+    for (_, keep), groups in picked.items():
+        idx = np.asarray([cand for _, cand in groups], int)  # (G, n)
+        _, top = jax.lax.top_k(-dist[idx], keep)
+        pieces.append(jnp.take_along_axis(jnp.asarray(idx), jnp.sort(top, -1), 1).reshape(-1))
+        for row, (g, _) in enumerate(groups):
+            where[g] = (len(pieces) - 1, row * keep, keep)
+    starts = np.cumsum([0] + [int(p.shape[0]) for p in pieces])
+    order = np.concatenate([starts[where[g][0]] + where[g][1] + np.arange(where[g][2])
+                            for g in range(len(topo.cp_groups))])
+    return jnp.concatenate(pieces)[order]
 
 
 def select_contacts(con, sel):
