@@ -7,6 +7,7 @@
 Usage::
 
     python scripts/drop_report.py [--sweeps 20] [--box-contacts 4] [--omega 1] [--warm 0.8]
+                                  [--dt 0.00833]
                                   [--json]
 """
 
@@ -25,6 +26,8 @@ def main() -> None:
                    help="PGS over-relaxation (default: 1.0)")
     p.add_argument("--warm", type=float, default=0.8,
                    help="warm-start fraction of last step's impulses (default: 0.8)")
+    p.add_argument("--dt", type=float, default=1.0 / 120.0,
+                   help="time step in seconds (default: 1/120)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     a = p.parse_args()
 
@@ -48,12 +51,13 @@ def main() -> None:
     opt = SolverOptions(nsweeps=a.sweeps, box_contacts=a.box_contacts, omega=a.omega,
                         warm_factor=a.warm)
     body = get_body_model("vondrak18")
-    model, info = build_model(body, options=opt)
+    model, info = build_model(body, options=opt, dt=a.dt)
+    n5, n2, n1 = (round(t / a.dt) for t in (5.0, 2.0, 1.0))
     s = initial_state(model, info)
     s = State(s.xpos.at[:, 2].add(0.3), s.xquat, s.vel.at[:, 1].add(0.3),
               s.angvel.at[:, 0].add(0.5), s.time, s.lam)
     ctrl = passive_control(model)
-    sf, (traj, inf) = jax.jit(lambda s: rollout(model, s, ctrl, 600))(s)
+    sf, (traj, inf) = jax.jit(lambda s: rollout(model, s, ctrl, n5))(s)
     gaps = jax.vmap(lambda x, q: joint_gaps(model, x, q))(traj.xpos, traj.xquat)
     ax = jax.vmap(lambda q: axis_errors(model, q))(traj.xquat)
     ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, sf.lam)))(
@@ -66,12 +70,12 @@ def main() -> None:
     q = stand_on_ground(model, info)
     s0 = initial_state(model, info, q)
     hold = hold_control(model, joint_angles(model, s0))
-    _, (_, sinf) = jax.jit(lambda s: rollout(model, s, hold, 240))(s0)
-    pressed = sinf.contact_force[-120:] > 0
-    depth = jnp.where(pressed, -sinf.contact_point[-120:, :, 2], 0.0)
+    _, (_, sinf) = jax.jit(lambda s: rollout(model, s, hold, n2))(s0)
+    pressed = sinf.contact_force[-n1:] > 0
+    depth = jnp.where(pressed, -sinf.contact_point[-n1:, :, 2], 0.0)
     out = {
         "sweeps": a.sweeps, "box_contacts": a.box_contacts, "omega": a.omega,
-        "warm": a.warm,
+        "warm": a.warm, "dt": a.dt,
         "drop_gap_rms_mm": 1e3 * float(jnp.sqrt(jnp.mean(gaps ** 2))),
         "drop_gap_worst_mm": 1e3 * float(gaps.max()),
         "drop_axis_rms_deg": float(deg * jnp.sqrt(jnp.mean(ax[:, hs] ** 2))),
