@@ -1,13 +1,15 @@
 """Accuracy figures of the physics core on vondrak18 (the README's "Measured accuracy"):
 
-- a 5 s passive drop from 0.3 m with a sideways and a spinning velocity: joint-anchor gaps
-  (RMS and worst), hinge/saddle axis errors, joint-limit overshoot, largest impact speed;
+- 5 s passive drops from 0.3 m with a sideways and a spinning velocity in `--drops`
+  directions (one batch): joint-anchor gaps (RMS and worst), hinge/saddle axis errors,
+  joint-limit overshoot (worst overall, median over the drops of each drop's worst),
+  largest impact speed;
 - a 2 s stand with hold motors: penetration of the supporting contacts into the ground.
 
 Usage::
 
     python scripts/drop_report.py [--sweeps 20] [--box-contacts 4] [--omega 1] [--warm 0.8]
-                                  [--dt 0.00833]
+                                  [--dt 0.00833] [--drops 8]
                                   [--json]
 """
 
@@ -15,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import json
+
+import numpy as np
 
 
 def main() -> None:
@@ -28,6 +32,8 @@ def main() -> None:
                    help="warm-start fraction of last step's impulses (default: 0.8)")
     p.add_argument("--dt", type=float, default=1.0 / 120.0,
                    help="time step in seconds (default: 1/120)")
+    p.add_argument("--drops", type=int, default=8,
+                   help="drops in different directions, run as one batch (default: 8)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     a = p.parse_args()
 
@@ -54,18 +60,33 @@ def main() -> None:
     model, info = build_model(body, options=opt, dt=a.dt)
     n5, n2, n1 = (round(t / a.dt) for t in (5.0, 2.0, 1.0))
     s = initial_state(model, info)
-    s = State(s.xpos.at[:, 2].add(0.3), s.xquat, s.vel.at[:, 1].add(0.3),
-              s.angvel.at[:, 0].add(0.5), s.time, s.lam)
+    # drop k: from 0.3 m, drifting at 0.3 m/s and spinning at 0.5 rad/s in horizontal
+    # directions turned by k * 360 / drops degrees (drop 0: drift along +y, spin about +x)
+    th = 2 * np.pi * np.arange(a.drops) / a.drops
+    drift = 0.3 * np.stack([-np.sin(th), np.cos(th), 0 * th], 1)
+    spin = 0.5 * np.stack([np.cos(th), np.sin(th), 0 * th], 1)
+    dtype = s.xpos.dtype
+    starts = State(jnp.broadcast_to(s.xpos.at[:, 2].add(0.3), (a.drops,) + s.xpos.shape),
+                   jnp.broadcast_to(s.xquat, (a.drops,) + s.xquat.shape),
+                   s.vel[None] + jnp.asarray(drift, dtype)[:, None],
+                   s.angvel[None] + jnp.asarray(spin, dtype)[:, None],
+                   jnp.zeros(a.drops, dtype), jnp.broadcast_to(s.lam, (a.drops,) + s.lam.shape))
     ctrl = passive_control(model)
-    sf, (traj, inf) = jax.jit(lambda s: rollout(model, s, ctrl, n5))(s)
-    gaps = jax.vmap(lambda x, q: joint_gaps(model, x, q))(traj.xpos, traj.xquat)
-    ax = jax.vmap(lambda q: axis_errors(model, q))(traj.xquat)
-    ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, sf.lam)))(
-        traj.xpos, traj.xquat)
-    lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
-    ov = jnp.maximum(jnp.maximum(lo - ang, ang - hi), 0)
+
+    def one_drop(s):
+        sf, (traj, inf) = rollout(model, s, ctrl, n5)
+        gaps = jax.vmap(lambda x, q: joint_gaps(model, x, q))(traj.xpos, traj.xquat)
+        ax = jax.vmap(lambda q: axis_errors(model, q))(traj.xquat)
+        ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, sf.lam)))(
+            traj.xpos, traj.xquat)
+        lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
+        ov = jnp.maximum(jnp.maximum(lo - ang, ang - hi), 0)
+        return gaps, ax, ov, inf
+
+    gaps, ax, ov, inf = jax.jit(jax.vmap(one_drop))(starts)  # (drops, T, ...)
     hs = [j for j, t in enumerate(model.topo.jnt_type) if t != "ball"]
     deg = 180 / jnp.pi
+    per_drop_limit = deg * ov.max((1, 2))
 
     q = stand_on_ground(model, info)
     s0 = initial_state(model, info, q)
@@ -76,13 +97,16 @@ def main() -> None:
     out = {
         "sweeps": a.sweeps, "box_contacts": a.box_contacts, "omega": a.omega,
         "warm": a.warm, "dt": a.dt,
+        "drops": a.drops,
         "drop_gap_rms_mm": 1e3 * float(jnp.sqrt(jnp.mean(gaps ** 2))),
         "drop_gap_worst_mm": 1e3 * float(gaps.max()),
-        "drop_axis_rms_deg": float(deg * jnp.sqrt(jnp.mean(ax[:, hs] ** 2))),
+        "drop_axis_rms_deg": float(deg * jnp.sqrt(jnp.mean(ax[..., hs] ** 2))),
         "drop_axis_worst_deg": float(deg * ax.max()),
         "drop_limit_rms_deg": float(deg * jnp.sqrt(jnp.mean(ov ** 2))),
-        "drop_limit_worst_deg": float(deg * ov.max()),
-        "drop_steps_limit_over_1deg": int(jnp.sum(ov.max(1) > jnp.pi / 180)),
+        "drop_limit_worst_deg": float(per_drop_limit.max()),
+        "drop_limit_worst_median_deg": float(jnp.median(per_drop_limit)),
+        "drop_limit_worst_per_drop_deg": [round(float(x), 2) for x in per_drop_limit],
+        "drop_steps_limit_over_1deg": int(jnp.sum(ov.max(2) > jnp.pi / 180)),
         "drop_impact_max_m_s": float(inf.impact_speed.max()),
         "drop_nonfinite": bool(inf.nonfinite.any()),
         "stand_penetration_mean_mm": 1e3 * float(depth.sum() / jnp.maximum(pressed.sum(), 1)),
@@ -92,7 +116,7 @@ def main() -> None:
         print(json.dumps(out))
     else:
         for k, v in out.items():
-            print(f"{k:28s} {v:.3g}" if isinstance(v, float) else f"{k:28s} {v}")
+            print(f"{k:30s} {v:.3g}" if isinstance(v, float) else f"{k:30s} {v}")
 
 
 if __name__ == "__main__":
