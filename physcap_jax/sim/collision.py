@@ -5,6 +5,12 @@ radius 0; capsule: both cap centres and the segment midpoint with the capsule ra
 sphere: its centre). Each candidate is tested against every half-space (level or tilted
 ground) and every static box, and keeps the closest surface: one contact per candidate,
 so the number of contact rows is fixed by the body, not by the scene.
+
+A capsule's middle candidate slides (docs/physics_collision.md): against each static box
+it sits at the point of the capsule's segment closest to that box (a golden-section
+search of the convex signed distance along the segment), so a box edge between the caps
+is seen; against half-spaces it stays at the midpoint (a segment's distance to a plane is
+linear, so the two cap centres already hold its minimum).
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from physcap_jax.math.rotations import safe_norm, safe_normalize
 
@@ -27,12 +34,19 @@ class Contacts(eqx.Module):
     restitution: jax.Array
 
 
-def _box_distance(centres, box_center, box_rot, box_half):
-    """Signed distance and outward normal from candidate centres (n, 3) to boxes (k, ...).
+SLIDE_ITERS = 24  # golden-section steps: the bracket shrinks to 0.618^24 ~ 1e-5 of the segment
+SLIDE_TIE = 1e-5  # m: tie-break towards the segment middle where the distance is flat
+_GOLD = 0.5 * (5.0 ** 0.5 - 1.0)
 
-    Returns (n, k) distances and (n, k, 3) normals.
+
+def _box_distance(centres, box_center, box_rot, box_half):
+    """Signed distance and outward normal from candidate centres to boxes (k, ...).
+
+    centres: (n, 3), every centre against every box, or (n, k, 3), centre [i, j] against
+    box j. Returns (n, k) distances and (n, k, 3) normals.
     """
-    local = jnp.einsum("kji,nkj->nki", box_rot, centres[:, None, :] - box_center[None])
+    pts = centres[:, None, :] if centres.ndim == 2 else centres
+    local = jnp.einsum("kji,nkj->nki", box_rot, pts - box_center[None])
     q = jnp.abs(local) - box_half[None]
     outside = jnp.maximum(q, 0.0)
     out_len = safe_norm(outside)
@@ -48,8 +62,74 @@ def _box_distance(centres, box_center, box_rot, box_half):
     return dist, n_world
 
 
-def collide(model, centres):
-    """Contacts of candidate centres (ncp, 3) (world) with the environment."""
+def segment_box_closest(a, b, box_center, box_rot, box_half, iters=SLIDE_ITERS):
+    """Points of segments [a, b] (m, 3) of least signed distance to boxes (k, ...).
+
+    The signed distance of a convex set is convex, so along the segment parameter it has
+    one minimum: a golden-section search of `iters` steps (fixed length, branch-free) plus
+    both ends brackets it to 0.618^iters of the segment; a tie-break of at most SLIDE_TIE/4
+    picks the point nearest the middle where the distance is flat (a segment parallel to
+    a face). The parameter carries no gradient: the distance at the returned points has the
+    gradient of the minimum (envelope theorem). Returns (m, k, 3) world points.
+    """
+    sa, sb = jax.lax.stop_gradient(a), jax.lax.stop_gradient(b)
+    rot = jax.lax.stop_gradient(box_rot)
+    la = jnp.einsum("kji,mkj->mki", rot, sa[:, None, :] - jax.lax.stop_gradient(box_center)[None])
+    ld = jnp.einsum("kji,mj->mki", rot, sb - sa)
+    half = jnp.broadcast_to(jax.lax.stop_gradient(box_half)[None], la.shape)
+    # per axis (m, k) arrays: elementwise work vectorises better than reductions over 3
+    la, ld, half = ([x[..., i] for i in range(3)] for x in (la, ld, half))
+
+    def f(t):  # (m, k) -> signed distance plus tie-break
+        q = [jnp.abs(la[i] + t * ld[i]) - half[i] for i in range(3)]
+        out = jnp.sqrt(sum(jnp.maximum(qi, 0.0) ** 2 for qi in q))
+        inner = jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
+        return out + inner + SLIDE_TIE * (t - 0.5) ** 2
+
+    def shrink(_, c):
+        lo, hi, x1, x2, f1, f2 = c
+        left = f1 < f2  # the minimum is in [lo, x2]
+        hi = jnp.where(left, x2, hi)
+        lo = jnp.where(left, lo, x1)
+        xn = jnp.where(left, hi - _GOLD * (hi - lo), lo + _GOLD * (hi - lo))
+        fn = f(xn)
+        return (lo, hi, jnp.where(left, xn, x2), jnp.where(left, x1, xn),
+                jnp.where(left, fn, f2), jnp.where(left, f1, fn))
+
+    zero = jnp.zeros_like(la[0])
+    x1, x2 = zero + (1.0 - _GOLD), zero + _GOLD
+    # a loop, not unrolled: XLA fuses an unrolled chain of this into a program that takes
+    # minutes to compile
+    _, _, x1, x2, f1, f2 = jax.lax.fori_loop(0, iters, shrink,
+                                             (zero, zero + 1.0, x1, x2, f(x1), f(x2)))
+    ts = jnp.stack([x1, x2, zero, zero + 1.0], -1)
+    fs = jnp.stack([f1, f2, f(zero), f(zero + 1.0)], -1)
+    t = jnp.take_along_axis(ts, jnp.argmin(fs, -1)[..., None], -1)  # (m, k, 1)
+    return a[:, None, :] + t * (b - a)[:, None, :]
+
+
+def candidate_geometry(model, xpos, mats):
+    """World candidate centres (ncand, 3) (the fixed points: a sliding candidate's is its
+    capsule's midpoint) and world segment ends (nslide, 2, 3) of the sliding candidates
+    `model.cp_slide`, from body positions (nb, 3) and rotation matrices (nb, 3, 3)."""
+    cand_body = np.asarray(model.topo.cp_body, int)
+    centres = xpos[cand_body] + jnp.einsum("nij,nj->ni", mats[cand_body], model.cp_local)
+    sb = cand_body[np.asarray(model.cp_slide, int)]
+    seg = xpos[sb][:, None, :] + jnp.einsum("nij,nkj->nki", mats[sb], model.cp_seg)
+    return centres, seg
+
+
+def collide_bodies(model, xpos, mats):
+    """Contacts of every candidate (fixed and sliding) of the bodies at xpos, mats."""
+    return collide(model, *candidate_geometry(model, xpos, mats))
+
+
+def collide(model, centres, seg=None):
+    """Contacts of candidate centres (ncand, 3) (world) with the environment.
+
+    seg: world segment ends (nslide, 2, 3) of the sliding candidates `model.cp_slide`
+    (`candidate_geometry`); against static boxes those candidates use their segment's
+    closest point instead of their centre. None: every candidate is a fixed point."""
     n_pl = model.plane_normal.shape[0]
     n_bx = model.box_center.shape[0]
     r = model.cp_radius
@@ -60,8 +140,18 @@ def collide(model, centres):
         normals.append(jnp.broadcast_to(model.plane_normal[None], d.shape + (3,)))
         fr.append(jnp.broadcast_to(model.plane_friction[None], d.shape))
         re.append(jnp.broadcast_to(model.plane_restitution[None], d.shape))
+    surf_centre = None  # (n, surfaces, 3) where a sliding candidate moves
     if n_bx:
         d, nrm = _box_distance(centres, model.box_center, model.box_rot, model.box_half)
+        if seg is not None and seg.shape[0]:
+            idx = np.asarray(model.cp_slide, int)
+            pts = segment_box_closest(seg[:, 0], seg[:, 1], model.box_center, model.box_rot,
+                                      model.box_half)
+            ds, ns = _box_distance(pts, model.box_center, model.box_rot, model.box_half)
+            d, nrm = d.at[idx].set(ds), nrm.at[idx].set(ns)
+            bc = jnp.broadcast_to(centres[:, None, :], d.shape + (3,)).at[idx].set(pts)
+            surf_centre = jnp.concatenate(
+                [jnp.broadcast_to(centres[:, None, :], (d.shape[0], n_pl, 3)), bc], 1)
         dists.append(d)
         normals.append(nrm)
         fr.append(jnp.broadcast_to(model.box_friction[None], d.shape))
@@ -80,5 +170,7 @@ def collide(model, centres):
     normal = jnp.take_along_axis(nrm, k[:, None, None], 1)[:, 0]
     friction = jnp.minimum(take(jnp.concatenate(fr, 1)), model.cp_friction)
     restitution = jnp.maximum(take(jnp.concatenate(re, 1)), model.cp_restitution)
+    if surf_centre is not None:
+        centres = jnp.take_along_axis(surf_centre, k[:, None, None], 1)[:, 0]
     point = centres - r[:, None] * normal
     return Contacts(dist, normal, point, friction, restitution)
