@@ -130,6 +130,10 @@ class Model(eqx.Module):
     cp_radius: jax.Array  # (ncp,)
     cp_friction: jax.Array  # (ncp,)
     cp_restitution: jax.Array  # (ncp,)
+    # sliding candidates (a capsule's middle one, see sim.collision): candidate indices
+    # (static) and their capsule's segment ends in the body frame (nslide, 2, 3)
+    cp_slide: tuple = eqx.field(static=True)
+    cp_seg: jax.Array
     plane_normal: jax.Array  # (npl, 3) unit; solid side is normal . x < offset
     plane_offset: jax.Array  # (npl,)
     plane_friction: jax.Array
@@ -260,22 +264,26 @@ class HostInfo:
 
 
 def _geom_points(gtype, size, pos, quat):
-    """Contact candidate points (local to the body) and radii of one geom."""
+    """Contact candidate points (local to the body), radii and segments of one geom.
+
+    segments: per candidate, None (a fixed point) or the capsule's segment ends (2, 3)
+    (local) for the sliding middle candidate of a capsule (sim.collision)."""
     rot = np.asarray(quat_to_mat(jnp.asarray(quat, jnp.float32)), float)
     pos = np.asarray(pos, float)
     if gtype == SPHERE:
-        return [pos], [size[0]]
+        return [pos], [size[0]], [None]
     if gtype == CAPSULE:
         r, h = size[0], size[1]
         ax = rot[:, 2]
-        return [pos + h * ax, pos, pos - h * ax], [r, r, r]
+        ends = np.stack([pos + h * ax, pos - h * ax])
+        return [pos + h * ax, pos, pos - h * ax], [r, r, r], [None, ends, None]
     half = np.asarray(size[:3], float)
     pts = []
     for sx in (-1, 1):
         for sy in (-1, 1):
             for sz in (-1, 1):
                 pts.append(pos + rot @ (half * np.array([sx, sy, sz])))
-    return pts, [0.0] * 8
+    return pts, [0.0] * 8, [None] * 8
 
 
 def _object_geom(obj):
@@ -423,15 +431,18 @@ def build_model(
     obj_rest = [getattr(o, "restitution", 0.0) for o in objects]
     if not 1 <= int(options.box_contacts) <= 8:
         raise ValueError(f"options.box_contacts must be in 1..8, got {options.box_contacts}")
-    cp_groups = []
+    cp_groups, cp_slide, cp_seg = [], [], []
     for gi in range(len(g_type)):
-        pts, radii = _geom_points(g_type[gi], g_size[gi], g_pos[gi], g_quat[gi])
+        pts, radii, segs = _geom_points(g_type[gi], g_size[gi], g_pos[gi], g_quat[gi])
         b = g_body[gi]
         fr = body_friction if b < nchar else obj_fric[b - nchar]
         re = 0.0 if b < nchar else obj_rest[b - nchar]
         keep = min(int(options.box_contacts), len(pts)) if g_type[gi] == BOX else len(pts)
         cp_groups.append((tuple(range(len(cp_body), len(cp_body) + len(pts))), keep))
-        for p, r in zip(pts, radii):
+        for p, r, sg in zip(pts, radii, segs):
+            if sg is not None:
+                cp_slide.append(len(cp_body))
+                cp_seg.append(sg)
             cp_body.append(b)
             cp_local.append(p)
             cp_radius.append(r)
@@ -614,6 +625,7 @@ def build_model(
         self_friction=arr([body_friction] * len(pairs)),
         cp_local=arr(cp_local, (len(cp_body), 3)), cp_radius=arr(cp_radius),
         cp_friction=arr(cp_fric), cp_restitution=arr(cp_rest),
+        cp_slide=tuple(cp_slide), cp_seg=arr(cp_seg, (len(cp_slide), 2, 3)),
         plane_normal=arr([p[0] for p in planes], (len(planes), 3)),
         plane_offset=arr([p[1] for p in planes]), plane_friction=arr([p[2] for p in planes]),
         plane_restitution=arr([p[3] for p in planes]),

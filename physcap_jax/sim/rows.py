@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.math.rotations import quat_to_mat, safe_normalize
-from physcap_jax.sim.collision import collide
+from physcap_jax.sim.collision import collide_bodies
 from physcap_jax.sim.model import dof_axes, joint_angles
 
 INF = 1e10
@@ -194,10 +194,7 @@ def contact_rows(model, state, vel, angvel, mats):
     """
     t = model.topo
     dt = model.dt
-    cand_body = np.asarray(t.cp_body, int)
-    centres = state.xpos[cand_body] + jnp.einsum("nij,nj->ni", mats[cand_body],
-                                                  model.cp_local)
-    con = collide(model, centres)
+    con = collide_bodies(model, state.xpos, mats)  # capsule middles slide (sim.collision)
     if t.ncp != t.ncand:
         con = select_contacts(con, contact_slots(t, con.dist))
     cpb = np.asarray(t.slot_body, int)

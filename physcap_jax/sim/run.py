@@ -99,7 +99,7 @@ def _validate(scene: Scene, out_dir, fps):
 def _make_chunk(nsteps: int):
     """Jitted function running `nsteps` steps and returning what motion.npz needs."""
     from physcap_jax.math.rotations import quat_to_mat
-    from physcap_jax.sim.collision import collide
+    from physcap_jax.sim.collision import collide_bodies
     from physcap_jax.sim.step import external_wrench, step
 
     @jax.jit
@@ -123,8 +123,7 @@ def _make_chunk(nsteps: int):
             fn = info.contact_force[:, None] * info.contact_normal
             grf_n = jnp.sum(jnp.where(char_slot[:, None], fn, 0.0), 0)
             mats2 = quat_to_mat(s2.xquat)
-            centres = s2.xpos[cpb] + jnp.einsum("nij,nj->ni", mats2[cpb], model.cp_local)
-            dist = collide(model, centres).dist
+            dist = collide_bodies(model, s2.xpos, mats2).dist
             pen = jnp.max(jnp.where(char_cp, -dist, 0.0), initial=0.0)
             out = {
                 "xpos": s2.xpos, "xquat": s2.xquat, "supported": info.supported[:nchar],
