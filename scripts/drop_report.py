@@ -8,7 +8,8 @@
 
 Usage::
 
-    python scripts/drop_report.py [--sweeps 20] [--box-contacts 4] [--omega 1] [--warm 0.8]
+    python scripts/drop_report.py [--sweeps 16] [--box-contacts 4] [--omega 1] [--warm 0.8]
+                                  [--momentum 0.8]
                                   [--dt 0.00833] [--drops 8]
                                   [--json]
 """
@@ -23,13 +24,15 @@ import numpy as np
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sweeps", type=int, default=20, help="PGS sweeps (default: 20)")
+    p.add_argument("--sweeps", type=int, default=16, help="PGS sweeps (default: 16)")
     p.add_argument("--box-contacts", type=int, default=4,
                    help="contact rows per box: its deepest corners (default: 4)")
     p.add_argument("--omega", type=float, default=1.0,
                    help="PGS over-relaxation (default: 1.0)")
     p.add_argument("--warm", type=float, default=0.8,
                    help="warm-start fraction of last step's impulses (default: 0.8)")
+    p.add_argument("--momentum", type=float, default=0.8,
+                   help="heavy-ball momentum between sweeps, 0 = plain PGS (default: 0.8)")
     p.add_argument("--dt", type=float, default=1.0 / 120.0,
                    help="time step in seconds (default: 1/120)")
     p.add_argument("--drops", type=int, default=8,
@@ -55,7 +58,7 @@ def main() -> None:
     from physcap_jax.sim.step import rollout
 
     opt = SolverOptions(nsweeps=a.sweeps, box_contacts=a.box_contacts, omega=a.omega,
-                        warm_factor=a.warm)
+                        warm_factor=a.warm, momentum=a.momentum)
     body = get_body_model("vondrak18")
     model, info = build_model(body, options=opt, dt=a.dt)
     n5, n2, n1 = (round(t / a.dt) for t in (5.0, 2.0, 1.0))
@@ -96,7 +99,7 @@ def main() -> None:
     depth = jnp.where(pressed, -sinf.contact_point[-n1:, :, 2], 0.0)
     out = {
         "sweeps": a.sweeps, "box_contacts": a.box_contacts, "omega": a.omega,
-        "warm": a.warm, "dt": a.dt,
+        "warm": a.warm, "momentum": a.momentum, "dt": a.dt,
         "drops": a.drops,
         "drop_gap_rms_mm": 1e3 * float(jnp.sqrt(jnp.mean(gaps ** 2))),
         "drop_gap_worst_mm": 1e3 * float(gaps.max()),

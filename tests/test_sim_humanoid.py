@@ -56,6 +56,17 @@ def test_passive_drop_joints_hold(humanoid, drop):
     assert float(jnp.max(jnp.abs(traj.vel[-60:]))) < 1.0
     assert float(jnp.max(jnp.abs(traj.xpos[..., :2]))) < 2.0
     assert float(infos.impact_speed.max()) > 1.0  # the landing registers as an impact
+    # joint limits (issue target: overshoot < 1 degree, not met yet). With the momentum-
+    # accelerated PGS (16 sweeps) this drop peaks at 1.6 degrees during impacts and the
+    # limits hold within 1 degree in all but 5 impact steps; plain PGS (momentum 0) peaked
+    # at 5-15 degrees and stayed > 1 degree for tens of steps (README)
+    lam = jnp.zeros(model.topo.nrows)
+    ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, lam)))(
+        traj.xpos, traj.xquat)
+    lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
+    over = np.asarray(jnp.maximum(jnp.maximum(lo - ang, ang - hi), 0.0))
+    assert over.max() < np.deg2rad(4.0), np.rad2deg(over.max())
+    assert int(np.sum(over.max(1) > np.deg2rad(1.0))) <= 12, np.sum(over.max(1) > 0.0175)
 
 
 def test_standing_with_motors_rests_on_ground(humanoid):
@@ -65,9 +76,9 @@ def test_standing_with_motors_rests_on_ground(humanoid):
     _, (traj, infos) = jax.jit(lambda s: rollout(model, s, ctrl, 240))(s)
     cp = infos.contact_point[-120:]
     pressed = infos.contact_force[-120:] > 0
-    # 75 kg on two light feet with 20 sweeps: about 6 mm measured; the 2 mm target is met
-    # by single resting bodies (test_sim_physics) but not yet by the standing humanoid
-    assert float(jnp.min(jnp.where(pressed, cp[..., 2], 1.0))) > -1e-2
+    # issue target: a resting body penetrates < 2 mm. 75 kg on two light feet: plain PGS
+    # left the deepest pressed corner ~6 mm down; with momentum (16 sweeps) 2.0 mm
+    assert float(jnp.min(jnp.where(pressed, cp[..., 2], 1.0))) > -2.5e-3
     assert bool(infos.supported[-1, 12]) and bool(infos.supported[-1, 16])  # both feet
     assert float(jnp.abs(traj.xpos[-1, 3, 2] - traj.xpos[0, 3, 2])) < 0.02  # head height kept
     total = float(infos.contact_force[-1].sum())

@@ -32,7 +32,7 @@ SCRIPT = textwrap.dedent("""
                                atol=1e-3)
     assert i2.contact_force.shape == (40, 8, model.topo.ncp)
     # the worlds differ, so a wrong split (worlds mixed up between devices) would show
-    assert float(jnp.abs(f1.xpos[0] - f1.xpos[-1]).max()) > 0.01
+    assert float(jnp.abs(i1.contact_force[:, 0] - i1.contact_force[:, -1]).max()) > 10.0
     try:
         rollout_batch(models, states, ctrl, 2, model_axes=axes, chunk=3,
                       devices=jax.local_devices())

@@ -55,7 +55,7 @@ class Topology:
     row_warm: tuple  # 1 where warm starting applies (not friction rows)
     colours: tuple  # per colour: (bx tuple, by tuple, idx rows (n_c, m_c) nested tuples,
     #                 local friction index (n_c, m_c) nested tuples)
-    nsweeps: int = 20
+    nsweeps: int = 16
     warmstart: bool = True
     gyroscopic: bool = True
     split_impulse: bool = False
@@ -154,6 +154,7 @@ class Model(eqx.Module):
     contact_erp: jax.Array
     contact_cfm: jax.Array
     omega: jax.Array  # () PGS over-relaxation
+    momentum: jax.Array  # () heavy-ball momentum between PGS sweeps (sim.solver)
     warm_factor: jax.Array  # () fraction of last step's impulses used as a warm start
 
 
@@ -218,15 +219,20 @@ class SolverOptions:
     relax pass), so stabilisation adds no energy; False (the default) gives Baumgarte
     stabilisation (thesis eq. 3.103) in the real velocities. Measured: split impulse
     holds joint limits worse in a 5 s humanoid drop (README), so it is off by default.
+    momentum: heavy-ball acceleration of the sweeps (each sweep starts from
+    x_k + momentum (x_k - x_{k-1})); 0 = plain PGS. Measured on batches of humanoid drops
+    (README, scripts/drop_report.py): 0.8 at 20 sweeps holds limits and contacts about as
+    well as 80 plain sweeps.
     """
 
-    nsweeps: int = 20
+    nsweeps: int = 16
     warmstart: bool = True
     gyroscopic: bool = True
     split_impulse: bool = False
     box_contacts: int = 4  # corners of a box that get contact rows (its deepest; 8 = all)
     self_collision: bool = False  # capsule-capsule contacts between non-adjacent parts
     omega: float = 1.0
+    momentum: float = 0.8
     warm_factor: float = 0.8
     joint_erp: float = 0.5
     joint_cfm: float = 1e-6
@@ -642,6 +648,7 @@ def build_model(
         joint_erp=arr(options.joint_erp), joint_cfm=arr(options.joint_cfm),
         limit_erp=arr(options.limit_erp), contact_erp=arr(options.contact_erp),
         contact_cfm=arr(options.contact_cfm), omega=arr(options.omega),
+        momentum=arr(options.momentum),
         warm_factor=arr(options.warm_factor),
     )
     geoms = {"type": np.array(g_type, int), "size": np.array(g_size, float).reshape(-1, 3),

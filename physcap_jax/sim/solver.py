@@ -32,8 +32,11 @@ import numpy as np
 _SCALARS = ("rhs", "cfm", "lo", "hi", "mu", "prhs", "plo", "phi")
 
 
-def _bcast(a, ndim):
-    """Append singleton axes so `a` broadcasts against arrays of `ndim` leading axes."""
+def _bcast(a, ndim, lead=False):
+    """Append singleton axes so `a` broadcasts against arrays of `ndim` leading axes
+    (lead=True: prepend `ndim` singleton axes, for a per-world value against (..., *bs))."""
+    if lead:
+        return a.reshape((1,) * ndim + a.shape)
     return a.reshape(a.shape + (1,) * (ndim - a.ndim)) if a.ndim < ndim else a
 
 
@@ -83,7 +86,7 @@ class _Plan:
         self.any_split = any(any(c["split_col"]) for c in self.colours)
 
 
-def solve(topo, rows, v, minv, iinv, lam0, omega):
+def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
     """Solve for row impulses and apply them.
 
     Args:
@@ -93,6 +96,8 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
         minv: (nb, *bs) inverse masses; iinv: (nb, 3, 3, *bs) world inverse inertias.
         lam0: (R, *bs) initial impulses (warm start; zeros for a cold start).
         omega: over-relaxation factor, () or (*bs).
+        momentum: beta of the momentum (heavy-ball) acceleration between sweeps, () or
+            (*bs); 0 gives plain projected Gauss-Seidel.
 
     Returns:
         (v_new (nb, 6, *bs), pseudo velocities (nb, 6, *bs) (zero without split impulse),
@@ -110,6 +115,7 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
     minv_ext = jnp.concatenate([minv, zb(1)], 0)
     iinv_ext = jnp.concatenate([iinv, zb(1, 3, 3)], 0)
     omega = jnp.asarray(omega, dtype)
+    momentum = jnp.asarray(momentum, dtype)
 
     # one (R+1, 12, *bs) Jacobian array and one (R+1, k, *bs) scalar array (pad row = 0)
     jac = jnp.concatenate([rows.jx, rows.jy], 1)
@@ -218,11 +224,30 @@ def solve(topo, rows, v, minv, iinv, lam0, omega):
             new_p.append(pn if split else plams[k])
         return v_c, p_c, tuple(new_l), tuple(new_p)
 
+    def accelerated_sweep(k, carry):
+        """Heavy-ball momentum between sweeps: the next sweep starts from
+        x_k + beta (x_k - x_{k-1}), where x = (velocities, impulses). The velocities are
+        linear in the impulses, so extrapolating both keeps them consistent; each row
+        projects its impulse onto its bounds again when the sweep visits it. The fixed
+        point is the PGS one (an LCP solution); the momentum carries corrections along
+        the slowly converging directions (a heavy body supported through a chain of light
+        parts), which plain Gauss-Seidel propagates one colour per sweep."""
+        x, x_prev = carry
+        b = jnp.where(k > 0, momentum, 0.0)
+        # the pseudo velocities/impulses only exist (and only move) with split impulse
+        moving = x if split else x[::2]
+        y = jax.tree_util.tree_map(lambda a, c: a + _bcast(b, a.ndim - b.ndim, lead=True)
+                                   * (a - c), moving, x_prev)
+        y = y if split else (y[0], x[1], y[1], x[3])
+        out = sweep(k, y)
+        return out, (x if split else x[::2])
+
     lams = tuple(d["lam0"] for d in cols)
     plams = tuple(jnp.zeros_like(x) for x in lams)
     p_ext = jnp.zeros_like(v_ext)
-    v_ext, p_ext, lams, _ = jax.lax.fori_loop(0, topo.nsweeps, sweep,
-                                              (v_ext, p_ext, lams, plams))
+    x0 = (v_ext, p_ext, lams, plams)
+    (v_ext, p_ext, lams, _), _ = jax.lax.fori_loop(0, topo.nsweeps, accelerated_sweep,
+                                                   (x0, x0 if split else x0[::2]))
 
     # impulses back to the flat row order: one gather from the colour-major vector
     lam_all = jnp.concatenate([l.reshape((-1,) + bs) for l in lams], 0)

@@ -73,7 +73,8 @@ def _pre_solve(model: Model, state: State, ctrl: Control):
     else:
         lam0 = jnp.zeros_like(state.lam)
     v = jnp.concatenate([vel, angvel], -1)
-    return v, iinv, rows, lam0, (con, vn), (1.0 / model.body_mass, model.omega)
+    return v, iinv, rows, lam0, (con, vn), (1.0 / model.body_mass, model.omega,
+                                           model.momentum)
 
 
 def _post_solve(model: Model, state: State, v, vp, lam, rmax, rrms, contact):
@@ -107,8 +108,8 @@ def _post_solve(model: Model, state: State, v, vp, lam, rmax, rrms, contact):
 def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
     """Advance one world by model.dt. Pure; jit once, vmap over worlds (or use
     `step_batch`, which solves a batch in the faster batch-last layout)."""
-    v, iinv, rows, lam0, contact, (minv, omega) = _pre_solve(model, state, ctrl)
-    v, vp, lam, rmax, rrms = solve(model.topo, rows, v, minv, iinv, lam0, omega)
+    v, iinv, rows, lam0, contact, (minv, omega, beta) = _pre_solve(model, state, ctrl)
+    v, vp, lam, rmax, rrms = solve(model.topo, rows, v, minv, iinv, lam0, omega, beta)
     return _post_solve(model, state, v, vp, lam, rmax, rrms, contact)
 
 
@@ -128,10 +129,10 @@ def step_batch(model: Model, states: State, ctrls: Control, model_axes=None, ctr
     constraint solve runs batch-last so each row update is one vector operation over B.
     """
     pre = jax.vmap(_pre_solve, in_axes=(model_axes, 0, ctrl_axes))
-    v, iinv, rows, lam0, contact, (minv, omega) = pre(model, states, ctrls)
+    v, iinv, rows, lam0, contact, (minv, omega, beta) = pre(model, states, ctrls)
     rows = jax.tree_util.tree_map(_last, rows)
     v, vp, lam, rmax, rrms = solve(model.topo, rows, _last(v), _last(minv), _last(iinv),
-                                   _last(lam0), omega)
+                                   _last(lam0), omega, beta)
     post = jax.vmap(_post_solve, in_axes=(model_axes, 0, 0, 0, 0, 0, 0, 0))
     return post(model, states, _first(v), _first(vp), _first(lam), rmax, rrms, contact)
 
