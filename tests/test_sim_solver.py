@@ -1,0 +1,87 @@
+"""The momentum-accelerated PGS (sim.solver): same fixed point as plain PGS, faster
+convergence on the hard case it was made for (a heavy body on light parts)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from physcap_jax.body.models import get_body_model
+from physcap_jax.sim.model import (
+    SolverOptions,
+    State,
+    build_model,
+    hold_control,
+    initial_state,
+    joint_angles,
+)
+from physcap_jax.sim.step import step
+
+
+@pytest.fixture(scope="module")
+def standing_step():
+    """One step of the standing humanoid with hold motors, a sideways drift and a spin
+    (contacts, motors, joints and limits all active)."""
+
+    def run(nsweeps, momentum):
+        opt = SolverOptions(nsweeps=nsweeps, momentum=momentum, warmstart=False)
+        model, info = build_model(get_body_model("vondrak18"), options=opt)
+        s = initial_state(model, info)
+        s = State(s.xpos, s.xquat, s.vel.at[:, 1].add(0.3), s.angvel.at[:, 0].add(0.5),
+                  s.time, s.lam)
+        ctrl = hold_control(model, joint_angles(model, s))
+        s1, inf = jax.jit(lambda s: step(model, s, ctrl))(s)
+        return (np.concatenate([np.asarray(s1.vel), np.asarray(s1.angvel)], 1),
+                float(inf.residual_rms))
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def converged(standing_step):
+    """Plain PGS run to convergence (1600 sweeps; residual RMS ~5e-4): the reference."""
+    return standing_step(1600, 0.0)
+
+
+def test_momentum_has_the_pgs_fixed_point(standing_step, converged):
+    """The accelerated solve converges (400 sweeps) to the plain PGS solution."""
+    v_plain, r_plain = converged
+    v_mom, r_mom = standing_step(400, 0.8)
+    assert r_plain < 2e-3 and r_mom < 2e-3, (r_plain, r_mom)
+    # within the reference's own residual (max ~9e-3 after 1600 plain sweeps); the two
+    # differ by ~1 m/s between 16-sweep solves (next test)
+    np.testing.assert_allclose(v_mom, v_plain, atol=1e-2)
+
+
+def test_momentum_converges_faster_than_plain_pgs(standing_step, converged):
+    """At a fixed budget of 16 sweeps the accelerated solve is closer to the converged
+    velocities (measured: 0.43 vs 1.13 m/s or rad/s worst component) and leaves a smaller
+    residual (0.038 vs 0.100) than plain PGS."""
+    v_ref, _ = converged
+    v_plain, r_plain = standing_step(16, 0.0)
+    v_mom, r_mom = standing_step(16, 0.8)
+    err_plain = np.abs(v_plain - v_ref).max()
+    err_mom = np.abs(v_mom - v_ref).max()
+    assert err_mom < 0.5 * err_plain, (err_plain, err_mom)
+    assert r_mom < r_plain, (r_plain, r_mom)
+
+
+def test_momentum_per_world_without_recompiling():
+    """momentum is a traced parameter: worlds of one batch may use different values."""
+    import equinox as eqx
+
+    from physcap_jax.sim.step import batch_axes, step_batch
+
+    model, info = build_model(get_body_model("vondrak13"))
+    s = initial_state(model, info)
+    states = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), s)
+    ctrl = hold_control(model, joint_angles(model, s))
+    models = eqx.tree_at(lambda m: m.momentum, model, jnp.array([0.0, 0.8], jnp.float32))
+    out, _ = jax.jit(lambda m, s: step_batch(m, s, ctrl, batch_axes(model, ("momentum",)),
+                                             None))(models, states)
+    one = [jax.jit(lambda s, b=b: step(eqx.tree_at(lambda m: m.momentum, model,
+                                                      jnp.float32(b)), s, ctrl))(s)[0]
+           for b in (0.0, 0.8)]
+    for k in range(2):
+        np.testing.assert_allclose(np.asarray(out.vel[k]), np.asarray(one[k].vel), atol=1e-4)
+    assert float(jnp.abs(out.vel[0] - out.vel[1]).max()) > 1e-6
