@@ -7,7 +7,9 @@ block runs its rows in sequence, all blocks (and all worlds of a batch) at once.
 sequential chain per sweep is the sum over colours of the longest block, independent of
 the number of blocks. Friction bounds +-mu lambda_n are re-read from the current normal
 impulse at every visit (3.4.4); the sweep count is static (no data-dependent loops), so
-`jax.grad` and `jax.vmap` work and batched worlds never wait for each other.
+`jax.grad` and `jax.vmap` work and batched worlds never wait for each other. Between
+sweeps a heavy-ball momentum step (`momentum`, see `solve`) carries corrections along the
+slowly converging directions of a heavy body on light parts.
 
 Layout: every array may carry trailing batch axes `bs` (batch-last), e.g. v (nb, 6, *bs).
 With bs = () this is the single-world solver; `step_batch` calls it with bs = (B,) so
