@@ -26,6 +26,8 @@ flat row order with a single gather.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -88,6 +90,12 @@ class _Plan:
         self.any_split = any(any(c["split_col"]) for c in self.colours)
 
 
+@functools.lru_cache(maxsize=64)
+def _plan(topo, nb):
+    """The static plan of a topology (Topology is hashable), built once per topology."""
+    return _Plan(topo, nb)
+
+
 def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
     """Solve for row impulses and apply them.
 
@@ -111,7 +119,7 @@ def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
     if topo.nrows == 0:
         z = jnp.zeros(bs, dtype)
         return v, jnp.zeros_like(v), jnp.zeros((0,) + bs, dtype), z, z
-    plan = _Plan(topo, nb)
+    plan = _plan(topo, nb)
     zb = lambda *s: jnp.zeros(s + bs, dtype)
     v_ext = jnp.concatenate([v, zb(1, 6)], 0)
     minv_ext = jnp.concatenate([minv, zb(1)], 0)
