@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from physcap_jax.io.motion import read_npz
+from physcap_jax.io.npz import read_npz
 
 __all__ = [
     "CAPTURE_FILES",

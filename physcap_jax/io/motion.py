@@ -23,7 +23,6 @@ A ``body_model`` of "none" (objects-only scenes) may have B = 0, no joints
 from __future__ import annotations
 
 import os
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -31,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from physcap_jax.io.atomic import atomic_open
+from physcap_jax.io.npz import read_npz
 from physcap_jax.sim.scene import PART_NAMES
 
 __all__ = ["OPTIONAL_KEYS", "REQUIRED_KEYS", "load_motion", "read_npz", "save_motion",
@@ -242,25 +242,3 @@ def load_motion(path: str | os.PathLike) -> dict[str, Any]:
     if not os.path.isfile(src):
         raise ValueError(f"{src}: cannot read motion file")
     return validate_motion(read_npz(src), src)
-
-
-def read_npz(src: str) -> dict[str, np.ndarray]:
-    """All arrays of an .npz file, loaded eagerly, never unpickling (allow_pickle=False:
-    a data file must not execute code). ValueError naming the file (and key) for a file
-    that is not an .npz, a single .npy, object arrays or a corrupt member."""
-    try:
-        z = np.load(src, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
-        raise ValueError(f"{src}: not a valid .npz file") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise ValueError(f"{src}: not a valid .npz file (found a single .npy array)")
-    out: dict[str, np.ndarray] = {}
-    with z:
-        for k in z.files:
-            try:
-                out[k] = z[k]
-            except ValueError:
-                raise _err(src, k, "object arrays are not allowed") from None
-            except (OSError, EOFError, zipfile.BadZipFile):
-                raise _err(src, k, "cannot read array (corrupt file?)") from None
-    return out

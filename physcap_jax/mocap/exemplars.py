@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.io.atomic import atomic_open
+from physcap_jax.io.npz import read_npz
 
 __all__ = [
     "ExemplarDB", "build_database", "dynamic_features", "local_successor", "load_database",
@@ -319,14 +320,10 @@ def load_database(path: str | os.PathLike) -> ExemplarDB:
     p = os.fspath(path)
     if not os.path.isfile(p):
         raise FileNotFoundError(f"{p}: exemplar database not found")
-    try:
-        z = np.load(p, allow_pickle=False)
-    except Exception:
-        raise ValueError(f"{p}: not a valid .npz file") from None
-    with z:
-        for k in ("format",) + _KEYS:
-            if k not in z.files:
-                raise ValueError(f"{p}: {k}: missing key")
-        if str(z["format"]) != "physcap-exemplars/2":
-            raise ValueError(f"{p}: format: expected physcap-exemplars/2")
-        return ExemplarDB(**{k: jnp.asarray(z[k]) for k in _KEYS})
+    z = read_npz(p)
+    for k in ("format",) + _KEYS:
+        if k not in z:
+            raise ValueError(f"{p}: {k}: missing key")
+    if str(z["format"]) != "physcap-exemplars/2":
+        raise ValueError(f"{p}: format: expected physcap-exemplars/2")
+    return ExemplarDB(**{k: jnp.asarray(z[k]) for k in _KEYS})

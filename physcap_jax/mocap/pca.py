@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.io.atomic import atomic_open
+from physcap_jax.io.npz import read_npz
 
 __all__ = [
     "PoseSpace", "fit_pca", "identity_space", "load_space", "pose_angles", "full_pose",
@@ -198,28 +199,24 @@ def load_space(path: str | os.PathLike) -> PoseSpace:
     p = os.fspath(path)
     if not os.path.isfile(p):
         raise FileNotFoundError(f"{p}: pose space file not found")
-    try:
-        z = np.load(p, allow_pickle=False)
-    except Exception:
-        raise ValueError(f"{p}: not a valid .npz file") from None
-    with z:
-        need = ("format", "kind", "basis", "mean", "sigma", "lo", "hi", "explained")
-        for k in need:
-            if k not in z.files:
-                raise ValueError(f"{p}: {k}: missing key")
-        if str(z["format"]) != "physcap-posespace/1":
-            raise ValueError(f"{p}: format: expected physcap-posespace/1, got {z['format']}")
-        kind = str(z["kind"])
-        if kind not in ("pca", "identity"):
-            raise ValueError(f"{p}: kind: expected pca or identity, got {kind!r}")
-        basis = np.asarray(z["basis"], float)
-        k = basis.shape[1] if basis.ndim == 2 else -1
-        for key, shape in (("mean", (basis.shape[0],)), ("sigma", (k,)), ("lo", (k,)),
-                           ("hi", (k,)), ("explained", (k,))):
-            if z[key].shape != shape:
-                raise ValueError(f"{p}: {key}: expected shape {shape}, got {z[key].shape}")
-        f32 = lambda x: jnp.asarray(x, jnp.float32)
-        return PoseSpace(basis=f32(basis), mean=f32(z["mean"]), sigma=f32(z["sigma"]),
-                         lo=f32(z["lo"]), hi=f32(z["hi"]), explained=f32(z["explained"]),
-                         kind=kind, name=str(z["name"]) if "name" in z.files else "",
-                         root=str(z["root"]) if "root" in z.files else "all")
+    z = read_npz(p)
+    need = ("format", "kind", "basis", "mean", "sigma", "lo", "hi", "explained")
+    for k in need:
+        if k not in z:
+            raise ValueError(f"{p}: {k}: missing key")
+    if str(z["format"]) != "physcap-posespace/1":
+        raise ValueError(f"{p}: format: expected physcap-posespace/1, got {z['format']}")
+    kind = str(z["kind"])
+    if kind not in ("pca", "identity"):
+        raise ValueError(f"{p}: kind: expected pca or identity, got {kind!r}")
+    basis = np.asarray(z["basis"], float)
+    k = basis.shape[1] if basis.ndim == 2 else -1
+    for key, shape in (("mean", (basis.shape[0],)), ("sigma", (k,)), ("lo", (k,)),
+                       ("hi", (k,)), ("explained", (k,))):
+        if z[key].shape != shape:
+            raise ValueError(f"{p}: {key}: expected shape {shape}, got {z[key].shape}")
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return PoseSpace(basis=f32(basis), mean=f32(z["mean"]), sigma=f32(z["sigma"]),
+                     lo=f32(z["lo"]), hi=f32(z["hi"]), explained=f32(z["explained"]),
+                     kind=kind, name=str(z["name"]) if "name" in z else "",
+                     root=str(z["root"]) if "root" in z else "all")
