@@ -57,8 +57,8 @@ def test_passive_drop_joints_hold(humanoid, drop):
     assert float(jnp.max(jnp.abs(traj.xpos[..., :2]))) < 2.0
     assert float(infos.impact_speed.max()) > 1.0  # the landing registers as an impact
     # joint limits (issue target: overshoot < 1 degree, not met yet). With the momentum-
-    # accelerated PGS (16 sweeps) this drop peaks at 1.6 degrees during impacts and the
-    # limits hold within 1 degree in all but 5 impact steps; plain PGS (momentum 0) peaked
+    # accelerated PGS (16 sweeps, limit_erp 0.5) this drop peaks at 2.3 degrees during
+    # impacts and the limits hold within 1 degree in all but 5 steps; plain PGS peaked
     # at 5-15 degrees and stayed > 1 degree for tens of steps (README)
     lam = jnp.zeros(model.topo.nrows)
     ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, lam)))(

@@ -236,7 +236,7 @@ class SolverOptions:
     warm_factor: float = 0.8
     joint_erp: float = 0.5
     joint_cfm: float = 1e-6
-    limit_erp: float = 0.3
+    limit_erp: float = 0.5
     contact_erp: float = 0.3
     contact_cfm: float = 1e-6
 
