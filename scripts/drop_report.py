@@ -44,7 +44,7 @@ def main() -> None:
     import jax.numpy as jnp
 
     from physcap_jax.body.models import get_body_model
-    from physcap_jax.sim.diagnostics import axis_errors, joint_gaps
+    from physcap_jax.sim.diagnostics import axis_errors, joint_gaps, limit_overshoot
     from physcap_jax.sim.model import (
         SolverOptions,
         State,
@@ -77,13 +77,10 @@ def main() -> None:
     ctrl = passive_control(model)
 
     def one_drop(s):
-        sf, (traj, inf) = rollout(model, s, ctrl, n5)
+        _, (traj, inf) = rollout(model, s, ctrl, n5)
         gaps = jax.vmap(lambda x, q: joint_gaps(model, x, q))(traj.xpos, traj.xquat)
         ax = jax.vmap(lambda q: axis_errors(model, q))(traj.xquat)
-        ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, sf.lam)))(
-            traj.xpos, traj.xquat)
-        lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
-        ov = jnp.maximum(jnp.maximum(lo - ang, ang - hi), 0)
+        ov = jax.vmap(lambda q: limit_overshoot(model, q))(traj.xquat)
         return gaps, ax, ov, inf
 
     gaps, ax, ov, inf = jax.jit(jax.vmap(one_drop))(starts)  # (drops, T, ...)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from physcap_jax.body.models import get_body_model
-from physcap_jax.sim.diagnostics import axis_errors, joint_gaps
+from physcap_jax.sim.diagnostics import axis_errors, joint_gaps, limit_overshoot
 from physcap_jax.sim.model import (
     State,
     build_model,
@@ -60,11 +60,7 @@ def test_passive_drop_joints_hold(humanoid, drop):
     # accelerated PGS (16 sweeps, limit_erp 0.5) this drop peaks at 2.3 degrees during
     # impacts and the limits hold within 1 degree in all but 5 steps; plain PGS peaked
     # at 5-15 degrees and stayed > 1 degree for tens of steps (README)
-    lam = jnp.zeros(model.topo.nrows)
-    ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, lam)))(
-        traj.xpos, traj.xquat)
-    lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
-    over = np.asarray(jnp.maximum(jnp.maximum(lo - ang, ang - hi), 0.0))
+    over = np.asarray(jax.vmap(lambda q: limit_overshoot(model, q))(traj.xquat))
     assert over.max() < np.deg2rad(4.0), np.rad2deg(over.max())
     assert int(np.sum(over.max(1) > np.deg2rad(1.0))) <= 12, np.sum(over.max(1) > 0.0175)
 

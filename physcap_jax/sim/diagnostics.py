@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.math.rotations import quat_to_mat
-from physcap_jax.sim.model import joint_angles
+from physcap_jax.sim.model import State, joint_angles
 
 
 def joint_gaps(model, xpos, xquat):
@@ -39,8 +39,11 @@ def axis_errors(model, xquat):
     return jnp.stack(out)
 
 
-def limit_overshoot(model, state):
-    """Largest violation (radians, >= 0) of the joint-angle limits for one state."""
-    a = joint_angles(model, state)
+def limit_overshoot(model, xquat):
+    """Violation (radians, >= 0) of every angular DOF's limits (nang,) for one state's
+    orientations (the angles measured as the limit rows measure them)."""
+    z = jnp.zeros((xquat.shape[0], 3), xquat.dtype)
+    a = joint_angles(model, State(z, xquat, z, z, jnp.zeros((), xquat.dtype),
+                                  jnp.zeros((0,), xquat.dtype)))
     lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
-    return jnp.max(jnp.maximum(jnp.maximum(lo - a, a - hi), 0.0))
+    return jnp.maximum(jnp.maximum(lo - a, a - hi), 0.0)

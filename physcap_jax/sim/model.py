@@ -557,30 +557,28 @@ def build_model(
         # Gauss-Seidel order inside a joint block: motors, joint rows, then the limits (the
         # rows solved last in a sweep hold best)
         blocks.append((jc[j], jp[j], mot_rows[j] + jrows[j] + lim_rows[j], "joint"))
+    def contact_rows(bx, by):
+        """Append one contact's rows on (bx, by): the normal, then two friction rows bounded
+        by it (warm started: the normal only); their flat indices."""
+        nonlocal r
+        for q in range(3):
+            row_bx.append(bx)
+            row_by.append(by)
+            row_fr.append(-1 if q == 0 else r)
+            row_warm.append(1 if q == 0 else 0)
+        r += 3
+        return [r - 3, r - 2, r - 1]
+
     per_body = {}
     slot_body = [cp_body[g[0][0]] for g in cp_groups for _ in range(g[1])]
     for b in slot_body:
-        rows = [r, r + 1, r + 2]
-        for q in range(3):
-            row_bx.append(b)
-            row_by.append(world)
-            row_fr.append(-1 if q == 0 else r)
-            row_warm.append(1 if q == 0 else 0)
-        per_body.setdefault(b, []).extend(rows)
-        r += 3
+        per_body.setdefault(b, []).extend(contact_rows(b, world))
     for b, rows in sorted(per_body.items()):
         blocks.append((b, world, rows, "contact"))
     pairs, pair_seg, pair_rad = (_self_pairs(body, kin) if options.self_collision
                                  and body is not None else ((), [], []))
     for a, b in pairs:  # normal + two friction rows on two dynamic bodies
-        rows = [r, r + 1, r + 2]
-        for q in range(3):
-            row_bx.append(a)
-            row_by.append(b)
-            row_fr.append(-1 if q == 0 else r)
-            row_warm.append(1 if q == 0 else 0)
-        blocks.append((a, b, rows, "self"))
-        r += 3
+        blocks.append((a, b, contact_rows(a, b), "self"))
     nrows = r
     colours = []
     # contacts first, joints last: the rows solved last in a sweep hold best, and a broken

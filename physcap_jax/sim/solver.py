@@ -244,20 +244,20 @@ def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
         parts), which plain Gauss-Seidel propagates one colour per sweep."""
         x, x_prev = carry
         b = jnp.where(k > 0, momentum, 0.0)
-        # the pseudo velocities/impulses only exist (and only move) with split impulse
-        moving = x if split else x[::2]
-        y = jax.tree_util.tree_map(lambda a, c: a + _bcast(b, a.ndim - b.ndim, lead=True)
-                                   * (a - c), moving, x_prev)
-        y = y if split else (y[0], x[1], y[1], x[3])
-        out = sweep(k, y)
-        return out, (x if split else x[::2])
+        y = list(x)
+        for i, prev in zip(moving, x_prev):
+            y[i] = jax.tree_util.tree_map(
+                lambda a, c: a + _bcast(b, a.ndim - b.ndim, lead=True) * (a - c), x[i], prev)
+        return sweep(k, tuple(y)), tuple(x[i] for i in moving)
 
     lams = tuple(d["lam0"] for d in cols)
     plams = tuple(jnp.zeros_like(x) for x in lams)
     p_ext = jnp.zeros_like(v_ext)
     x0 = (v_ext, p_ext, lams, plams)
-    (v_ext, p_ext, lams, _), _ = jax.lax.fori_loop(0, topo.nsweeps, accelerated_sweep,
-                                                   (x0, x0 if split else x0[::2]))
+    # carry entries that move: (v, lam), plus the pseudo (p, plam) with split impulse
+    moving = (0, 1, 2, 3) if split else (0, 2)
+    (v_ext, p_ext, lams, _), _ = jax.lax.fori_loop(
+        0, topo.nsweeps, accelerated_sweep, (x0, tuple(x0[i] for i in moving)))
 
     # impulses back to the flat row order: one gather from the colour-major vector
     lam_all = jnp.concatenate([l.reshape((-1,) + bs) for l in lams], 0)
