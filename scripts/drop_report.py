@@ -9,7 +9,7 @@
 Usage::
 
     python scripts/drop_report.py [--sweeps 16] [--box-contacts 4] [--omega 1] [--warm 0.8]
-                                  [--momentum 0.8]
+                                  [--momentum 0.8] [--limit-projection 0.2]
                                   [--dt 0.00833] [--drops 8]
                                   [--json]
 """
@@ -37,6 +37,9 @@ def main() -> None:
                    help="time step in seconds (default: 1/120)")
     p.add_argument("--drops", type=int, default=8,
                    help="drops in different directions, run as one batch (default: 8)")
+    p.add_argument("--limit-projection", type=float, default=0.2,
+                   help="largest position correction onto a joint limit per DOF and step "
+                        "(rad), 0 = velocity-level limit rows only (default: 0.2)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     a = p.parse_args()
 
@@ -58,7 +61,8 @@ def main() -> None:
     from physcap_jax.sim.step import rollout
 
     opt = SolverOptions(nsweeps=a.sweeps, box_contacts=a.box_contacts, omega=a.omega,
-                        warm_factor=a.warm, momentum=a.momentum)
+                        warm_factor=a.warm, momentum=a.momentum,
+                        limit_projection=a.limit_projection)
     body = get_body_model("vondrak18")
     model, info = build_model(body, options=opt, dt=a.dt)
     n5, n2, n1 = (round(t / a.dt) for t in (5.0, 2.0, 1.0))
@@ -97,9 +101,11 @@ def main() -> None:
     out = {
         "sweeps": a.sweeps, "box_contacts": a.box_contacts, "omega": a.omega,
         "warm": a.warm, "momentum": a.momentum, "dt": a.dt,
+        "limit_projection": a.limit_projection,
         "drops": a.drops,
         "drop_gap_rms_mm": 1e3 * float(jnp.sqrt(jnp.mean(gaps ** 2))),
         "drop_gap_worst_mm": 1e3 * float(gaps.max()),
+        "drop_gap_worst_per_drop_mm": [round(1e3 * float(x), 1) for x in gaps.max((1, 2))],
         "drop_axis_rms_deg": float(deg * jnp.sqrt(jnp.mean(ax[..., hs] ** 2))),
         "drop_axis_worst_deg": float(deg * ax.max()),
         "drop_limit_rms_deg": float(deg * jnp.sqrt(jnp.mean(ov ** 2))),

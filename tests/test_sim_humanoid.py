@@ -56,13 +56,16 @@ def test_passive_drop_joints_hold(humanoid, drop):
     assert float(jnp.max(jnp.abs(traj.vel[-60:]))) < 1.0
     assert float(jnp.max(jnp.abs(traj.xpos[..., :2]))) < 2.0
     assert float(infos.impact_speed.max()) > 1.0  # the landing registers as an impact
-    # joint limits (issue target: overshoot < 1 degree, not met yet). With the momentum-
-    # accelerated PGS (16 sweeps, limit_erp 0.5) this drop peaks at 2.3 degrees during
-    # impacts and the limits hold within 1 degree in all but 5 steps; plain PGS peaked
-    # at 5-15 degrees and stayed > 1 degree for tens of steps (README)
+    # joint limits (issue target: overshoot < 1 degree). The velocity-level limit rows
+    # leave some overshoot at impacts (16 momentum sweeps: 2.3 degrees at worst on this
+    # drop, > 1 degree in 5 steps); the position projection at the end of each step
+    # (sim.projection) takes out the rest, and reports how much it had to
     over = np.asarray(jax.vmap(lambda q: limit_overshoot(model, q))(traj.xquat))
-    assert over.max() < np.deg2rad(4.0), np.rad2deg(over.max())
-    assert int(np.sum(over.max(1) > np.deg2rad(1.0))) <= 12, np.sum(over.max(1) > 0.0175)
+    assert over.max() < np.deg2rad(1.0), np.rad2deg(over.max())
+    corr = np.asarray(infos.limit_correction)
+    assert corr.max() > 0.0  # the drop does run into its limits
+    assert corr.max() < np.deg2rad(4.0), np.rad2deg(corr.max())  # the rows do most of it
+    assert int(np.sum(corr > np.deg2rad(1.0))) <= 12, np.sum(corr > np.deg2rad(1.0))
 
 
 def test_standing_with_motors_rests_on_ground(humanoid):

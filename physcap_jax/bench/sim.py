@@ -46,6 +46,11 @@ on dt, and the MJX-tuned model diverges at 1/120 s):
   batch >= 1024 against MJX on CPU at batch 1024; both saturate the cores and both are
   JAX, which makes that comparison meaningful; smaller batches are not compared with MJX.
 
+Solver variants (``--solver key=value,...``, repeatable; the row's ``solver`` key holds
+the overrides of `sim.model.SolverOptions`, {} for the defaults): every variant is
+measured at each batch and method right after the previous one, so variants compared in
+one run share the machine's state (the way to A/B a solver setting on a noisy machine).
+
 The peers themselves appear as rows with ``reference: null``. Without mujoco (it is only
 in the ``dev`` extra) or the reference model, the peer rows are left out and every
 ``reference``/``reference_per_s``/``ratio`` is null.
@@ -85,11 +90,42 @@ def peak_rss_mb() -> float:
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
 
 
-def _world(scenario: str):
+def solver_overrides(text: str) -> dict:
+    """`key=value,...` -> SolverOptions overrides, values typed by the field (argparse type)."""
+    import dataclasses
+
+    from physcap_jax.sim.model import SolverOptions
+
+    fields = {f.name: f for f in dataclasses.fields(SolverOptions)}
+    out = {}
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        key, eq, val = item.partition("=")
+        key = key.strip()
+        if not eq or key not in fields:
+            raise argparse.ArgumentTypeError(
+                f"expected key=value with key one of {', '.join(fields)}, got {item!r}")
+        kind = type(getattr(SolverOptions(), key))
+        try:
+            if kind is bool:
+                if val.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[key] = val.lower() in ("true", "1")
+            else:
+                out[key] = kind(val)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{key}: expected {kind.__name__}, got {val!r}") from None
+    return out
+
+
+def _world(scenario: str, solver: dict | None = None):
     import jax.numpy as jnp
 
     from physcap_jax.body.models import get_body_model
     from physcap_jax.sim.model import (
+        SolverOptions,
         build_model,
         hold_control,
         initial_state,
@@ -99,7 +135,8 @@ def _world(scenario: str):
     )
 
     body = get_body_model("vondrak18", 1.75, 75.0)
-    model, info = build_model(body, None, (), (), dt=1.0 / 120.0)
+    model, info = build_model(body, None, (), (), dt=1.0 / 120.0,
+                              options=SolverOptions(**(solver or {})))
     q = stand_on_ground(model, info)
     if scenario == "passive_fall":
         q = q.at[2].add(FALL_HEIGHT)
@@ -267,7 +304,8 @@ def _peers(steps: int, log) -> dict:
 
 
 def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: bool = True,
-              seed: int = 0, min_time: float = 0.3, log=None) -> list[dict]:
+              seed: int = 0, min_time: float = 0.3, log=None,
+              solvers: list[dict] | None = None) -> list[dict]:
     """Measure the simulator (and the peers) and return the SPEC benchmark rows.
 
     Args:
@@ -277,11 +315,13 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
         seed: Seed of the per-world friction and velocity perturbations.
         min_time: Minimum timed seconds per configuration (calls are repeated).
         log: Callable for progress lines (default: print to stderr).
+        solvers: SolverOptions overrides, one dict per variant (default: [{}], the
+            defaults); each variant is measured right after the previous one.
 
     Returns:
         A list of dicts with the SPEC keys (name, batch, per_s, unit, compile_s,
-        peak_rss_mb, reference, reference_per_s, ratio) plus method, steps and
-        nonfinite_worlds.
+        peak_rss_mb, reference, reference_per_s, ratio) plus method, steps,
+        nonfinite_worlds, devices and solver.
 
     Raises:
         ValueError: On a batch or steps below 1.
@@ -295,27 +335,30 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
         raise ValueError(f"--batches: must be integers >= 1, got {batches}")
     if steps < 1:
         raise ValueError(f"--steps: must be >= 1, got {steps}")
-    worlds = {s: _world(s) for s in SCENARIOS}
+    solvers = [dict(v) for v in (solvers or [{}])]
+    worlds = {(k, s): _world(s, v) for k, v in enumerate(solvers) for s in SCENARIOS}
     rows: list[dict] = []
     best_large = None
     compare = {}
     for batch in sorted(set(batches)):
         methods = _methods(batch, best_large)
-        for method in methods:
+        for method, (k, solver) in ((m, v) for m in methods for v in enumerate(solvers)):
             fn = _batched_fn(steps, method)
             compiled, compile_s, sig = None, 0.0, None
+            tag = f" solver {solver}" if len(solvers) > 1 else ""
             for scenario in SCENARIOS:
-                model, info, q, s0, ctrl = worlds[scenario]
+                model, info, q, s0, ctrl = worlds[(k, scenario)]
                 friction, states = _batched_inputs(model, info, q, s0, batch, seed)
                 args = (model, friction, states, ctrl)
-                new_sig = str(jax.tree.map(lambda x: (x.shape, str(x.dtype)), args))
+                new_sig = str(jax.tree.map(lambda x: (x.shape, str(x.dtype)), args)) + str(
+                    model.topo)
                 if compiled is None or new_sig != sig:  # scenarios share one executable
-                    log(f"bench sim: compiling batch {batch} ({method})")
+                    log(f"bench sim: compiling batch {batch} ({method}){tag}")
                     t0 = time.perf_counter()
                     compiled = fn.lower(*args).compile()
                     compile_s = time.perf_counter() - t0
                     sig = new_sig
-                log(f"bench sim: vondrak18 {scenario} batch {batch} ({method})")
+                log(f"bench sim: vondrak18 {scenario} batch {batch} ({method}){tag}")
                 per_s, bad = _measure(compiled, *args, batch, steps, min_time)
                 if bad:
                     log(f"bench sim: warning: {bad} of {batch} worlds became non-finite")
@@ -324,9 +367,9 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
                     "unit": "steps", "compile_s": compile_s, "peak_rss_mb": peak_rss_mb(),
                     "reference": None, "reference_per_s": None, "ratio": None,
                     "method": method, "steps": steps, "nonfinite_worlds": bad,
-                    "devices": _devices_used(method, batch),
+                    "devices": _devices_used(method, batch), "solver": solver,
                 })
-                if batch == COMPARE_BATCH:
+                if batch == COMPARE_BATCH and k == 0:
                     compare.setdefault(method, []).append(per_s)
             del compiled
         if batch == COMPARE_BATCH:
@@ -345,7 +388,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
                 "compile_s": res["compile_s"], "peak_rss_mb": res["peak_rss_mb"],
                 "reference": None, "reference_per_s": None, "ratio": None,
                 "method": method or res.get("method"), "steps": None, "nonfinite_worlds": None,
-                "devices": 1,
+                "devices": 1, "solver": None,
             })
 
     def ref(row, key):
@@ -362,7 +405,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
     if "mjx" in peer:  # the fastest method of each scenario and batch >= 1024
         best: dict = {}
         for row in rows:
-            key = (row["name"], row["batch"])
+            key = (row["name"], row["batch"], str(row["solver"]))
             if row["batch"] >= PEER_BATCH and (key not in best
                                                or row["per_s"] > best[key]["per_s"]):
                 best[key] = row
@@ -372,11 +415,15 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
 
 def format_table(rows: list[dict]) -> str:
     """A readable table of the benchmark rows."""
+    variants = any(r.get("solver") for r in rows)
     head = ("name", "batch", "method", "steps/s", "compile s", "RSS MB", "ratio", "reference")
     lines = []
     for r in rows:
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:.3g}"
-        lines.append((r["name"], str(r["batch"]), str(r.get("method") or "-"),
+        method = str(r.get("method") or "-")
+        if variants and r.get("solver") is not None:
+            method += " " + (",".join(f"{k}={v}" for k, v in r["solver"].items()) or "default")
+        lines.append((r["name"], str(r["batch"]), method,
                       f"{r['per_s']:.0f}", f"{r['compile_s']:.1f}", f"{r['peak_rss_mb']:.0f}",
                       ratio, r["reference"] or "-"))
     return text_table(head, lines, left=(0, 2, 7))
@@ -398,6 +445,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip MuJoCo C / MJX on humanoid_floorall.xml (references null)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the per-world perturbations (default: %(default)s)")
+    parser.add_argument("--solver", type=solver_overrides, action="append", default=None,
+                        metavar="KEY=VALUE,...",
+                        help="solver variant (sim.model.SolverOptions overrides, e.g. "
+                             "nsweeps=20,momentum=0); repeat to measure several variants "
+                             "side by side in one run (default: the defaults)")
     parser.add_argument("--cpu-devices", type=int, default=None, metavar="N",
                         help="JAX CPU devices to split batched rollouts over (default: one "
                              "per core; sim.parallel.use_cpu_cores)")
@@ -406,7 +458,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run_from_args(args) -> tuple[list[dict], str]:
     """Run the bench for parsed arguments; print the rows; return them and a summary line."""
     t0 = time.perf_counter()
-    rows = bench_sim(args.batches, args.steps, with_peers=not args.no_peers, seed=args.seed)
+    rows = bench_sim(args.batches, args.steps, with_peers=not args.no_peers, seed=args.seed,
+                     solvers=args.solver)
     if args.json:
         print(json.dumps(rows, indent=1))
     else:

@@ -17,9 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physcap_jax.body.kinematics import Kinematics, _dual_rows
+from physcap_jax.body.kinematics import Kinematics
 from physcap_jax.body.models import BOX, CAPSULE, JOINT_DOFS, SPHERE, BodyModel
-from physcap_jax.math.rotations import euler_rate_matrix, mat_to_euler, quat_to_mat, rpy_to_mat
+from physcap_jax.math.rotations import quat_to_mat, rpy_to_mat
+from physcap_jax.sim.angles import dof_axes_world, euler_angles, relative_rotations
 
 JOINT_ROWS = {"ball": 3, "saddle": 4, "hinge": 5}
 
@@ -59,6 +60,7 @@ class Topology:
     warmstart: bool = True
     gyroscopic: bool = True
     split_impulse: bool = False
+    project_limits: bool = True  # position projection onto the joint limits (sim.projection)
 
     @property
     def njnt(self) -> int:
@@ -156,6 +158,7 @@ class Model(eqx.Module):
     omega: jax.Array  # () PGS over-relaxation
     momentum: jax.Array  # () heavy-ball momentum between PGS sweeps (sim.solver)
     warm_factor: jax.Array  # () fraction of last step's impulses used as a warm start
+    limit_projection: jax.Array  # () largest limit correction per DOF and step (rad)
 
 
 class State(eqx.Module):
@@ -239,6 +242,7 @@ class SolverOptions:
     limit_erp: float = 0.5
     contact_erp: float = 0.3
     contact_cfm: float = 1e-6
+    limit_projection: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -606,7 +610,8 @@ def build_model(
         row_by=tuple(row_by), row_friction_of=tuple(row_fr), row_warm=tuple(row_warm),
         colours=tuple(colours), nsweeps=int(options.nsweeps), warmstart=bool(options.warmstart),
         gyroscopic=bool(options.gyroscopic),
-        split_impulse=bool(options.split_impulse))
+        split_impulse=bool(options.split_impulse),
+        project_limits=bool(options.limit_projection > 0))
 
     def arr(x, shape=None):
         a = jnp.asarray(np.asarray(x, float), dtype)
@@ -648,6 +653,7 @@ def build_model(
         contact_cfm=arr(options.contact_cfm), omega=arr(options.omega),
         momentum=arr(options.momentum),
         warm_factor=arr(options.warm_factor),
+        limit_projection=arr(options.limit_projection),
     )
     geoms = {"type": np.array(g_type, int), "size": np.array(g_size, float).reshape(-1, 3),
              "body": np.array(g_body, int), "pos": np.array(g_pos, float).reshape(-1, 3),
@@ -714,31 +720,22 @@ def stand_on_ground(model: Model, info: HostInfo, q=None):
 
 def joint_angles(model: Model, state: State):
     """Current angular DOF values (nang,) from body orientations (inverse kinematics of the
-    joint rotations), computed in the same way the limit and motor rows measure them."""
+    joint rotations), computed in the same way the limit and motor rows measure them
+    (`math.rotations.mat_to_euler` of R_parent^T R_child, all joints at once:
+    `sim.angles`)."""
     t = model.topo
-    mats = quat_to_mat(state.xquat)
-    out = []
-    for j in t.dof_joints:
-        rel = mats[t.jnt_parent[j]].T @ mats[t.jnt_child[j]]
-        out.append(mat_to_euler(rel, t.jnt_order[j]))
-    if not out:
+    if not t.nang:
         return jnp.zeros((0,), state.xpos.dtype)
-    return jnp.concatenate(out)
+    return euler_angles(t, relative_rotations(t, quat_to_mat(state.xquat)))
 
 
 def dof_axes(model: Model, state: State, angles):
-    """World dual axes (nang, 3) of the angular DOFs (see body.kinematics)."""
+    """World dual axes (nang, 3) of the angular DOFs (see body.kinematics), all joints at
+    once (`sim.angles.dof_axes_world`)."""
     t = model.topo
-    mats = quat_to_mat(state.xquat)
-    out = []
-    for j in t.dof_joints:
-        n = t.jnt_ndof[j]
-        s = t.jnt_dof_start[j]
-        e = euler_rate_matrix(angles[s:s + n], t.jnt_order[j])
-        out.append(_dual_rows(e) @ mats[t.jnt_parent[j]].T)
-    if not out:
+    if not t.nang:
         return jnp.zeros((0, 3), state.xpos.dtype)
-    return jnp.concatenate(out, 0)
+    return dof_axes_world(t, quat_to_mat(state.xquat), angles)
 
 
 def replace(obj, **kw):

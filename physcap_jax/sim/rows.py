@@ -11,6 +11,8 @@ solve (3.4.4). All rows are velocity-level (impulses), the thesis' preferred for
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -60,50 +62,72 @@ def _orthonormal(n):
     return t1, t2
 
 
+def _matvec(m, v):
+    """(n, 3, 3) @ (n, 3) written out (a broadcast sum would be a tiny matrix-product
+    kernel of its own on CPU)."""
+    return m[:, :, 0] * v[:, None, 0] + m[:, :, 1] * v[:, None, 1] + m[:, :, 2] * v[:, None, 2]
+
+
+@functools.lru_cache(maxsize=64)
+def _joint_row_plan(topo):
+    """Static layout of the articulation rows: the joints of each kind, and where each of
+    the computed rows (3 point rows per joint, then saddle rows, then hinge rows) goes in
+    the flat joint-major order of the topology."""
+    nj = topo.njnt
+    sad = [j for j in range(nj) if topo.jnt_type[j] == "saddle"]
+    hin = [j for j in range(nj) if topo.jnt_type[j] == "hinge"]
+    src = []  # flat row -> index into concat([point (3 nj), saddle (ns), hinge (2 nh)])
+    for j in range(nj):
+        src += [3 * j + k for k in range(3)]
+        if j in sad:
+            src.append(3 * nj + sad.index(j))
+        elif j in hin:
+            src += [3 * nj + len(sad) + 2 * hin.index(j) + k for k in range(2)]
+    return (np.asarray(topo.jnt_child, int), np.asarray(topo.jnt_parent, int),
+            np.asarray(sad, int), np.asarray(hin, int), np.asarray(src, int))
+
+
 def joint_rows(model, mats, xpos):
-    """Articulation rows of every joint (thesis 3.3.2), stabilised with joint_erp.
-    """
+    """Articulation rows of every joint (thesis 3.3.2), stabilised with joint_erp; all
+    joints at once (per-joint code made hundreds of tiny kernels per step on CPU)."""
     t = model.topo
-    dt = model.dt
-    beta = model.joint_erp / dt
-    jx, jy, rhs = [], [], []
-    eye = jnp.eye(3, dtype=xpos.dtype)
+    dtype = xpos.dtype
+    if not t.njnt:
+        z = jnp.zeros((0, 6), dtype)
+        return z, z, jnp.zeros((0,), dtype)
+    beta = model.joint_erp / model.dt
+    chi, par, sad, hin, src = _joint_row_plan(t)
+    eye = jnp.eye(3, dtype=dtype)
     mats = jnp.concatenate([mats, eye[None]], 0)  # the static world body, at the origin
-    xpos = jnp.concatenate([xpos, jnp.zeros((1, 3), xpos.dtype)], 0)
-    for j in range(t.njnt):
-        c, p = t.jnt_child[j], t.jnt_parent[j]
-        # thesis: X = child (first), Y = parent (second)
-        rx = mats[c] @ model.jnt_anchor_c[j]
-        ry = mats[p] @ model.jnt_anchor_p[j]
-        err = (xpos[p] + ry) - (xpos[c] + rx)  # C_p = p_Y - p_X (eq. 3.107)
-        for k in range(3):
-            a, b = _point_row(eye[k], rx, ry)
-            jx.append(a)
-            jy.append(b)
-            rhs.append(-beta * err[k])
-        kind = t.jnt_type[j]
-        if kind == "saddle":
-            ux = mats[c] @ model.jnt_axis_c[j]
-            uy = mats[p] @ model.jnt_axis_p[j]
-            w = jnp.cross(ux, uy)  # eq. 3.117-3.118
-            a, b = _ang_row(w)
-            jx.append(a)
-            jy.append(b)
-            rhs.append(-beta * (-jnp.dot(ux, uy)))
-        elif kind == "hinge":
-            ux = mats[c] @ model.jnt_axis_c[j]
-            uy = mats[p] @ model.jnt_axis_p[j]
-            g, h = _orthonormal(ux)
-            cr = jnp.cross(ux, uy)
-            for v in (g, h):  # eqs. 3.121-3.127
-                a, b = _ang_row(v)
-                jx.append(a)
-                jy.append(b)
-                rhs.append(-beta * jnp.dot(v, cr))
-    if not jx:
-        z = jnp.zeros((0, 6), xpos.dtype)
-        return z, z, jnp.zeros((0,), xpos.dtype)
-    return jnp.stack(jx), jnp.stack(jy), jnp.stack(rhs)
+    xpos = jnp.concatenate([xpos, jnp.zeros((1, 3), dtype)], 0)
+    # thesis: X = child (first), Y = parent (second)
+    rc, rp = mats[chi], mats[par]
+    rx = _matvec(rc, model.jnt_anchor_c)
+    ry = _matvec(rp, model.jnt_anchor_p)
+    err = (xpos[par] + ry) - (xpos[chi] + rx)  # C_p = p_Y - p_X (eq. 3.107)
+    # point rows along the world axes e_k: J_X = [-e_k, -(r_X x e_k)], J_Y = [e_k, r_Y x e_k]
+    e = jnp.broadcast_to(eye, (t.njnt, 3, 3))
+    jx = [jnp.concatenate([-e, -jnp.cross(rx[:, None], e)], -1).reshape(-1, 6)]
+    jy = [jnp.concatenate([e, jnp.cross(ry[:, None], e)], -1).reshape(-1, 6)]
+    rhs = [(-beta * err).reshape(-1)]
+    if sad.size or hin.size:
+        ux = _matvec(rc, model.jnt_axis_c)
+        uy = _matvec(rp, model.jnt_axis_p)
+        cr = jnp.cross(ux, uy)
+        z = jnp.zeros_like(ux)
+    if sad.size:  # eqs. 3.117-3.118
+        w = cr[sad]
+        jx.append(jnp.concatenate([z[sad], -w], -1))
+        jy.append(jnp.concatenate([z[sad], w], -1))
+        rhs.append(beta * jnp.sum(ux[sad] * uy[sad], -1))
+    if hin.size:  # eqs. 3.121-3.127
+        g, h = _orthonormal(ux[hin])
+        v = jnp.stack([g, h], 1)  # (nh, 2, 3)
+        zz = jnp.zeros_like(v)
+        jx.append(jnp.concatenate([zz, -v], -1).reshape(-1, 6))
+        jy.append(jnp.concatenate([zz, v], -1).reshape(-1, 6))
+        rhs.append((-beta * jnp.sum(v * cr[hin][:, None], -1)).reshape(-1))
+    return (jnp.concatenate(jx)[src], jnp.concatenate(jy)[src], jnp.concatenate(rhs)[src])
 
 
 def _dof_rows(model, state):
@@ -284,11 +308,15 @@ def build_rows(model, state, vel, angvel, ctrl):
     """
     t = model.topo
     mats = quat_to_mat(state.xquat)
-    jjx, jjy, jrhs = joint_rows(model, mats, state.xpos)
-    angles, axes, par, chi = _dof_rows(model, state)
-    ljx, ljy, lrhs, lprhs = limit_rows(model, angles, axes)
-    mjx_, mjy, mrhs, mcfm, mb = motor_rows(model, angles, axes, ctrl, par, chi)
-    cjx, crhs, cprhs, con, vn = contact_rows(model, state, vel, angvel, mats)
+    with jax.named_scope("joint_rows"):
+        jjx, jjy, jrhs = joint_rows(model, mats, state.xpos)
+    with jax.named_scope("dof_rows"):
+        angles, axes, par, chi = _dof_rows(model, state)
+    with jax.named_scope("limit_motor_rows"):
+        ljx, ljy, lrhs, lprhs = limit_rows(model, angles, axes)
+        mjx_, mjy, mrhs, mcfm, mb = motor_rows(model, angles, axes, ctrl, par, chi)
+    with jax.named_scope("contact_rows"):
+        cjx, crhs, cprhs, con, vn = contact_rows(model, state, vel, angvel, mats)
     ncp = t.ncp
     dtype = state.xpos.dtype
     jx = jnp.concatenate([jjx, ljx, mjx_, cjx.reshape(3 * ncp, 6)], 0)

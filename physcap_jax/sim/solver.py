@@ -256,14 +256,24 @@ def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
     x0 = (v_ext, p_ext, lams, plams)
     # carry entries that move: (v, lam), plus the pseudo (p, plam) with split impulse
     moving = (0, 1, 2, 3) if split else (0, 2)
-    (v_ext, p_ext, lams, _), _ = jax.lax.fori_loop(
-        0, topo.nsweeps, accelerated_sweep, (x0, tuple(x0[i] for i in moving)))
+    with jax.named_scope("sweeps"):
+        (v_ext, p_ext, lams, _), _ = jax.lax.fori_loop(
+            0, topo.nsweeps, accelerated_sweep, (x0, tuple(x0[i] for i in moving)))
 
     # impulses back to the flat row order: one gather from the colour-major vector
     lam_all = jnp.concatenate([l.reshape((-1,) + bs) for l in lams], 0)
     lam = lam_all[plan.flat_pos]
 
-    # LCP residual with the final velocities (projected on the active bounds), per colour
+    with jax.named_scope("residual"):
+        mx_, rrms = _residual(topo, plan, cols, lams, v_ext, ks)
+    return v_ext[:nb], p_ext[:nb], lam, mx_, rrms
+
+
+def _residual(topo, plan, cols, lams, v_ext, ks):
+    """LCP residual with the final velocities (projected on the active bounds), per
+    colour: (max, rms) over the rows, each (*bs)."""
+    bs = v_ext.shape[2:]
+    dtype = v_ext.dtype
     sq = jnp.zeros(bs, dtype)
     mx_ = jnp.zeros(bs, dtype)
     for c, d, l in zip(plan.colours, cols, lams):
@@ -289,8 +299,7 @@ def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
         viol = jnp.where(real, viol, 0.0)
         mx_ = jnp.maximum(mx_, jnp.max(jnp.abs(viol), (0, 1)))
         sq = sq + jnp.sum(viol * viol, (0, 1))
-    rrms = jnp.sqrt(sq / max(topo.nrows, 1))
-    return v_ext[:nb], p_ext[:nb], lam, mx_, rrms
+    return mx_, jnp.sqrt(sq / max(topo.nrows, 1))
 
 
 def _static_pseudo(topo):

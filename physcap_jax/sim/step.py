@@ -14,6 +14,7 @@ import numpy as np
 
 from physcap_jax.math.rotations import quat_mul, quat_to_mat
 from physcap_jax.sim.model import Control, Model, State
+from physcap_jax.sim.projection import project_limits
 from physcap_jax.sim.rows import build_rows
 from physcap_jax.sim.solver import solve
 
@@ -25,7 +26,9 @@ class StepInfo(eqx.Module):
     normal force (N), 0 where not in contact; contact_normal (ncp, 3); supported (nb,):
     the body is pushed by the environment; impact_speed (): largest approach speed of a
     contact that received an impulse this step (m/s); residual_max/residual_rms: LCP
-    residual after the last sweep; nonfinite (): the new state has a NaN/inf.
+    residual after the last sweep; limit_correction (): largest position correction onto
+    a joint limit this step (rad, `sim.projection`; what the velocity-level limit rows left
+    over), 0 without projection; nonfinite (): the new state has a NaN/inf.
     """
 
     contact_point: jax.Array
@@ -35,6 +38,7 @@ class StepInfo(eqx.Module):
     impact_speed: jax.Array
     residual_max: jax.Array
     residual_rms: jax.Array
+    limit_correction: jax.Array
     nonfinite: jax.Array
 
 
@@ -87,6 +91,11 @@ def _post_solve(model: Model, state: State, v, vp, lam, rmax, rrms, contact):
     wq = jnp.concatenate([jnp.zeros_like(angvel[:, :1]), angvel + vp[:, 3:]], -1)
     xquat = state.xquat + 0.5 * dt * quat_mul(wq, state.xquat)
     xquat = xquat / jnp.linalg.norm(xquat, axis=-1, keepdims=True)
+    if topo.project_limits and topo.nang:
+        with jax.named_scope("projection"):
+            xpos, xquat, corr = project_limits(model, xpos, xquat)
+    else:
+        corr = jnp.zeros((), dt.dtype)
     new = State(xpos, xquat, vel, angvel, state.time + dt, lam)
 
     c0 = topo.contact_row_start
@@ -101,7 +110,8 @@ def _post_solve(model: Model, state: State, v, vp, lam, rmax, rrms, contact):
     finite = jnp.array(True)
     for a in (xpos, xquat, vel, angvel):
         finite = finite & jnp.all(jnp.isfinite(a))
-    info = StepInfo(con.point, lam_n / dt, con.normal, supported, impact, rmax, rrms, ~finite)
+    info = StepInfo(con.point, lam_n / dt, con.normal, supported, impact, rmax, rrms, corr,
+                    ~finite)
     return new, info
 
 
@@ -129,12 +139,15 @@ def step_batch(model: Model, states: State, ctrls: Control, model_axes=None, ctr
     constraint solve runs batch-last so each row update is one vector operation over B.
     """
     pre = jax.vmap(_pre_solve, in_axes=(model_axes, 0, ctrl_axes))
-    v, iinv, rows, lam0, contact, (minv, omega, beta) = pre(model, states, ctrls)
+    with jax.named_scope("pre_solve"):
+        v, iinv, rows, lam0, contact, (minv, omega, beta) = pre(model, states, ctrls)
     rows = jax.tree_util.tree_map(_last, rows)
-    v, vp, lam, rmax, rrms = solve(model.topo, rows, _last(v), _last(minv), _last(iinv),
-                                   _last(lam0), omega, beta)
+    with jax.named_scope("solve"):
+        v, vp, lam, rmax, rrms = solve(model.topo, rows, _last(v), _last(minv),
+                                       _last(iinv), _last(lam0), omega, beta)
     post = jax.vmap(_post_solve, in_axes=(model_axes, 0, 0, 0, 0, 0, 0, 0))
-    return post(model, states, _first(v), _first(vp), _first(lam), rmax, rrms, contact)
+    with jax.named_scope("post_solve"):
+        return post(model, states, _first(v), _first(vp), _first(lam), rmax, rrms, contact)
 
 
 def batch_axes(model: Model, batched=()):
