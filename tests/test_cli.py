@@ -186,6 +186,26 @@ def test_bench_sim_json(capsys):
     assert "bench sim:" in cap.err  # the summary goes to stderr when stdout is JSON
 
 
+def test_bench_sim_solver_variants(capsys):
+    rc = main(["bench", "sim", "--batches", "1", "--steps", "2", "--no-peers", "--json",
+               "--solver", "nsweeps=4,momentum=0", "--solver", "limit_projection=0"])
+    assert rc == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["solver"] for r in rows] == [{"nsweeps": 4, "momentum": 0.0}] * 2 + [
+        {"limit_projection": 0.0}] * 2
+
+
+@pytest.mark.parametrize("bad", ["sweeps=4", "nsweeps=four", "nsweeps", "warmstart=maybe"])
+def test_bench_sim_bad_solver_option(capsys, bad):
+    try:  # a syntax error stops argparse (SystemExit 2), a bad key or value the command
+        rc = main(["bench", "sim", "--batches", "1", "--no-peers", "--solver", bad])
+    except SystemExit as e:
+        rc = e.code
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--solver" in err and bad.split("=")[0] in err and len(err) < 300
+
+
 def test_demo_quick(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--quick", "--no-progress"]) == 0

@@ -85,3 +85,20 @@ def test_momentum_per_world_without_recompiling():
     for k in range(2):
         np.testing.assert_allclose(np.asarray(out.vel[k]), np.asarray(one[k].vel), atol=1e-4)
     assert float(jnp.abs(out.vel[0] - out.vel[1]).max()) > 1e-6
+
+
+def test_unrolled_sweep_loop_is_the_same_solver():
+    """sweep_unroll only changes how the sweep loop is compiled (including an odd sweep
+    count that leaves a remainder), not the result."""
+    out = []
+    for unroll in (1, 2, 4):
+        opt = SolverOptions(nsweeps=7, sweep_unroll=unroll, warmstart=False)
+        model, info = build_model(get_body_model("vondrak18"), options=opt)
+        s = initial_state(model, info)
+        s = State(s.xpos, s.xquat, s.vel.at[:, 1].add(0.3), s.angvel.at[:, 0].add(0.5),
+                  s.time, s.lam)
+        ctrl = hold_control(model, joint_angles(model, s))
+        s1, _ = jax.jit(step)(model, s, ctrl)
+        out.append(np.concatenate([np.asarray(s1.vel), np.asarray(s1.angvel)], 1))
+    np.testing.assert_allclose(out[1], out[0], atol=1e-5)
+    np.testing.assert_allclose(out[2], out[0], atol=1e-5)

@@ -91,32 +91,44 @@ def peak_rss_mb() -> float:
 
 
 def solver_overrides(text: str) -> dict:
-    """`key=value,...` -> SolverOptions overrides, values typed by the field (argparse type)."""
-    import dataclasses
-
-    from physcap_jax.sim.model import SolverOptions
-
-    fields = {f.name: f for f in dataclasses.fields(SolverOptions)}
+    """argparse type of ``--solver``: `key=value,...` -> {key: value text}. Only the syntax
+    is checked here (no JAX import before the CPU devices are set up); `typed_overrides`
+    checks keys and values."""
     out = {}
     for item in (t.strip() for t in text.split(",")):
         if not item:
             continue
         key, eq, val = item.partition("=")
-        key = key.strip()
-        if not eq or key not in fields:
-            raise argparse.ArgumentTypeError(
-                f"expected key=value with key one of {', '.join(fields)}, got {item!r}")
-        kind = type(getattr(SolverOptions(), key))
+        if not eq or not key.strip():
+            raise argparse.ArgumentTypeError(f"expected key=value, got {item!r}")
+        out[key.strip()] = val.strip()
+    return out
+
+
+def typed_overrides(raw: dict) -> dict:
+    """{key: value text} -> SolverOptions overrides typed by the field; ValueError naming
+    the key on an unknown key or a bad value."""
+    import dataclasses
+
+    from physcap_jax.sim.model import SolverOptions
+
+    defaults = SolverOptions()
+    names = [f.name for f in dataclasses.fields(SolverOptions)]
+    out = {}
+    for key, val in raw.items():
+        if key not in names:
+            raise ValueError(f"--solver: unknown key {key!r} (one of {', '.join(names)})")
+        kind = type(getattr(defaults, key))
         try:
             if kind is bool:
-                if val.lower() not in ("true", "false", "1", "0"):
+                if str(val).lower() not in ("true", "false", "1", "0"):
                     raise ValueError
-                out[key] = val.lower() in ("true", "1")
+                out[key] = str(val).lower() in ("true", "1")
             else:
                 out[key] = kind(val)
         except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{key}: expected {kind.__name__}, got {val!r}") from None
+            raise ValueError(f"--solver: {key}: expected {kind.__name__}, got {val!r}") \
+                from None
     return out
 
 
@@ -335,7 +347,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
         raise ValueError(f"--batches: must be integers >= 1, got {batches}")
     if steps < 1:
         raise ValueError(f"--steps: must be >= 1, got {steps}")
-    solvers = [dict(v) for v in (solvers or [{}])]
+    solvers = [typed_overrides(v) for v in (solvers or [{}])]
     worlds = {(k, s): _world(s, v) for k, v in enumerate(solvers) for s in SCENARIOS}
     rows: list[dict] = []
     best_large = None

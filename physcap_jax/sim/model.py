@@ -61,6 +61,7 @@ class Topology:
     gyroscopic: bool = True
     split_impulse: bool = False
     project_limits: bool = True  # position projection onto the joint limits (sim.projection)
+    sweep_unroll: int = 1  # PGS sweeps per iteration of the compiled sweep loop
 
     @property
     def njnt(self) -> int:
@@ -214,7 +215,8 @@ def hold_control(model: Model, target, alpha=0.1, softness=1e-4, gamma=120.0) ->
 
 @dataclass(frozen=True)
 class SolverOptions:
-    """Solver settings. Static: nsweeps, warmstart, gyroscopic, split_impulse. Traced: the
+    """Solver settings. Static: nsweeps, warmstart, gyroscopic, split_impulse, sweep_unroll and
+    whether limit_projection > 0. Traced: the
     rest (erp: fraction of a position error corrected per step; cfm: softness).
 
     split_impulse: position errors of joints, limits and contacts are corrected by pseudo
@@ -243,6 +245,7 @@ class SolverOptions:
     contact_erp: float = 0.3
     contact_cfm: float = 1e-6
     limit_projection: float = 0.2
+    sweep_unroll: int = 1  # sweeps per iteration of the compiled loop (static; speed only)
 
 
 @dataclass(frozen=True)
@@ -611,7 +614,8 @@ def build_model(
         colours=tuple(colours), nsweeps=int(options.nsweeps), warmstart=bool(options.warmstart),
         gyroscopic=bool(options.gyroscopic),
         split_impulse=bool(options.split_impulse),
-        project_limits=bool(options.limit_projection > 0))
+        project_limits=bool(options.limit_projection > 0),
+        sweep_unroll=int(options.sweep_unroll))
 
     def arr(x, shape=None):
         a = jnp.asarray(np.asarray(x, float), dtype)

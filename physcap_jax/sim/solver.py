@@ -258,7 +258,8 @@ def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
     moving = (0, 1, 2, 3) if split else (0, 2)
     with jax.named_scope("sweeps"):
         (v_ext, p_ext, lams, _), _ = jax.lax.fori_loop(
-            0, topo.nsweeps, accelerated_sweep, (x0, tuple(x0[i] for i in moving)))
+            0, topo.nsweeps, accelerated_sweep, (x0, tuple(x0[i] for i in moving)),
+            unroll=max(1, min(topo.sweep_unroll, topo.nsweeps)))
 
     # impulses back to the flat row order: one gather from the colour-major vector
     lam_all = jnp.concatenate([l.reshape((-1,) + bs) for l in lams], 0)
