@@ -1,8 +1,10 @@
 """Position projection of the joint-angle limits after a step (post-stabilisation).
 
 The limit rows (thesis 3.5.2) are velocity-level: they hold only as well as the solver
-converges. At impacts the fixed number of PGS sweeps leaves them short (a humanoid drop
-overshot limits by 2-5 degrees at 16-80 sweeps, all of it from the velocity solve; see
+converges. At impacts the fixed number of PGS sweeps leaves them short (humanoid drops
+overshot limits by 1-2 degrees at 16 momentum sweeps, up to 10 in one of 32 drops, and
+by 2.4 at 80 plain sweeps; the linearised angle prediction of the solved velocities
+matched the measured overshoot, so it is the velocity solve, not the integration; see
 README "Measured accuracy"), and Baumgarte stabilisation then takes several steps to
 bring the joint back. Here the positions are projected onto the limits at the end of
 each step instead, as in post-stabilisation (Cline and Pai, "Post-stabilization for rigid
