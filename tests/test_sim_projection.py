@@ -117,3 +117,36 @@ def test_projection_off_reports_zero(setup):
     model, info, _, _ = setup
     m0, _ = build_model(get_body_model("vondrak18"), options=SolverOptions(limit_projection=0))
     assert not m0.topo.project_limits and model.topo.project_limits
+
+
+@pytest.mark.parametrize("dof,past", [("l_hip_y", 30.0), ("l_knee_y", 30.0),
+                                      ("l_knee_y", 40.0)])
+def test_step_brings_a_violating_pose_back_within_the_cap(setup, dof, past):
+    """A rest pose with a DOF 30 degrees past its limit, in the air: each step corrects at
+    most limit_projection (0.2 rad) by projection (reported in StepInfo), the rest comes
+    from the limit row, and within a few steps the DOF is inside its limit. The knee at
+    150 + 30 = 180 degrees sits on the wrap of the angle: its row must push it back the
+    short way round too (before the circular measure it pushed it the long way)."""
+    from physcap_jax.sim.model import initial_state, passive_control
+    from physcap_jax.sim.step import step
+
+    model, info, names, _ = setup
+    k = names.index(dof)
+    q = np.asarray(info.kin.stand_pose(jnp.float32), np.float64)
+    q[2] += 0.5
+    q[k] = float(model.dof_limits[k - 6, 1]) + past * D
+    s = initial_state(model, info, jnp.asarray(q, jnp.float32))
+    f = jax.jit(lambda s: step(model, s, passive_control(model)))
+    over = [float(limit_overshoot(model, s.xquat)[k - 6])]
+    corr = []
+    for _ in range(4):
+        s, inf = f(s)
+        over.append(float(limit_overshoot(model, s.xquat)[k - 6]))
+        corr.append(float(inf.limit_correction))
+    assert abs(over[0] - past * D) < 1e-4
+    assert corr[0] == pytest.approx(0.2, abs=1e-5)  # the cap
+    assert over[1] < over[0] - 0.2 + 1e-4  # the rows help on top of the projection
+    assert over[-1] < 1 * D and not bool(inf.nonfinite)
+    # the whip of the fast correction can push a light distal DOF past its limit for a
+    # step (the toe, after the knee); after four steps every DOF is within 1 degree
+    assert float(limit_overshoot(model, s.xquat).max()) < 1 * D

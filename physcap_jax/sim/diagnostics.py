@@ -7,6 +7,7 @@ import numpy as np
 
 from physcap_jax.math.rotations import quat_to_mat
 from physcap_jax.sim.model import State, joint_angles
+from physcap_jax.sim.projection import limit_correction
 
 
 def joint_gaps(model, xpos, xquat):
@@ -41,9 +42,11 @@ def axis_errors(model, xquat):
 
 def limit_overshoot(model, xquat):
     """Violation (radians, >= 0) of every angular DOF's limits (nang,) for one state's
-    orientations (the angles measured as the limit rows measure them)."""
+    orientations (the angles measured as the limit rows measure them, in (-pi, pi]; a
+    violation is measured round the circle to the nearer limit, as the limit rows and
+    the projection do)."""
     z = jnp.zeros((xquat.shape[0], 3), xquat.dtype)
     a = joint_angles(model, State(z, xquat, z, z, jnp.zeros((), xquat.dtype),
                                   jnp.zeros((0,), xquat.dtype)))
     lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
-    return jnp.maximum(jnp.maximum(lo - a, a - hi), 0.0)
+    return jnp.abs(limit_correction(a, lo, hi, jnp.inf))

@@ -149,7 +149,15 @@ def limit_rows(model, angles, axes):
     lo_lim, hi_lim = model.dof_limits[:, 0], model.dof_limits[:, 1]
     c_lo = angles - lo_lim  # eq. 3.164
     c_hi = hi_lim - angles  # eq. 3.165
-    use_lo = c_lo < c_hi
+    # angles lie in (-pi, pi]: one past a limit can be nearer the other limit round the
+    # circle (a knee at 180 degrees is 30 past its 150 limit, not 182 below its -2 one);
+    # measure it that way, as the limit projection does (sim.projection)
+    two_pi = 2.0 * jnp.pi
+    wrap_hi = (c_lo < 0) & jnp.isfinite(hi_lim) & (angles + two_pi - hi_lim < -c_lo)
+    wrap_lo = (c_hi < 0) & jnp.isfinite(lo_lim) & (lo_lim + two_pi - angles < -c_hi)
+    c_hi = jnp.where(wrap_hi, hi_lim - angles - two_pi, c_hi)
+    c_lo = jnp.where(wrap_lo, angles - two_pi - lo_lim, c_lo)
+    use_lo = jnp.where(wrap_hi, False, jnp.where(wrap_lo, True, c_lo < c_hi))
     c = jnp.where(use_lo, c_lo, c_hi)
     sign = jnp.where(use_lo, 1.0, -1.0)[:, None]
     # rows act on (child, parent): qdot = w . (omega_child - omega_parent)
