@@ -149,11 +149,15 @@ def padded(topo, per_dof, fill):
 def euler_quats(topo, slots):
     """Quaternions (nj, 4) of E(a) = R_{axis0}(a0) R_{axis1}(a1) R_{axis2}(a2) for the
     padded Euler slots (nj, 3) of every joint."""
-    plan = joint_plan(topo)
-    axis = jnp.asarray(plan.slot_axis, slots.dtype)  # (nj, 3, 3)
-    h = 0.5 * slots
-    q = jnp.concatenate([jnp.cos(h)[..., None], jnp.sin(h)[..., None] * axis], -1)
+    q = _slot_quats(topo, slots)
     return quat_mul(quat_mul(q[:, 0], q[:, 1]), q[:, 2])
+
+
+def _slot_quats(topo, slots):
+    """Quaternions (nj, 3, 4) of the single-axis turns of the padded Euler slots."""
+    axis = jnp.asarray(joint_plan(topo).slot_axis, slots.dtype)  # (nj, 3, 3)
+    h = 0.5 * slots
+    return jnp.concatenate([jnp.cos(h)[..., None], jnp.sin(h)[..., None] * axis], -1)
 
 
 
@@ -167,10 +171,8 @@ def dof_axes_world(topo, mats, angles):
     axes make orthogonal to the DOF axes."""
     plan = joint_plan(topo)
     dtype = mats.dtype
-    slots = padded(topo, angles, 0.0)
     axis = jnp.asarray(plan.slot_axis, dtype)  # (nj, 3, 3)
-    h = 0.5 * slots
-    q = jnp.concatenate([jnp.cos(h)[..., None], jnp.sin(h)[..., None] * axis], -1)
+    q = _slot_quats(topo, padded(topo, angles, 0.0))
     c0 = axis[:, 0]
     c1 = rotate(q[:, 0], axis[:, 1])
     c2 = rotate(quat_mul(q[:, 0], q[:, 1]), axis[:, 2])

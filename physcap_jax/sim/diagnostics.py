@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.math.rotations import quat_to_mat
-from physcap_jax.sim.model import State, joint_angles
+from physcap_jax.sim.angles import euler_angles, relative_rotations
 from physcap_jax.sim.projection import limit_correction
 
 
@@ -45,8 +45,9 @@ def limit_overshoot(model, xquat):
     orientations (the angles measured as the limit rows measure them, in (-pi, pi]; a
     violation is measured round the circle to the nearer limit, as the limit rows and
     the projection do)."""
-    z = jnp.zeros((xquat.shape[0], 3), xquat.dtype)
-    a = joint_angles(model, State(z, xquat, z, z, jnp.zeros((), xquat.dtype),
-                                  jnp.zeros((0,), xquat.dtype)))
+    t = model.topo
+    if not t.nang:
+        return jnp.zeros((0,), xquat.dtype)
+    a = euler_angles(t, relative_rotations(t, quat_to_mat(xquat)))
     lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]
     return jnp.abs(limit_correction(a, lo, hi, jnp.inf))

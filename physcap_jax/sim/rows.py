@@ -21,6 +21,7 @@ import numpy as np
 from physcap_jax.math.rotations import quat_to_mat, safe_normalize
 from physcap_jax.sim.collision import collide_bodies
 from physcap_jax.sim.model import dof_axes, joint_angles
+from physcap_jax.sim.projection import limit_correction
 
 INF = 1e10
 
@@ -151,14 +152,11 @@ def limit_rows(model, angles, axes):
     c_hi = hi_lim - angles  # eq. 3.165
     # angles lie in (-pi, pi]: one past a limit can be nearer the other limit round the
     # circle (a knee at 180 degrees is 30 past its 150 limit, not 182 below its -2 one);
-    # measure it that way, as the limit projection does (sim.projection)
-    two_pi = 2.0 * jnp.pi
-    wrap_hi = (c_lo < 0) & jnp.isfinite(hi_lim) & (angles + two_pi - hi_lim < -c_lo)
-    wrap_lo = (c_hi < 0) & jnp.isfinite(lo_lim) & (lo_lim + two_pi - angles < -c_hi)
-    c_hi = jnp.where(wrap_hi, hi_lim - angles - two_pi, c_hi)
-    c_lo = jnp.where(wrap_lo, angles - two_pi - lo_lim, c_lo)
-    use_lo = jnp.where(wrap_hi, False, jnp.where(wrap_lo, True, c_lo < c_hi))
-    c = jnp.where(use_lo, c_lo, c_hi)
+    # a violated DOF takes the side and depth the projection measures (d > 0: below lo)
+    d = limit_correction(angles, lo_lim, hi_lim, jnp.inf)
+    past = d != 0
+    use_lo = jnp.where(past, d > 0, c_lo < c_hi)
+    c = jnp.where(past, -jnp.abs(d), jnp.where(use_lo, c_lo, c_hi))
     sign = jnp.where(use_lo, 1.0, -1.0)[:, None]
     # rows act on (child, parent): qdot = w . (omega_child - omega_parent)
     jy = jnp.concatenate([jnp.zeros_like(axes), -sign * axes], -1)  # parent
