@@ -47,6 +47,7 @@ def main() -> None:
     import jax.numpy as jnp
 
     from physcap_jax.body.models import get_body_model
+    from physcap_jax.sim.compile import jit
     from physcap_jax.sim.diagnostics import axis_errors, joint_gaps, limit_overshoot
     from physcap_jax.sim.model import (
         SolverOptions,
@@ -87,7 +88,7 @@ def main() -> None:
         ov = jax.vmap(lambda q: limit_overshoot(model, q))(traj.xquat)
         return gaps, ax, ov, inf
 
-    gaps, ax, ov, inf = jax.jit(jax.vmap(one_drop))(starts)  # (drops, T, ...)
+    gaps, ax, ov, inf = jit(jax.vmap(one_drop))(starts)  # (drops, T, ...)
     hs = [j for j, t in enumerate(model.topo.jnt_type) if t != "ball"]
     deg = 180 / jnp.pi
     per_drop_limit = deg * ov.max((1, 2))
@@ -95,7 +96,7 @@ def main() -> None:
     q = stand_on_ground(model, info)
     s0 = initial_state(model, info, q)
     hold = hold_control(model, joint_angles(model, s0))
-    _, (_, sinf) = jax.jit(lambda s: rollout(model, s, hold, n2))(s0)
+    _, (_, sinf) = jit(lambda s: rollout(model, s, hold, n2))(s0)
     pressed = sinf.contact_force[-n1:] > 0
     depth = jnp.where(pressed, -sinf.contact_point[-n1:, :, 2], 0.0)
     out = {

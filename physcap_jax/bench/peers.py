@@ -143,7 +143,8 @@ def mujoco_batch(
     }
 
 
-def mjx_batch(xml_path: str, batch: int = 1024, steps: int = 100, dt: float | None = None) -> dict:
+def mjx_batch(xml_path: str, batch: int = 1024, steps: int = 100, dt: float | None = None,
+              compiler_options: dict | None = None) -> dict:
     """Measure MJX stepping a batch of worlds with ``jax.vmap`` on JAX's default device.
 
     The rollout is a jitted ``jax.lax.fori_loop`` over ``jax.vmap(mjx.step)``, from the same
@@ -155,6 +156,7 @@ def mjx_batch(xml_path: str, batch: int = 1024, steps: int = 100, dt: float | No
         batch: Number of worlds in the vmapped batch.
         steps: Number of steps of every world.
         dt: Time step in seconds; None keeps the model's own.
+        compiler_options: XLA options for ``jax.jit`` (None: XLA's defaults).
 
     Returns:
         ``{"per_s", "compile_s", "reference"}``, where ``per_s`` counts ``batch * steps``
@@ -178,7 +180,7 @@ def mjx_batch(xml_path: str, batch: int = 1024, steps: int = 100, dt: float | No
         return jax.lax.fori_loop(0, steps, lambda _, d: step(m, d), d)
 
     start = time.perf_counter()
-    compiled = jax.jit(rollout).lower(mx, d0).compile()
+    compiled = jax.jit(rollout, compiler_options=compiler_options or None).lower(mx, d0).compile()
     compile_s = time.perf_counter() - start
     jax.block_until_ready(compiled(mx, d0))
     start = time.perf_counter()

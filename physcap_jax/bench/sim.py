@@ -200,19 +200,34 @@ def _rollout_final(model, friction, state, ctrl, nsteps: int):
     return s, bad
 
 
-def _batched_fn(nsteps: int, method: str):
+def _compiler_options(compiler: str) -> dict:
+    """jax.jit compiler options of a compiler variant: "tuned" (`sim.compile`, the
+    simulator's CPU options) or "default" (XLA's defaults)."""
+    if compiler == "default":
+        return {}
+    if compiler == "tuned":
+        from physcap_jax.sim.compile import compiler_options
+
+        return compiler_options()
+    raise ValueError(f"--compiler: expected tuned or default, got {compiler!r}")
+
+
+def _batched_fn(nsteps: int, method: str, compiler: str = "tuned"):
     """Jitted f(model, friction (B, npl), states (B, ...), ctrl) -> (final states, bad (B,)).
 
     Methods: "vmap" (jax.vmap of the one-world rollout), "lax.map(batch_size=N)" (lax.map
     over chunks of N vmapped worlds), "step_batch" / "step_batch(chunk=N)"
-    (sim.step.rollout_batch: the batch-last solver, optionally chunks of N worlds).
+    (sim.step.rollout_batch: the batch-last solver, optionally chunks of N worlds),
+    compiled with the options of `compiler` (`_compiler_options`).
     """
     import equinox as eqx
     import jax
 
+    jit = partial(jax.jit, compiler_options=_compiler_options(compiler) or None)
+
     one = partial(_rollout_final, nsteps=nsteps)
     if method == "vmap":
-        return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))
+        return jit(jax.vmap(one, in_axes=(None, 0, 0, None)))
     if method.startswith("lax.map"):
         size = _method_size(method)
 
@@ -220,7 +235,7 @@ def _batched_fn(nsteps: int, method: str):
             return jax.lax.map(lambda a: one(model, a[0], a[1], ctrl), (friction, states),
                                batch_size=size)
 
-        return jax.jit(mapped)
+        return jit(mapped)
     if method.startswith("step_batch"):
         from physcap_jax.sim.step import batch_axes, rollout_batch
 
@@ -233,7 +248,7 @@ def _batched_fn(nsteps: int, method: str):
                                        ctrl_axes=None, chunk=chunk)
             return final, bad.any(0)
 
-        return jax.jit(batched)
+        return jit(batched)
     raise ValueError(f"unknown method {method!r}")
 
 
@@ -286,8 +301,12 @@ def _measure(compiled, model, friction, states, ctrl, batch, nsteps, min_time):
     return batch * nsteps * calls / elapsed, int(bad.sum())
 
 
-def _peers(steps: int, log) -> dict:
-    """Peer throughputs keyed 'single', 'batch', 'mjx' (missing keys: not measured)."""
+def _peers(steps: int, log, compilers=("tuned",)) -> dict:
+    """Peer throughputs keyed 'single', 'batch', 'mjx' (missing keys: not measured).
+
+    MJX is measured with XLA's default options and, when "tuned" is among `compilers`,
+    also with the simulator's compiler options (`sim.compile`); 'mjx' is the faster of
+    the two (the peer gets the better of its settings), 'mjx_all' lists both."""
     try:
         from physcap_jax.bench import peers
     except ImportError as e:  # mujoco is only in the dev extra
@@ -305,19 +324,33 @@ def _peers(steps: int, log) -> dict:
     log(f"bench sim: MuJoCo C, {PEER_BATCH} worlds on all cores")
     out["batch"] = (peers.mujoco_batch(xml, nworld=PEER_BATCH, steps=max(peer_steps, 50)),
                     PEER_BATCH)
-    log(f"bench sim: MJX (CPU), batch {PEER_BATCH}")
-    try:
-        out["mjx"] = (peers.mjx_batch(xml, batch=PEER_BATCH, steps=peer_steps), PEER_BATCH)
-    except ImportError as e:
-        log(f"bench sim: MJX skipped ({e})")
+    mjx = []
+    for comp in ["default"] + (["tuned"] if "tuned" in compilers else []):
+        opts = _compiler_options(comp)
+        if comp == "tuned" and not opts:
+            continue  # no tuned options on this backend: the same as the default
+        log(f"bench sim: MJX (CPU), batch {PEER_BATCH}, {comp} compiler options")
+        try:
+            res = peers.mjx_batch(xml, batch=PEER_BATCH, steps=peer_steps,
+                                  compiler_options=opts)
+        except ImportError as e:
+            log(f"bench sim: MJX skipped ({e})")
+            break
+        res["compiler"] = comp
+        res["peak_rss_mb"] = peak_rss_mb()
+        mjx.append((res, PEER_BATCH))
     for v in out.values():
         v[0]["peak_rss_mb"] = peak_rss_mb()
+    if mjx:
+        out["mjx"] = max(mjx, key=lambda v: v[0]["per_s"])
+        out["mjx_all"] = mjx
     return out
 
 
 def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: bool = True,
               seed: int = 0, min_time: float = 0.3, log=None,
-              solvers: list[dict] | None = None) -> list[dict]:
+              solvers: list[dict] | None = None,
+              compilers: list[str] | None = None) -> list[dict]:
     """Measure the simulator (and the peers) and return the SPEC benchmark rows.
 
     Args:
@@ -329,11 +362,13 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
         log: Callable for progress lines (default: print to stderr).
         solvers: SolverOptions overrides, one dict per variant (default: [{}], the
             defaults); each variant is measured right after the previous one.
+        compilers: compiler variants, "tuned" (`sim.compile` options, the default) and/or
+            "default" (XLA's defaults), crossed with the solver variants.
 
     Returns:
         A list of dicts with the SPEC keys (name, batch, per_s, unit, compile_s,
         peak_rss_mb, reference, reference_per_s, ratio) plus method, steps,
-        nonfinite_worlds, devices and solver.
+        nonfinite_worlds, devices, solver and compiler.
 
     Raises:
         ValueError: On a batch or steps below 1.
@@ -348,16 +383,21 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
     if steps < 1:
         raise ValueError(f"--steps: must be >= 1, got {steps}")
     solvers = [typed_overrides(v) for v in (solvers or [{}])]
+    compilers = list(dict.fromkeys(compilers or ["tuned"]))
+    for c in compilers:
+        _compiler_options(c)  # validates the name
+    variants = [(k, v, c) for k, v in enumerate(solvers) for c in compilers]
     worlds = {(k, s): _world(s, v) for k, v in enumerate(solvers) for s in SCENARIOS}
     rows: list[dict] = []
     best_large = None
     compare = {}
     for batch in sorted(set(batches)):
         methods = _methods(batch, best_large)
-        for method, (k, solver) in ((m, v) for m in methods for v in enumerate(solvers)):
-            fn = _batched_fn(steps, method)
+        for method, (k, solver, comp) in ((m, v) for m in methods for v in variants):
+            fn = _batched_fn(steps, method, comp)
             compiled, compile_s, sig = None, 0.0, None
-            tag = f" solver {solver}" if len(solvers) > 1 else ""
+            tag = (f" solver {solver}" if len(solvers) > 1 else "") + (
+                f" compiler {comp}" if len(compilers) > 1 else "")
             for scenario in SCENARIOS:
                 model, info, q, s0, ctrl = worlds[(k, scenario)]
                 friction, states = _batched_inputs(model, info, q, s0, batch, seed)
@@ -380,8 +420,9 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
                     "reference": None, "reference_per_s": None, "ratio": None,
                     "method": method, "steps": steps, "nonfinite_worlds": bad,
                     "devices": _devices_used(method, batch), "solver": solver,
+                    "compiler": comp,
                 })
-                if batch == COMPARE_BATCH and k == 0:
+                if batch == COMPARE_BATCH and k == 0 and comp == compilers[0]:
                     compare.setdefault(method, []).append(per_s)
             del compiled
         if batch == COMPARE_BATCH:
@@ -390,18 +431,18 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
                 f"{m} {sum(v) / len(v):.0f} steps/s" for m, v in compare.items())
                 + f"; using {best_large} for larger batches")
 
-    peer = _peers(steps, log) if with_peers else {}
+    peer = _peers(steps, log, compilers) if with_peers else {}
     peer_rows = []
-    for key, method in (("single", "mj_step"), ("batch", None), ("mjx", "jax.vmap")):
-        if key in peer:
-            res, b = peer[key]
-            peer_rows.append({
-                "name": res["reference"], "batch": b, "per_s": res["per_s"], "unit": "steps",
-                "compile_s": res["compile_s"], "peak_rss_mb": res["peak_rss_mb"],
-                "reference": None, "reference_per_s": None, "ratio": None,
-                "method": method or res.get("method"), "steps": None, "nonfinite_worlds": None,
-                "devices": 1, "solver": None,
-            })
+    listed = [(m, peer[k]) for k, m in (("single", "mj_step"), ("batch", None))
+              if k in peer] + [("jax.vmap", v) for v in peer.get("mjx_all", [])]
+    for method, (res, b) in listed:
+        peer_rows.append({
+            "name": res["reference"], "batch": b, "per_s": res["per_s"], "unit": "steps",
+            "compile_s": res["compile_s"], "peak_rss_mb": res["peak_rss_mb"],
+            "reference": None, "reference_per_s": None, "ratio": None,
+            "method": method or res.get("method"), "steps": None, "nonfinite_worlds": None,
+            "devices": 1, "solver": None, "compiler": res.get("compiler"),
+        })
 
     def ref(row, key):
         if key not in peer:
@@ -417,7 +458,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
     if "mjx" in peer:  # the fastest method of each scenario and batch >= 1024
         best: dict = {}
         for row in rows:
-            key = (row["name"], row["batch"], str(row["solver"]))
+            key = (row["name"], row["batch"], str(row["solver"]), row["compiler"])
             if row["batch"] >= PEER_BATCH and (key not in best
                                                or row["per_s"] > best[key]["per_s"]):
                 best[key] = row
@@ -428,6 +469,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
 def format_table(rows: list[dict]) -> str:
     """A readable table of the benchmark rows."""
     variants = any(r.get("solver") for r in rows)
+    compilers = len({r.get("compiler") for r in rows if r.get("solver") is not None}) > 1
     head = ("name", "batch", "method", "steps/s", "compile s", "RSS MB", "ratio", "reference")
     lines = []
     for r in rows:
@@ -435,6 +477,8 @@ def format_table(rows: list[dict]) -> str:
         method = str(r.get("method") or "-")
         if variants and r.get("solver") is not None:
             method += " " + (",".join(f"{k}={v}" for k, v in r["solver"].items()) or "default")
+        if r.get("compiler") and (compilers or r.get("solver") is None):
+            method += f" [{r['compiler']} XLA]"
         lines.append((r["name"], str(r["batch"]), method,
                       f"{r['per_s']:.0f}", f"{r['compile_s']:.1f}", f"{r['peak_rss_mb']:.0f}",
                       ratio, r["reference"] or "-"))
@@ -462,6 +506,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="solver variant (sim.model.SolverOptions overrides, e.g. "
                              "nsweeps=20,momentum=0); repeat to measure several variants "
                              "side by side in one run (default: the defaults)")
+    parser.add_argument("--compiler", choices=("tuned", "default"), action="append",
+                        default=None,
+                        help="XLA options the rollouts are compiled with: tuned (the "
+                             "simulator's CPU options, sim.compile; the default) or default "
+                             "(XLA's); repeat to measure both side by side, crossed with the "
+                             "solver variants. MJX is measured with both whenever tuned is "
+                             "among them, and compared with the faster")
     parser.add_argument("--cpu-devices", type=int, default=None, metavar="N",
                         help="JAX CPU devices to split batched rollouts over (default: one "
                              "per core; sim.parallel.use_cpu_cores)")
@@ -471,7 +522,7 @@ def run_from_args(args) -> tuple[list[dict], str]:
     """Run the bench for parsed arguments; print the rows; return them and a summary line."""
     t0 = time.perf_counter()
     rows = bench_sim(args.batches, args.steps, with_peers=not args.no_peers, seed=args.seed,
-                     solvers=args.solver)
+                     solvers=args.solver, compilers=args.compiler)
     if args.json:
         print(json.dumps(rows, indent=1))
     else:

@@ -100,9 +100,10 @@ def _make_chunk(nsteps: int):
     """Jitted function running `nsteps` steps and returning what motion.npz needs."""
     from physcap_jax.math.rotations import quat_to_mat
     from physcap_jax.sim.collision import collide_bodies
+    from physcap_jax.sim.compile import jit
     from physcap_jax.sim.step import external_wrench, step
 
-    @jax.jit
+    @jit
     def chunk(model, state, ctrl, start_step, off_step):
         t = model.topo
         nchar = t.nchar
