@@ -40,6 +40,9 @@ def main() -> None:
     p.add_argument("--limit-projection", type=float, default=0.2,
                    help="largest position correction onto a joint limit per DOF and step "
                         "(rad), 0 = velocity-level limit rows only (default: 0.2)")
+    p.add_argument("--contact-erp", type=float, default=None,
+                   help="contact stabilisation (fraction of a penetration corrected per "
+                        "step; default: SolverOptions' default)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     a = p.parse_args()
 
@@ -63,7 +66,8 @@ def main() -> None:
 
     opt = SolverOptions(nsweeps=a.sweeps, box_contacts=a.box_contacts, omega=a.omega,
                         warm_factor=a.warm, momentum=a.momentum,
-                        limit_projection=a.limit_projection)
+                        limit_projection=a.limit_projection,
+                        **({} if a.contact_erp is None else {"contact_erp": a.contact_erp}))
     body = get_body_model("vondrak18")
     model, info = build_model(body, options=opt, dt=a.dt)
     n5, n2, n1 = (round(t / a.dt) for t in (5.0, 2.0, 1.0))
@@ -102,7 +106,7 @@ def main() -> None:
     out = {
         "sweeps": a.sweeps, "box_contacts": a.box_contacts, "omega": a.omega,
         "warm": a.warm, "momentum": a.momentum, "dt": a.dt,
-        "limit_projection": a.limit_projection,
+        "limit_projection": a.limit_projection, "contact_erp": opt.contact_erp,
         "drops": a.drops,
         "drop_gap_rms_mm": 1e3 * float(jnp.sqrt(jnp.mean(gaps ** 2))),
         "drop_gap_worst_mm": 1e3 * float(gaps.max()),

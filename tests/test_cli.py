@@ -195,6 +195,15 @@ def test_bench_sim_solver_variants(capsys):
         {"limit_projection": 0.0}] * 2
 
 
+def test_bench_sim_compiler_variants(capsys):
+    rc = main(["bench", "sim", "--batches", "1", "--steps", "2", "--no-peers", "--json",
+               "--compiler", "default", "--compiler", "tuned"])
+    assert rc == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["compiler"] for r in rows] == ["default"] * 2 + ["tuned"] * 2
+    assert all(r["per_s"] > 0 and r["nonfinite_worlds"] == 0 for r in rows)
+
+
 @pytest.mark.parametrize("bad", ["sweeps=4", "nsweeps=four", "nsweeps", "warmstart=maybe"])
 def test_bench_sim_bad_solver_option(capsys, bad):
     try:  # a syntax error stops argparse (SystemExit 2), a bad key or value the command

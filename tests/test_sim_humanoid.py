@@ -76,8 +76,8 @@ def test_standing_with_motors_rests_on_ground(humanoid):
     cp = infos.contact_point[-120:]
     pressed = infos.contact_force[-120:] > 0
     # issue target: a resting body penetrates < 2 mm. 75 kg on two light feet: plain PGS
-    # left the deepest pressed corner ~6 mm down; with momentum (16 sweeps) 1.83 mm (a thin
-    # margin: 15 sweeps give 1.91 mm, 14 sweeps 2.16 mm; README)
+    # left the deepest pressed corner ~6 mm down; with momentum (16 sweeps) 1.1 mm at
+    # contact_erp 0.2 (1.8-2.0 mm at 0.3, depending on float rounding; README)
     assert float(jnp.min(jnp.where(pressed, cp[..., 2], 1.0))) > -2.0e-3
     assert bool(infos.supported[-1, 12]) and bool(infos.supported[-1, 16])  # both feet
     assert float(jnp.abs(traj.xpos[-1, 3, 2] - traj.xpos[0, 3, 2])) < 0.02  # head height kept

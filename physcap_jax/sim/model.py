@@ -242,7 +242,7 @@ class SolverOptions:
     joint_erp: float = 0.5
     joint_cfm: float = 1e-6
     limit_erp: float = 0.5
-    contact_erp: float = 0.3
+    contact_erp: float = 0.2  # standing: deepest corner 1.1 mm (0.3: 1.8-2.0 mm; README)
     contact_cfm: float = 1e-6
     limit_projection: float = 0.2
     sweep_unroll: int = 1  # sweeps per iteration of the compiled loop (static; speed only)

@@ -1,0 +1,47 @@
+"""sim.compile: the simulator's XLA CPU options change code generation, not results."""
+
+import jax
+import numpy as np
+
+from physcap_jax.body.models import get_body_model
+from physcap_jax.sim.compile import CPU_OPTIONS, compiler_options, jit
+from physcap_jax.sim.model import (
+    SolverOptions,
+    State,
+    build_model,
+    hold_control,
+    initial_state,
+    joint_angles,
+)
+from physcap_jax.sim.step import rollout
+
+
+def test_options_active_on_this_cpu():
+    """This jaxlib accepts the options, so simulator code is compiled with them."""
+    assert jax.default_backend() != "cpu" or compiler_options() == CPU_OPTIONS
+
+
+def test_tuned_compile_gives_the_same_rollout():
+    """The standing humanoid with contacts, motors and limits (warm started): one step of
+    the tuned executable equals XLA's default one to float32 rounding; after 20 steps the
+    poses still agree to 1e-4 (measured 2e-6 m, 7e-6; the velocities of light parts differ
+    by up to 1e-2, rounding amplified by the unconverged warm-started solves)."""
+    model, info = build_model(get_body_model("vondrak18"), options=SolverOptions())
+    s = initial_state(model, info)
+    s = State(s.xpos, s.xquat, s.vel.at[:, 1].add(0.3), s.angvel.at[:, 0].add(0.5), s.time,
+              s.lam)
+    ctrl = hold_control(model, joint_angles(model, s))
+    for n in (1, 20):
+        run = lambda s, n=n: rollout(model, s, ctrl, n)[0]
+        a, b = jax.jit(run)(s), jit(run)(s)
+        pairs = zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
+        if n > 1:
+            pairs = [(a.xpos, b.xpos), (a.xquat, b.xquat)]
+        for x, y in pairs:
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), atol=1e-4 if n > 1
+                                       else 1e-5, rtol=0)
+
+
+def test_explicit_options_win():
+    f = jit(lambda x: x * 2, compiler_options={"xla_cpu_use_fusion_emitters": True})
+    assert float(f(np.float32(3))) == 6.0
