@@ -1,12 +1,15 @@
 """XLA compiler options for simulator code on the CPU.
 
-The PGS solve is a long chain of small reductions and element-wise updates. Two of XLA
-CPU's code generators are slow on this chain (measured, README "Performance"):
+The PGS solve is a long chain of small reductions and element-wise updates. Three of XLA
+CPU's code-generation settings are slow on this chain (measured, README "Performance"):
 
 - the YNNPACK reduction fusions that XLA (jaxlib 0.10) gives the small set-up
   reductions (``xla_cpu_experimental_ynn_fusion_type=""`` turns them off);
 - the MLIR fusion emitters (``xla_cpu_use_fusion_emitters=False`` falls back to the
-  classic loop emitters).
+  classic loop emitters);
+- XLA's preference for 256-bit vectors: a batch-last chunk of 16 float32 worlds is one
+  512-bit register (``xla_cpu_prefer_vector_width=512``; a preference, so a CPU without
+  AVX-512 keeps its widest vectors).
 
 Both are per-compilation options (``jax.jit(..., compiler_options=...)``), so they apply
 to the simulator's own executables only: the fusion emitters make other code, e.g. the
@@ -29,6 +32,7 @@ __all__ = ["CPU_OPTIONS", "compiler_options", "jit"]
 CPU_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": "",
     "xla_cpu_use_fusion_emitters": False,
+    "xla_cpu_prefer_vector_width": 512,
 }
 
 
