@@ -305,8 +305,9 @@ def _peers(steps: int, log, compilers=("tuned",)) -> dict:
     """Peer throughputs keyed 'single', 'batch', 'mjx' (missing keys: not measured).
 
     MJX is measured with XLA's default options and, when "tuned" is among `compilers`,
-    also with the simulator's compiler options (`sim.compile`); 'mjx' is the faster of
-    the two (the peer gets the better of its settings), 'mjx_all' lists both."""
+    also with the simulator's compiler options (`sim.compile`) and with them less the
+    vector-width preference; 'mjx' is the fastest (the peer gets the best of its
+    settings), 'mjx_all' lists all."""
     try:
         from physcap_jax.bench import peers
     except ImportError as e:  # mujoco is only in the dev extra
@@ -325,10 +326,15 @@ def _peers(steps: int, log, compilers=("tuned",)) -> dict:
     out["batch"] = (peers.mujoco_batch(xml, nworld=PEER_BATCH, steps=max(peer_steps, 50)),
                     PEER_BATCH)
     mjx = []
-    for comp in ["default"] + (["tuned"] if "tuned" in compilers else []):
-        opts = _compiler_options(comp)
-        if comp == "tuned" and not opts:
-            continue  # no tuned options on this backend: the same as the default
+    variants = [("default", {})]
+    tuned = _compiler_options("tuned") if "tuned" in compilers else {}
+    if tuned:
+        variants.append(("tuned", tuned))
+        # the vector-width preference suits our 16-world chunks, perhaps not MJX's layout
+        rest = {k: v for k, v in tuned.items() if k != "xla_cpu_prefer_vector_width"}
+        if rest != tuned:
+            variants.append(("tuned-no-vector-width", rest))
+    for comp, opts in variants:
         log(f"bench sim: MJX (CPU), batch {PEER_BATCH}, {comp} compiler options")
         try:
             res = peers.mjx_batch(xml, batch=PEER_BATCH, steps=peer_steps,
@@ -511,8 +517,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="XLA options the rollouts are compiled with: tuned (the "
                              "simulator's CPU options, sim.compile; the default) or default "
                              "(XLA's); repeat to measure both side by side, crossed with the "
-                             "solver variants. MJX is measured with both whenever tuned is "
-                             "among them, and compared with the faster")
+                             "solver variants. MJX is measured with the default, the tuned "
+                             "and the tuned options less the vector-width preference "
+                             "whenever tuned is among them, and compared with the fastest")
     parser.add_argument("--cpu-devices", type=int, default=None, metavar="N",
                         help="JAX CPU devices to split batched rollouts over (default: one "
                              "per core; sim.parallel.use_cpu_cores)")
