@@ -3,16 +3,8 @@
 import jax
 import numpy as np
 
-from physcap_jax.body.models import get_body_model
 from physcap_jax.sim.compile import CPU_OPTIONS, compiler_options, jit
-from physcap_jax.sim.model import (
-    SolverOptions,
-    State,
-    build_model,
-    hold_control,
-    initial_state,
-    joint_angles,
-)
+from physcap_jax.sim.model import SolverOptions
 from physcap_jax.sim.step import rollout
 
 
@@ -21,16 +13,12 @@ def test_options_active_on_this_cpu():
     assert jax.default_backend() != "cpu" or compiler_options() == CPU_OPTIONS
 
 
-def test_tuned_compile_gives_the_same_rollout():
+def test_tuned_compile_gives_the_same_rollout(drifting_stand):
     """The standing humanoid with contacts, motors and limits (warm started): one step of
     the tuned executable equals XLA's default one to float32 rounding; after 20 steps the
     poses still agree to 1e-4 (measured 2e-6 m, 7e-6; the velocities of light parts differ
     by up to 1e-2, rounding amplified by the unconverged warm-started solves)."""
-    model, info = build_model(get_body_model("vondrak18"), options=SolverOptions())
-    s = initial_state(model, info)
-    s = State(s.xpos, s.xquat, s.vel.at[:, 1].add(0.3), s.angvel.at[:, 0].add(0.5), s.time,
-              s.lam)
-    ctrl = hold_control(model, joint_angles(model, s))
+    model, s, ctrl = drifting_stand(SolverOptions())
     for n in (1, 20):
         run = lambda s, n=n: rollout(model, s, ctrl, n)[0]
         a, b = jax.jit(run)(s), jit(run)(s)

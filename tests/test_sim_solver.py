@@ -9,7 +9,6 @@ import pytest
 from physcap_jax.body.models import get_body_model
 from physcap_jax.sim.model import (
     SolverOptions,
-    State,
     build_model,
     hold_control,
     initial_state,
@@ -19,17 +18,13 @@ from physcap_jax.sim.step import step
 
 
 @pytest.fixture(scope="module")
-def standing_step():
+def standing_step(drifting_stand):
     """One step of the standing humanoid with hold motors, a sideways drift and a spin
     (contacts, motors, joints and limits all active)."""
 
     def run(nsweeps, momentum):
         opt = SolverOptions(nsweeps=nsweeps, momentum=momentum, warmstart=False)
-        model, info = build_model(get_body_model("vondrak18"), options=opt)
-        s = initial_state(model, info)
-        s = State(s.xpos, s.xquat, s.vel.at[:, 1].add(0.3), s.angvel.at[:, 0].add(0.5),
-                  s.time, s.lam)
-        ctrl = hold_control(model, joint_angles(model, s))
+        model, s, ctrl = drifting_stand(opt)
         s1, inf = jax.jit(lambda s: step(model, s, ctrl))(s)
         return (np.concatenate([np.asarray(s1.vel), np.asarray(s1.angvel)], 1),
                 float(inf.residual_rms))
@@ -87,17 +82,13 @@ def test_momentum_per_world_without_recompiling():
     assert float(jnp.abs(out.vel[0] - out.vel[1]).max()) > 1e-6
 
 
-def test_unrolled_sweep_loop_is_the_same_solver():
+def test_unrolled_sweep_loop_is_the_same_solver(drifting_stand):
     """sweep_unroll only changes how the sweep loop is compiled (including an odd sweep
     count that leaves a remainder), not the result."""
     out = []
     for unroll in (1, 2, 4):
         opt = SolverOptions(nsweeps=7, sweep_unroll=unroll, warmstart=False)
-        model, info = build_model(get_body_model("vondrak18"), options=opt)
-        s = initial_state(model, info)
-        s = State(s.xpos, s.xquat, s.vel.at[:, 1].add(0.3), s.angvel.at[:, 0].add(0.5),
-                  s.time, s.lam)
-        ctrl = hold_control(model, joint_angles(model, s))
+        model, s, ctrl = drifting_stand(opt)
         s1, _ = jax.jit(step)(model, s, ctrl)
         out.append(np.concatenate([np.asarray(s1.vel), np.asarray(s1.angvel)], 1))
     np.testing.assert_allclose(out[1], out[0], atol=1e-5)

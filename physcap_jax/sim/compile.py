@@ -11,7 +11,7 @@ CPU's code-generation settings are slow on this chain (measured, README "Perform
   512-bit register (``xla_cpu_prefer_vector_width=512``; a preference, so a CPU without
   AVX-512 keeps its widest vectors).
 
-Both are per-compilation options (``jax.jit(..., compiler_options=...)``), so they apply
+All three are per-compilation options (``jax.jit(..., compiler_options=...)``), so they apply
 to the simulator's own executables only: the fusion emitters make other code, e.g. the
 soft rasterizer, three to four times faster, so they are not switched off process-wide.
 Use `jit` (or pass `compiler_options()` to your own `jax.jit`) for code whose time goes
