@@ -2,6 +2,6 @@
 
 import sys
 
-from physcap_jax.cli import main
+from physcap_jax.cli.main import main
 
 sys.exit(main())

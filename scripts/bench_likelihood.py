@@ -49,8 +49,9 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
 
     from physcap_jax.body.models import get_body_model
+    from physcap_jax.io.camera import Camera
     from physcap_jax.vision import likelihood as L
-    from physcap_jax.vision.camera import Camera, stack_cameras
+    from physcap_jax.vision.camera import stack_cameras
     from physcap_jax.vision.raster import Rasterizer, random_poses
 
     body = get_body_model("vondrak18")

@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from physcap_jax.bench import peers
+from physcap_jax.bench.sim import peak_rss_mb
 
 
 def _row(result: dict, batch: int, method: str) -> dict:
@@ -28,7 +29,7 @@ def _row(result: dict, batch: int, method: str) -> dict:
         "per_s": result["per_s"],
         "unit": "steps",
         "compile_s": result["compile_s"],
-        "peak_rss_mb": peers.peak_rss_mb(),
+        "peak_rss_mb": peak_rss_mb(),
         "method": method,
         "reference": None,
         "reference_per_s": None,

@@ -1,6 +1,6 @@
 """Soft silhouette rendering throughput of vondrak18 at 160x90 against a naive 3-D
 ray-vs-capsule rasterizer (same as ``physcap bench render``; see
-physcap_jax/vision/bench_render.py for the method).
+physcap_jax/bench/render.py for the method).
 
 Usage (with the package installed, as ``make`` does, or with ``PYTHONPATH=.``)::
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import sys
 
-from physcap_jax.cli import main
+from physcap_jax.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["bench", "render", *sys.argv[1:]]))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import sys
 
-from physcap_jax.cli import main
+from physcap_jax.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main(["bench", "sim", *sys.argv[1:]]))

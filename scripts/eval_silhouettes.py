@@ -27,8 +27,8 @@ import numpy as np
 
 
 def synthetic(seeds, thresholds) -> list[dict]:
+    from physcap_jax.app.synth import moving_ellipse_video
     from physcap_jax.vision import silhouettes as S
-    from physcap_jax.vision.synth import moving_ellipse_video
 
     rows = []
     with tempfile.TemporaryDirectory() as d:

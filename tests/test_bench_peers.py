@@ -13,6 +13,7 @@ import pytest
 pytest.importorskip("mujoco")
 
 from physcap_jax.bench import peers  # noqa: E402
+from physcap_jax.bench.sim import peak_rss_mb  # noqa: E402
 
 _SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "bench_peers.py"
 
@@ -45,7 +46,7 @@ def test_reference_model_path_uses_env(monkeypatch, tmp_path):
 
 def test_peak_rss_mb_is_at_least_current_rss():
     current_mb = psutil.Process().memory_info().rss / 2**20
-    peak = peers.peak_rss_mb()
+    peak = peak_rss_mb()
     # a unit error (bytes or KiB) would be off by a factor of 1024
     assert current_mb * 0.99 <= peak < 100 * current_mb
 

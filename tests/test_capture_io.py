@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
+from physcap_jax.io.camera import Camera
 from physcap_jax.io.capture import load_capture, write_capture
-from physcap_jax.vision.camera import Camera
 
 
 def _cams(n=2, w=8, h=6):

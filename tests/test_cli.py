@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import yaml
 
-from physcap_jax.cli import demo_scene_path, main
+from physcap_jax.app.simulate import demo_scene_path
+from physcap_jax.cli.main import main
 from physcap_jax.io.motion import load_motion
-from physcap_jax.sim.scene import PART_NAMES, load_scene
+from physcap_jax.io.scene import PART_NAMES, load_scene
 
 SPEC_BENCH_KEYS = {"name", "batch", "per_s", "unit", "compile_s", "peak_rss_mb", "reference",
                    "reference_per_s", "ratio"}

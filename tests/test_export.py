@@ -9,13 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from physcap_jax.app.export import accessor_array, read_glb
 from physcap_jax.body.kinematics import Kinematics
 from physcap_jax.body.models import get_body_model
-from physcap_jax.cli import main
+from physcap_jax.cli.main import main
 from physcap_jax.io.motion import load_motion, save_motion
 from physcap_jax.mocap.bodyclip import clip_body_states, infer_height, joint_positions
 from physcap_jax.mocap.bvh import parse_bvh, read_bvh
-from physcap_jax.mocap.export import accessor_array, read_glb
 from physcap_jax.mocap.markers import clip_markers
 
 
@@ -186,7 +186,7 @@ def test_bvh_of_drifting_joints(tmp_path):
 def test_bvh_round_trip_segment_scaled_body(tmp_path):
     """A `physcap retarget`-style motion (height + per-part body_scale) re-imports with its
     own segment lengths: part states and markers within 1 mm."""
-    from physcap_jax.mocap.retarget import scale_segments
+    from physcap_jax.body.scaling import scale_segments
 
     base = get_body_model("vondrak18", height=1.6)
     rng = np.random.default_rng(5)

@@ -15,14 +15,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from physcap_jax.mocap.bvh import parse_bvh, read_bvh, write_bvh
+from physcap_jax.mocap.load import default_asf_path, load_clip
 from physcap_jax.mocap.markers import FAMILY_TABLES, canonical_joints, clip_markers
-from physcap_jax.mocap.skeleton import (
-    CMU_UNIT,
-    Y_UP_TO_Z_UP,
-    default_asf_path,
-    load_clip,
-    rest_positions,
-)
+from physcap_jax.mocap.skeleton import CMU_UNIT, Y_UP_TO_Z_UP, rest_positions
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mocap"
 if not DATA.is_dir():  # the repo may be checked out elsewhere
@@ -426,7 +421,7 @@ def test_writer_leaves_nothing_on_bad_clip(tmp_path, all_clips):
 
 def test_cli_bad_clip_exit_2(tmp_path, capsys):
     """Bad clips given to a command (evaluate's reference) exit 2 with file and line."""
-    from physcap_jax.cli import main
+    from physcap_jax.cli.main import main
 
     lines = _good_text().splitlines()
     p = tmp_path / "trunc.bvh"

@@ -12,6 +12,7 @@ import pytest
 
 from physcap_jax.body.kinematics import Kinematics
 from physcap_jax.body.models import get_body_model
+from physcap_jax.mocap.load import load_clip
 from physcap_jax.mocap.markers import (
     CANONICAL,
     MARKER_NAMES,
@@ -23,7 +24,6 @@ from physcap_jax.mocap.markers import (
     part_marker_offsets,
     part_markers,
 )
-from physcap_jax.mocap.skeleton import load_clip
 
 DATA = Path("/work/shared/data/mocap")
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared mocap data not present")

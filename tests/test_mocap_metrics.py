@@ -11,7 +11,7 @@ import pytest
 
 from physcap_jax.body.kinematics import Kinematics
 from physcap_jax.body.models import get_body_model
-from physcap_jax.cli import main
+from physcap_jax.cli.main import main
 from physcap_jax.io.motion import save_motion
 from physcap_jax.mocap.metrics import evaluate, lowest_geom_z
 
@@ -134,8 +134,8 @@ def test_penetration_from_geoms(sliding):
 
 def test_lowest_geom_z_matches_meshes():
     """Analytic lowest points of boxes/capsules vs the vertices of trimesh meshes."""
+    from physcap_jax.app.export import _part_mesh
     from physcap_jax.mocap.bodyclip import _quat_to_mat_np
-    from physcap_jax.mocap.export import _part_mesh
 
     for name in ("vondrak18", "vondrak13"):
         body = get_body_model(name)

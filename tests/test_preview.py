@@ -9,8 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from physcap_jax.sim.scene import Environment, FreeObject, Ground, StaticBox
-from physcap_jax.viz.preview import (
+from physcap_jax.app.preview import (
     BOX,
     CAPSULE,
     SPHERE,
@@ -22,6 +21,7 @@ from physcap_jax.viz.preview import (
     render_frame,
     render_preview,
 )
+from physcap_jax.io.scene import Environment, FreeObject, Ground, StaticBox
 
 ENV = Environment(Ground(), (StaticBox(center=(1.0, 0.5, 0.1), size=(0.3, 1.0, 0.2),
                                        rpy=(0.0, 0.0, 0.4)),))

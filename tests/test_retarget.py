@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from physcap_jax.body import scaling as S
 from physcap_jax.body.kinematics import Kinematics
 from physcap_jax.body.models import MARKER_NAMES, get_body_model
 from physcap_jax.math.rotations import quat_to_mat
@@ -41,7 +42,7 @@ def _synthetic(body, q):
     xp, mats = R.fk_numpy(Kinematics(body), None, q)  # checked against Kinematics below
     com = np.array([p.com for p in body.parts])
     pts = {n: xp[:, pi] + np.einsum("tij,j->ti", mats[:, pi], w - com[pi])
-           for n, (pi, w) in R.rest_points(body).items()}
+           for n, (pi, w) in S.rest_points(body).items()}
     markers = np.stack([pts[n] for n in MARKER_NAMES], 1)
     return pts, markers, mats
 
@@ -99,19 +100,19 @@ def test_scaling_to_bone_lengths():
         want[ref.part_index(f"{s}_shin"), 2] = 0.9
         want[ref.part_index(f"{s}_upper_arm"), 2] = 1.15
     want[ref.part_index("thorax"), 1] = 1.2
-    subject = R.scale_segments(ref.scaled(1.62), want)
-    pts = {n: w[None] for n, (_, w) in R.rest_points(subject).items()}
-    lengths = R.bone_lengths(pts)
-    h = R.estimate_height(pts, "vondrak18")
+    subject = S.scale_segments(ref.scaled(1.62), want)
+    pts = {n: w[None] for n, (_, w) in S.rest_points(subject).items()}
+    lengths = S.bone_lengths(pts)
+    h = S.estimate_height(pts, "vondrak18")
     assert 1.5 < h < 1.75
-    fitted = R.scale_segments(ref.scaled(h), R.segment_scales(ref.scaled(h), lengths))
-    got = R.bone_lengths({n: w[None] for n, (_, w) in R.rest_points(fitted).items()})
+    fitted = S.scale_segments(ref.scaled(h), S.segment_scales(ref.scaled(h), lengths))
+    got = S.bone_lengths({n: w[None] for n, (_, w) in S.rest_points(fitted).items()})
     for key in ("l_thigh", "r_shin", "l_upper_arm", "l_forearm", "shoulder_width", "hip_width",
                 "trunk"):
         assert got[key] == pytest.approx(lengths[key], rel=1e-6), key
     # uniform scaling: the height estimate of a scaled model is its height
-    pts2 = {n: w[None] for n, (_, w) in R.rest_points(ref.scaled(1.9)).items()}
-    assert R.estimate_height(pts2) == pytest.approx(1.9, rel=1e-9)
+    pts2 = {n: w[None] for n, (_, w) in S.rest_points(ref.scaled(1.9)).items()}
+    assert S.estimate_height(pts2) == pytest.approx(1.9, rel=1e-9)
 
 
 def test_pose_velocity_central_differences():
@@ -150,7 +151,7 @@ def test_contacts_standing():
 @needs_data
 @pytest.mark.parametrize("path", [CMU, SFU], ids=["cmu_02_01", "sfu_walking"])
 def test_real_walk_excerpt_meets_goal(path):
-    from physcap_jax.mocap.skeleton import load_clip
+    from physcap_jax.mocap.load import load_clip
 
     clip = load_clip(path).frames(0, 48)
     res = R.retarget_clip(clip, "vondrak18")
@@ -164,13 +165,13 @@ def test_real_walk_excerpt_meets_goal(path):
 
 @needs_data
 def test_cli_handler_and_errors(tmp_path):
-    from physcap_jax.cli import main
+    from physcap_jax.cli.main import main
+    from physcap_jax.cli.retarget import register
     from physcap_jax.io.motion import load_motion
-    from physcap_jax.mocap.commands_retarget import register
 
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="command")
-    register(sub, None, argparse.HelpFormatter)
+    register(sub, argparse.HelpFormatter)
     args = p.parse_args(["retarget", SFU, "--out", str(tmp_path / "a"), "--frames", "24",
                          "--fps", "60", "--no-progress"])
     summary = args.handler(args)
@@ -210,7 +211,7 @@ def test_numpy_rotation_helpers_match_jax():
 @pytest.mark.parametrize("body", ["vondrak18", "vondrak13"])
 @pytest.mark.parametrize("path", [CMU, SFU], ids=["cmu_02_01", "sfu_walking"])
 def test_full_walks_meet_goal(path, body):
-    from physcap_jax.mocap.skeleton import load_clip
+    from physcap_jax.mocap.load import load_clip
 
     res = R.retarget_clip(load_clip(path), body)
     assert res.marker_error.mean() < 0.02  # the goal: 2 cm mean

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from physcap_jax.sim.scene import (
+from physcap_jax.io.scene import (
     PART_NAMES,
     Environment,
     Ground,

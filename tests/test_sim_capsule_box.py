@@ -8,10 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from physcap_jax.io.scene import Environment, FreeObject, Ground, StaticBox, rpy_to_matrix
 from physcap_jax.math.rotations import quat_to_mat, quat_to_mat_np
 from physcap_jax.sim.collision import collide_bodies
 from physcap_jax.sim.model import build_model, initial_state, passive_control
-from physcap_jax.sim.scene import Environment, FreeObject, Ground, StaticBox, rpy_to_matrix
 from physcap_jax.sim.step import rollout
 
 

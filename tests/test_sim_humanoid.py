@@ -166,7 +166,7 @@ GRAD_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
     jax.config.update("jax_enable_x64", True)
     from physcap_jax.sim.model import JointSpec, build_model, initial_state, passive_control
-    from physcap_jax.sim.scene import Environment, FreeObject
+    from physcap_jax.io.scene import Environment, FreeObject
     from physcap_jax.sim.step import rollout
     objs = [FreeObject("capsule", (0.03, 0.4), mass=1.0, pos=(0.25, 0, 0),
                        quat=(np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0)),

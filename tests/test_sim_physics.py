@@ -5,13 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from physcap_jax.io.scene import Environment, FreeObject, Ground
 from physcap_jax.sim.model import (
     JointSpec,
     build_model,
     initial_state,
     passive_control,
 )
-from physcap_jax.sim.scene import Environment, FreeObject, Ground
 from physcap_jax.sim.step import check_finite, rollout, step
 
 G = 9.81

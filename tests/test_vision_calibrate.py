@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from physcap_jax.cli import main
+from physcap_jax.cli.main import main
+from physcap_jax.io.camera import Camera, load_cameras
 from physcap_jax.vision.calibrate import calibrate, load_correspondences
-from physcap_jax.vision.camera import Camera, load_cameras
 
 
 def _truth():

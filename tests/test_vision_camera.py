@@ -9,14 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from physcap_jax.vision.camera import (
-    Camera,
-    import_qualisys,
-    load_cameras,
-    project,
-    save_cameras,
-    stack_cameras,
-)
+from physcap_jax.io.camera import Camera, import_qualisys, load_cameras, save_cameras
+from physcap_jax.vision.camera import project, stack_cameras
 
 QCA = Path("/work/shared/data/video/pose2sim/Calib.qca.txt")
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from physcap_jax.body.models import BOX, CAPSULE, get_body_model
-from physcap_jax.vision.camera import Camera, stack_cameras
+from physcap_jax.io.camera import Camera
+from physcap_jax.vision.camera import stack_cameras
 from physcap_jax.vision.raster import Rasterizer, random_poses, threshold
 from physcap_jax.vision.raycast import exact_depth, exact_silhouettes, world_geoms
 
@@ -256,7 +257,7 @@ def test_bench_render_rows(capsys):
     """`physcap bench render --json` prints SPEC rows (tiny run, no reference)."""
     import json
 
-    from physcap_jax.cli import main
+    from physcap_jax.cli.main import main
 
     assert main(["bench", "render", "--json", "--batches", "2", "--min-time", "0.05",
                  "--no-reference"]) == 0
@@ -275,7 +276,7 @@ def test_bench_render_rows(capsys):
 def test_bench_render_with_reference(capsys):
     import json
 
-    from physcap_jax.cli import main
+    from physcap_jax.cli.main import main
 
     assert main(["bench", "render", "--json", "--batches", "1,64", "--min-time", "0.2"]) == 0
     rows = json.loads(capsys.readouterr().out)

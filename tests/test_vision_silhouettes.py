@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
+from physcap_jax.app.synth import moving_ellipse_video
+from physcap_jax.io.camera import Camera
 from physcap_jax.io.capture import load_capture
 from physcap_jax.vision import silhouettes as S
-from physcap_jax.vision.camera import Camera
-from physcap_jax.vision.synth import moving_ellipse_video
 
 W, H, T = 192, 128, 30
 
@@ -95,9 +95,9 @@ def test_clean_mask_largest_and_holes():
 def _parser():
     p = argparse.ArgumentParser(prog="physcap")
     sub = p.add_subparsers(dest="command", required=True)
-    from physcap_jax.vision.commands_data import register
+    from physcap_jax.cli.vision_data import register
 
-    register(sub, None, argparse.RawDescriptionHelpFormatter)
+    register(sub, argparse.RawDescriptionHelpFormatter)
     return p
 
 
@@ -234,12 +234,11 @@ def test_pose2sim_views_agree_with_the_calibration(tmp_path):
 
 
 def test_through_physcap_main_when_registered(tmp_path, capsys):
-    """`physcap silhouettes` via cli.main (needs vision.commands to call register)."""
-    from physcap_jax import cli
+    """`physcap silhouettes` via cli.main."""
+    from physcap_jax.cli import main as cli
 
     sub = next(a for a in cli._parser()._actions if isinstance(a, argparse._SubParsersAction))
-    if "silhouettes" not in sub.choices:
-        pytest.skip("physcap_jax.vision.commands does not register commands_data yet")
+    assert "silhouettes" in sub.choices
     bad = tmp_path / "bad.mp4"
     bad.write_text("x")
     assert cli.main(["silhouettes", str(bad), "--out", str(tmp_path / "cap")]) == 2

@@ -8,12 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from physcap_jax.app import synth
 from physcap_jax.body.kinematics import Kinematics
 from physcap_jax.body.models import get_body_model
+from physcap_jax.io.camera import Camera, save_cameras
 from physcap_jax.io.capture import load_capture
 from physcap_jax.io.motion import save_motion
-from physcap_jax.vision import synth
-from physcap_jax.vision.camera import Camera, save_cameras
 
 HEIGHT = 1.8
 T = 6
@@ -126,9 +126,9 @@ def test_resample_by_time():
 def _run(argv):
     p = argparse.ArgumentParser(prog="physcap")
     sub = p.add_subparsers(dest="command", required=True)
-    from physcap_jax.vision.commands_data import register
+    from physcap_jax.cli.vision_data import register
 
-    register(sub, None, argparse.RawDescriptionHelpFormatter)
+    register(sub, argparse.RawDescriptionHelpFormatter)
     args = p.parse_args(argv)
     try:
         return 0, args.handler(args)
@@ -186,8 +186,8 @@ BVH = "/work/shared/data/mocap/cmu/02_01.bvh"
 @pytest.mark.skipif(not __import__("os").path.isfile(BVH), reason="CMU clip not available")
 def test_render_bvh_clip_through_retargeting(motion, tmp_path):
     """A CMU BVH clip is retargeted to vondrak18 and rendered (~1-2 min: IK compile)."""
+    from physcap_jax.mocap.load import load_clip
     from physcap_jax.mocap.markers import clip_markers
-    from physcap_jax.mocap.skeleton import load_clip
 
     d, *_ = motion
     out = tmp_path / "cap"

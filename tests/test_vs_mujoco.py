@@ -49,6 +49,7 @@ import pytest
 
 mujoco = pytest.importorskip("mujoco")
 
+from physcap_jax.io.scene import Environment, FreeObject, Ground  # noqa: E402
 from physcap_jax.sim.model import (  # noqa: E402
     JointSpec,
     SolverOptions,
@@ -56,7 +57,6 @@ from physcap_jax.sim.model import (  # noqa: E402
     initial_state,
     passive_control,
 )
-from physcap_jax.sim.scene import Environment, FreeObject, Ground  # noqa: E402
 from physcap_jax.sim.step import rollout  # noqa: E402
 
 DT = 1.0 / 120.0

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import resource
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -51,13 +50,6 @@ def reference_model_path(name: str = "humanoid_floorall.xml") -> Path:
             "folder that holds data/reference_models/"
         )
     return path
-
-
-def peak_rss_mb() -> float:
-    """Return the peak resident set size of this process so far, in MiB."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    # ru_maxrss is in bytes on macOS and in KiB elsewhere
-    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
 
 
 def mujoco_single_thread(xml_path: str, steps: int = 5000, dt: float | None = None) -> dict:

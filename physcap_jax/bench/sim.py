@@ -58,18 +58,12 @@ in the ``dev`` extra) or the reference model, the peer rows are left out and eve
 
 from __future__ import annotations
 
-import argparse
-import json
 import resource
 import sys
 import time
 from functools import partial
 
-from physcap_jax.cli_args import int_list as _batches_arg
-from physcap_jax.cli_args import text_table
-
-__all__ = ["DEFAULT_BATCHES", "SCENARIOS", "add_arguments", "bench_sim", "format_table",
-           "run_from_args"]
+__all__ = ["DEFAULT_BATCHES", "SCENARIOS", "bench_sim", "peak_rss_mb", "typed_overrides"]
 
 SCENARIOS = ("passive_fall", "motor_stand")
 DEFAULT_BATCHES = (1, 64, 1024, 4096)
@@ -89,20 +83,6 @@ def peak_rss_mb() -> float:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
 
-
-def solver_overrides(text: str) -> dict:
-    """argparse type of ``--solver``: `key=value,...` -> {key: value text}. Only the syntax
-    is checked here (no JAX import before the CPU devices are set up); `typed_overrides`
-    checks keys and values."""
-    out = {}
-    for item in (t.strip() for t in text.split(",")):
-        if not item:
-            continue
-        key, eq, val = item.partition("=")
-        if not eq or not key.strip():
-            raise argparse.ArgumentTypeError(f"expected key=value, got {item!r}")
-        out[key.strip()] = val.strip()
-    return out
 
 
 def typed_overrides(raw: dict) -> dict:
@@ -472,77 +452,4 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
     return out + peer_rows
 
 
-def format_table(rows: list[dict]) -> str:
-    """A readable table of the benchmark rows."""
-    variants = any(r.get("solver") for r in rows)
-    compilers = len({r.get("compiler") for r in rows if r.get("solver") is not None}) > 1
-    head = ("name", "batch", "method", "steps/s", "compile s", "RSS MB", "ratio", "reference")
-    lines = []
-    for r in rows:
-        ratio = "-" if r["ratio"] is None else f"{r['ratio']:.3g}"
-        method = str(r.get("method") or "-")
-        if variants and r.get("solver") is not None:
-            method += " " + (",".join(f"{k}={v}" for k, v in r["solver"].items()) or "default")
-        if r.get("compiler") and (compilers or r.get("solver") is None):
-            method += f" [{r['compiler']} XLA]"
-        lines.append((r["name"], str(r["batch"]), method,
-                      f"{r['per_s']:.0f}", f"{r['compile_s']:.1f}", f"{r['peak_rss_mb']:.0f}",
-                      ratio, r["reference"] or "-"))
-    return text_table(head, lines, left=(0, 2, 7))
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of `physcap bench sim` (shared with scripts/bench_sim.py)."""
-    parser.add_argument("--json", action="store_true",
-                        help="print the SPEC JSON list of rows on stdout (name, batch, per_s, "
-                             "unit, compile_s, peak_rss_mb, reference, reference_per_s, ratio)"
-                             "; default: a readable table")
-    parser.add_argument("--batches", type=_batches_arg, default=list(DEFAULT_BATCHES),
-                        metavar="B1,B2,...",
-                        help="comma-separated batch sizes (default: "
-                             f"{','.join(str(b) for b in DEFAULT_BATCHES)})")
-    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, metavar="N",
-                        help="simulation steps per compiled call (default: %(default)s)")
-    parser.add_argument("--no-peers", action="store_true",
-                        help="skip MuJoCo C / MJX on humanoid_floorall.xml (references null)")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="seed of the per-world perturbations (default: %(default)s)")
-    parser.add_argument("--solver", type=solver_overrides, action="append", default=None,
-                        metavar="KEY=VALUE,...",
-                        help="solver variant (sim.model.SolverOptions overrides, e.g. "
-                             "nsweeps=20,momentum=0); repeat to measure several variants "
-                             "side by side in one run (default: the defaults)")
-    parser.add_argument("--compiler", choices=("tuned", "default"), action="append",
-                        default=None,
-                        help="XLA options the rollouts are compiled with: tuned (the "
-                             "simulator's CPU options, sim.compile; the default) or default "
-                             "(XLA's); repeat to measure both side by side, crossed with the "
-                             "solver variants. MJX is measured with the default, the tuned "
-                             "and the tuned options less the vector-width preference "
-                             "whenever tuned is among them, and compared with the fastest")
-    parser.add_argument("--cpu-devices", type=int, default=None, metavar="N",
-                        help="JAX CPU devices to split batched rollouts over (default: one "
-                             "per core; sim.parallel.use_cpu_cores)")
-
-
-def run_from_args(args) -> tuple[list[dict], str]:
-    """Run the bench for parsed arguments; print the rows; return them and a summary line."""
-    t0 = time.perf_counter()
-    rows = bench_sim(args.batches, args.steps, with_peers=not args.no_peers, seed=args.seed,
-                     solvers=args.solver, compilers=args.compiler)
-    if args.json:
-        print(json.dumps(rows, indent=1))
-    else:
-        print(format_table(rows))
-    ours = [r for r in rows if r["name"].startswith("vondrak18") and "vs mjx" not in r["name"]]
-    best = max(ours, key=lambda r: r["per_s"])
-    ratio = "" if best["ratio"] is None else f", {best['ratio']:.3g}x {best['reference']}"
-    summary = (f"bench sim: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; best "
-               f"{best['per_s']:.0f} steps/s ({best['name']}, batch {best['batch']}{ratio})")
-    return rows, summary
-
-
-if __name__ == "__main__":  # pragma: no cover
-    p = argparse.ArgumentParser(description="physcap bench sim")
-    add_arguments(p)
-    print(run_from_args(p.parse_args())[1], file=sys.stderr)

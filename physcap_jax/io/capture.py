@@ -65,7 +65,7 @@ class Capture:
 
     Attributes:
         path: The directory.
-        cameras: One ``physcap_jax.vision.camera.Camera`` per view (V).
+        cameras: One ``physcap_jax.io.camera.Camera`` per view (V).
         masks: (V, T, H, W) uint8 in {0, 1}.
         fps: Frame rate of the masks.
         init_joints: (15, 3) float64 rough first-frame pose (world, m), or None when the
@@ -205,7 +205,7 @@ def load_capture(path: str | os.PathLike, require_init: bool = True) -> Capture:
         FileNotFoundError: Missing directory or required file.
         ValueError: ``"<file>: <field>: <problem>"``.
     """
-    from physcap_jax.vision.camera import load_cameras
+    from physcap_jax.io.camera import load_cameras
 
     d = Path(path)
     if not d.is_dir():
@@ -308,7 +308,7 @@ def write_capture(path: str | os.PathLike, cameras: Sequence, masks: Any, fps: f
 
     Args:
         path: Destination directory.
-        cameras: V cameras (``physcap_jax.vision.camera.Camera``); one camera is written
+        cameras: V cameras (``physcap_jax.io.camera.Camera``); one camera is written
             as camera.json, several as cameras.json.
         masks: (V, T, H, W) uint8/bool in {0, 1}, (H, W) = each camera's (height, width).
         fps: Frame rate of the masks.
@@ -327,7 +327,7 @@ def write_capture(path: str | os.PathLike, cameras: Sequence, masks: Any, fps: f
     """
     import cv2
 
-    from physcap_jax.vision.camera import save_cameras
+    from physcap_jax.io.camera import save_cameras
 
     dest = Path(path)
     src = str(dest / "masks.npz")

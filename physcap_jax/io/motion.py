@@ -31,7 +31,7 @@ import numpy as np
 
 from physcap_jax.io.atomic import atomic_open
 from physcap_jax.io.npz import read_npz
-from physcap_jax.sim.scene import PART_NAMES
+from physcap_jax.io.scene import PART_NAMES
 
 __all__ = ["OPTIONAL_KEYS", "REQUIRED_KEYS", "load_motion", "read_npz", "save_motion",
            "validate_motion"]

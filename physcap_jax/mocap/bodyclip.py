@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from physcap_jax.body.models import BODY_MODELS, get_body_model
+from physcap_jax.body.scaling import scale_segments
 from physcap_jax.math.rotations import quat_to_mat_np as _quat_to_mat_np
 from physcap_jax.mocap.skeleton import Clip
 
@@ -54,7 +56,6 @@ def infer_height(body, body_pos, body_quat) -> float:
     The joints require body_pos[c] - body_pos[p] = s (R_p a_p - R_c a_c) with a the anchor
     offsets of the 1.75 m model and s = height / 1.75; s is solved in closed form.
     """
-    from physcap_jax.body.models import get_body_model
 
     ref = get_body_model(body.name)
     parents, anchor, com = _rest(ref)
@@ -107,7 +108,6 @@ def part_scales_from_offsets(body_name: str, offsets: np.ndarray,
     of a thigh) are undetermined by the skeleton and get the median of the determined
     factors (they only change geometry widths).
     """
-    from physcap_jax.body.models import get_body_model
 
     ref = get_body_model(body_name)
     parents, anchor, com = _rest(ref)
@@ -137,10 +137,9 @@ def body_from_offsets(body_name: str, offsets: np.ndarray,
     """The body model whose part hierarchy has these rest offsets (and leaf end sites).
 
     Uniformly scaled bodies (``get_body_model(name, height)``) and per-segment scaled ones
-    (``physcap_jax.mocap.retarget.scale_segments``) are both recovered: the 1.75 m model is
+    (``physcap_jax.body.scaling.scale_segments``) are both recovered: the 1.75 m model is
     stretched per part by :func:`part_scales_from_offsets`.
     """
-    from physcap_jax.body.models import get_body_model
 
     scales = part_scales_from_offsets(body_name, offsets, end_offsets)
     k = float(np.median(scales))  # overall size: the reported height is 1.75 k
@@ -151,11 +150,7 @@ def body_from_offsets(body_name: str, offsets: np.ndarray,
 
 
 def scaled_segments(body, scales: np.ndarray):
-    """``body`` stretched per part by ``physcap_jax.mocap.retarget.scale_segments``."""
-    try:
-        from physcap_jax.mocap.retarget import scale_segments
-    except ImportError as e:  # pragma: no cover - retarget is part of the package
-        raise ValueError(f"segment-scaled body needs physcap_jax.mocap.retarget ({e})") from None
+    """``body`` stretched per part by ``physcap_jax.body.scaling.scale_segments``."""
     return scale_segments(body, np.asarray(scales, float))
 
 
@@ -166,7 +161,6 @@ def clip_body_states(clip: Clip):
     is ``clip.meta["body"]`` when the clip was made by :func:`body_clip`, else rebuilt
     from the rest offsets (:func:`body_from_offsets`).
     """
-    from physcap_jax.body.models import BODY_MODELS
 
     name = clip.meta.get("body_model")
     if name is None:
@@ -190,7 +184,6 @@ def motion_body(motion, source: str = "<motion>"):
     """The body model of a motion dict: its ``body_model`` scaled by ``body_scale``
     (B, 3) per-part factors and ``height`` when present (``physcap retarget`` output), else
     uniformly to the height that fits the joint constraints (:func:`infer_height`)."""
-    from physcap_jax.body.models import BODY_MODELS, get_body_model
 
     name = motion["body_model"]
     if name not in BODY_MODELS:

@@ -27,6 +27,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from physcap_jax.body.models import MARKER_NAMES
+from physcap_jax.math.rotations import quat_to_mat
+from physcap_jax.mocap.bodyclip import clip_body_states
 from physcap_jax.mocap.skeleton import Clip
 
 __all__ = [
@@ -35,10 +38,6 @@ __all__ = [
     "part_marker_offsets", "part_markers",
 ]
 
-MARKER_NAMES = (
-    "pelvis", "thorax", "head", "l_shoulder", "l_elbow", "l_wrist", "r_shoulder", "r_elbow",
-    "r_wrist", "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle",
-)
 _SIDED = ("clavicle", "shoulder", "elbow", "wrist", "hand_end", "hip", "knee", "ankle", "toe",
           "toe_end")
 CANONICAL = ("pelvis", "spine", "chest", "neck", "head", "head_end") + tuple(
@@ -163,7 +162,6 @@ def clip_markers(clip: Clip) -> np.ndarray:
             skeleton has no joint for one of them (unknown joint names).
     """
     if clip.skeleton == "ours":
-        from physcap_jax.mocap.bodyclip import clip_body_states
 
         body, xpos, xquat = clip_body_states(clip)
         return body_markers(body, xpos, xquat)
@@ -194,7 +192,6 @@ def body_markers(body, xpos, xquat):
     Returns:
         (..., 15, 3), identical to ``Kinematics(body).markers`` per frame.
     """
-    from physcap_jax.math.rotations import quat_to_mat
 
     part = np.array([i for i, _ in body.markers])
     local = np.array([o for _, o in body.markers], float)
@@ -238,7 +235,6 @@ def part_markers(body, xpos, xquat):
     Args:
         body: A BodyModel; xpos (..., B, 3), xquat (..., B, 4) wxyz.
     """
-    from physcap_jax.math.rotations import quat_to_mat
 
     off = part_marker_offsets(body)
     R = quat_to_mat(xquat)  # (..., B, 3, 3)

@@ -203,8 +203,8 @@ def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     if not p.is_file():
         raise FileNotFoundError(f"{p}: truth file not found")
     if p.suffix.lower() in (".bvh", ".amc"):
+        from physcap_jax.mocap.load import load_clip
         from physcap_jax.mocap.markers import clip_markers
-        from physcap_jax.mocap.skeleton import load_clip
 
         clip = load_clip(p)
         d: dict[str, Any] = {"joints": clip_markers(clip), "fps": clip.fps}

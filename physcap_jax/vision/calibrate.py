@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from physcap_jax.vision.camera import Camera
+from physcap_jax.io.camera import Camera
 
 __all__ = ["CalibrationResult", "calibrate", "load_correspondences", "reprojection_errors"]
 

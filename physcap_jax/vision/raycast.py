@@ -113,7 +113,7 @@ def exact_depth(body: BodyModel, xpos, xquat, camera) -> np.ndarray:
     Args:
         body: the body model.
         xpos: (B, 3) part CoM positions; xquat: (B, 4) wxyz orientations (world).
-        camera: a physcap_jax.vision.camera.Camera.
+        camera: a physcap_jax.io.camera.Camera.
     """
     dirs, zfac = pixel_rays(camera)
     h, w = zfac.shape
@@ -154,6 +154,6 @@ def exact_silhouettes(body: BodyModel, xpos, xquat, camera) -> np.ndarray:
     Args:
         body: the body model.
         xpos: (B, 3) part CoM positions; xquat: (B, 4) wxyz orientations (world).
-        camera: a physcap_jax.vision.camera.Camera.
+        camera: a physcap_jax.io.camera.Camera.
     """
     return np.isfinite(exact_depth(body, xpos, xquat, camera))

@@ -380,7 +380,7 @@ def match_camera_to_video(cam, video_size: tuple[int, int], source: str):
     calibrated sensor window, e.g. 1088 -> 1080): the image is taken as cropped at the
     right/bottom edge, K unchanged. Anything else is an error.
     """
-    from physcap_jax.vision.camera import Camera
+    from physcap_jax.io.camera import Camera
 
     W, H = video_size
     if (cam.width, cam.height) == (W, H):
@@ -395,7 +395,7 @@ def match_camera_to_video(cam, video_size: tuple[int, int], source: str):
 
 def crop_camera(cam, roi: Sequence[int] | None, out_size: tuple[int, int]):
     """The camera of the ROI (x, y, w, h) of ``cam``'s image, resized to ``out_size``."""
-    from physcap_jax.vision.camera import Camera
+    from physcap_jax.io.camera import Camera
 
     if roi is not None:
         x, y, w, h = (int(v) for v in roi)
@@ -410,7 +410,7 @@ def assumed_camera(width: int, height: int, hfov_deg: float, height_m: float):
     """A documented assumption when no calibration is given: a level pinhole camera at
     (0, 0, height_m) looking along world +x (world z up), principal point at the image
     centre, no distortion, horizontal field of view ``hfov_deg``."""
-    from physcap_jax.vision.camera import Camera
+    from physcap_jax.io.camera import Camera
 
     cam = Camera.look_at((0.0, 0.0, height_m), (1.0, 0.0, height_m), width, height,
                          fov_x_deg=hfov_deg,
@@ -482,7 +482,7 @@ def write_preview(path: Path, frames_per_view, masks, fps: float, height: int = 
 
 def load_camera_arg(path: str | os.PathLike) -> list:
     """Cameras from camera.json / cameras.json or a Qualisys .qca.txt calibration."""
-    from physcap_jax.vision.camera import import_qualisys, load_cameras
+    from physcap_jax.io.camera import import_qualisys, load_cameras
 
     p = Path(path)
     name = p.name.lower()

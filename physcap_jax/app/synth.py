@@ -68,7 +68,7 @@ LIMB_PROB = 0.5
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    from physcap_jax.viz.preview import quat_to_matrix
+    from physcap_jax.app.preview import quat_to_matrix
 
     return quat_to_matrix(q)
 
@@ -150,7 +150,7 @@ def load_render_motion(path: str | os.PathLike) -> dict:
                          f"(not a {name} motion?)")
     body = get_body_model(name, height)
     if "body_scale" in m:
-        from physcap_jax.mocap.retarget import scale_segments
+        from physcap_jax.body.scaling import scale_segments
 
         body = scale_segments(body, np.asarray(m["body_scale"], float))
     _check_joint_fit(src, body, pos, quat)
@@ -176,9 +176,9 @@ def _check_joint_fit(src: str, body, pos: np.ndarray, quat: np.ndarray) -> None:
 
 def _load_clip(src: str) -> dict:
     try:
+        from physcap_jax.mocap.load import load_clip
         from physcap_jax.mocap.markers import clip_markers
         from physcap_jax.mocap.retarget import retarget_clip
-        from physcap_jax.mocap.skeleton import load_clip
     except ImportError:
         raise ValueError(f"{src}: rendering a mocap clip needs the mocap importer and "
                          f"retargeting (physcap_jax.mocap); retarget it to a motion.npz "
@@ -380,8 +380,8 @@ def render_to_capture(motion: str | os.PathLike, camera: str | os.PathLike,
     Returns:
         Summary dict.
     """
+    from physcap_jax.io.camera import load_cameras
     from physcap_jax.io.capture import write_capture
-    from physcap_jax.vision.camera import load_cameras
 
     if not 0.0 <= float(corrupt) <= 1.0:
         raise ValueError(f"--corrupt: severity must lie in [0, 1], got {corrupt}")

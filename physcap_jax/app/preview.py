@@ -27,8 +27,8 @@ import cv2
 import numpy as np
 
 from physcap_jax.io.atomic import atomic_path
+from physcap_jax.io.scene import Environment, FreeObject
 from physcap_jax.math.rotations import quat_to_mat_np
-from physcap_jax.sim.scene import Environment, FreeObject
 
 __all__ = [
     "BOX",

@@ -19,16 +19,9 @@ not a strawman, reference; it is also less exact (boxes as capsules).
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
 
-from physcap_jax.cli_args import int_list as _batches_arg
-from physcap_jax.cli_args import positive_int as _positive_int
-from physcap_jax.cli_args import text_table
-
-__all__ = ["DEFAULT_BATCHES", "add_arguments", "bench_render", "format_table", "run_from_args"]
+__all__ = ["DEFAULT_BATCHES", "HEIGHT", "WIDTH", "bench_render"]
 
 DEFAULT_BATCHES = (1, 64, 1024)
 WIDTH, HEIGHT = 160, 90
@@ -59,7 +52,8 @@ def bench_render(batches=DEFAULT_BATCHES, views: int = 1, seed: int = 0,
 
     from physcap_jax.bench.sim import peak_rss_mb
     from physcap_jax.body.models import get_body_model
-    from physcap_jax.vision.camera import Camera, stack_cameras
+    from physcap_jax.io.camera import Camera
+    from physcap_jax.vision.camera import stack_cameras
     from physcap_jax.vision.raster import Rasterizer, naive_ray_capsules, random_poses
 
     body = get_body_model("vondrak18")
@@ -103,44 +97,4 @@ def bench_render(batches=DEFAULT_BATCHES, views: int = 1, seed: int = 0,
     return rows
 
 
-def format_table(rows: list[dict]) -> str:
-    """A readable table of the rows."""
-    head = ("name", "batch", "poses/s", "compile s", "RSS MB", "ratio")
-    lines = [(r["name"], str(r["batch"]), f"{r['per_s']:.0f}", f"{r['compile_s']:.1f}",
-              f"{r['peak_rss_mb']:.0f}", "-" if r["ratio"] is None else f"{r['ratio']:.2f}")
-             for r in rows]
-    return text_table(head, lines)
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of `physcap bench render` (shared with scripts/bench_render.py)."""
-    parser.add_argument("--json", action="store_true",
-                        help="print the SPEC JSON list of rows on stdout; default: a table")
-    parser.add_argument("--batches", type=_batches_arg, default=list(DEFAULT_BATCHES),
-                        metavar="B1,B2,...", help="comma-separated batch sizes (default: "
-                        f"{','.join(str(b) for b in DEFAULT_BATCHES)})")
-    parser.add_argument("--views", type=_positive_int, default=1, metavar="V",
-                        help="cameras per pose (default: %(default)s)")
-    parser.add_argument("--min-time", type=float, default=1.0, metavar="S",
-                        help="seconds of timed calls per measurement (default: %(default)s)")
-    parser.add_argument("--no-reference", action="store_true",
-                        help="skip the naive reference (reference fields null)")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="seed of the random poses (default: %(default)s)")
-
-
-def run_from_args(args) -> tuple[list[dict], str]:
-    """Runs the bench for parsed arguments, prints the rows; returns them and a summary."""
-    t0 = time.perf_counter()
-    if not (args.min_time > 0):
-        raise ValueError(f"--min-time must be > 0, got {args.min_time}")
-    rows = bench_render(args.batches, args.views, args.seed, args.min_time,
-                        reference=not args.no_reference, progress=sys.stderr)
-    print(json.dumps(rows, indent=1) if args.json else format_table(rows), flush=True)
-    ours = [r for r in rows if r["name"].startswith("raster")]
-    best = max(ours, key=lambda r: r["per_s"])
-    ratio = "" if best["ratio"] is None else f", {best['ratio']:.2f}x the naive reference"
-    summary = (f"bench render: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; best "
-               f"{best['per_s']:.0f} poses/s at batch {best['batch']} "
-               f"({WIDTH}x{HEIGHT}, {args.views} view{ratio})")
-    return rows, summary

@@ -22,7 +22,7 @@ glTF xyzw); times i / fps. The glTF JSON and binary buffer are written here with
 (trimesh writes no animations): float32 accessors with min/max, 4-byte aligned buffer
 views, GLB container version 2.
 
-MP4 (:func:`export_mp4`): the preview renderer (:func:`physcap_jax.viz.preview.render_preview`)
+MP4 (:func:`export_mp4`): the preview renderer (:func:`physcap_jax.app.preview.render_preview`)
 with the default ground, at most 60 frames/s (every k-th frame).
 """
 
@@ -273,8 +273,8 @@ def export_mp4(motion: dict[str, Any], path: str | os.PathLike, source: str = "<
     """
     from tqdm import tqdm
 
-    from physcap_jax.sim.scene import Environment
-    from physcap_jax.viz.preview import geoms_from_model, render_preview
+    from physcap_jax.app.preview import geoms_from_model, render_preview
+    from physcap_jax.io.scene import Environment
 
     body = motion_body(motion, source)
     fps = float(motion["fps"])

@@ -33,6 +33,7 @@ import math
 import os
 import time
 from functools import partial
+from importlib import resources
 from pathlib import Path
 
 import equinox as eqx
@@ -40,12 +41,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physcap_jax.sim.scene import Scene
+from physcap_jax.io.scene import Scene
 
-__all__ = ["CHUNK_STEPS", "MAX_PREVIEW_FPS", "simulate_scene"]
+__all__ = ["CHUNK_STEPS", "DEMO_QUICK_DURATION", "MAX_PREVIEW_FPS", "demo_scene_path", "run_demo",
+           "simulate_scene"]
 
 CHUNK_STEPS = 120  # steps per compiled chunk (1 s at the default dt)
 MAX_PREVIEW_FPS = 60.0  # the preview video is subsampled by an integer factor above this
+DEMO_SCENE = "demo.yaml"
+DEMO_QUICK_DURATION = 1.5  # s: the push and the fall onto the stairs, without the settling
 
 
 # --------------------------------------------------------------------------- validation
@@ -149,7 +153,7 @@ def _frame_steps(n_steps: int, dt: float, fps: float) -> np.ndarray:
 def _camera_for(body_pos: np.ndarray, obj_pos: np.ndarray, com: np.ndarray, size):
     """A camera that keeps the whole motion in view, looking across the main direction of
     travel (so a fall or a push reads as motion in the image plane)."""
-    from physcap_jax.viz.preview import default_camera
+    from physcap_jax.app.preview import default_camera
 
     pts = np.concatenate([body_pos.reshape(-1, 3), obj_pos.reshape(-1, 3)])
     pts = pts[np.isfinite(pts).all(-1)]
@@ -175,7 +179,7 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
     """Simulate a scene and write DIR/motion.npz (and DIR/preview.mp4).
 
     Args:
-        scene: A validated scene (:func:`physcap_jax.sim.scene.load_scene`).
+        scene: A validated scene (:func:`physcap_jax.io.scene.load_scene`).
         out_dir: Output directory (created if needed; existing files of the same name
             are replaced atomically).
         fps: Output frame rate, in (0, 1/dt]; None = 1/dt (every simulation step).
@@ -332,7 +336,7 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
 def _render(path, scene, info, arrays, fps, size, progress):
     from tqdm import tqdm
 
-    from physcap_jax.viz.preview import render_preview
+    from physcap_jax.app.preview import render_preview
 
     nchar = arrays["body_pos"].shape[1]
     stride = max(1, int(math.ceil(fps / MAX_PREVIEW_FPS - 1e-6)))
@@ -358,3 +362,31 @@ def _render(path, scene, info, arrays, fps, size, progress):
 
 def _bar_to(bar, done, total):
     bar.update(done - bar.n)
+
+
+# --------------------------------------------------------------------------- demo
+
+
+def demo_scene_path() -> Path:
+    """Path of the bundled demo scene (package data physcap_jax/configs/demo.yaml)."""
+    return Path(str(resources.files("physcap_jax") / "configs" / DEMO_SCENE))
+
+
+def run_demo(out_dir, quick: bool = False, progress: bool = True) -> dict:
+    """Simulates the bundled demo scene into ``out_dir`` (motion.npz, preview.mp4) and
+    writes the scene used as ``out_dir/scene.yaml``; returns :func:`simulate_scene`'s
+    summary. ``quick`` shortens it to :data:`DEMO_QUICK_DURATION` seconds."""
+    import dataclasses
+
+    import yaml
+
+    from physcap_jax.io.atomic import atomic_write_text
+    from physcap_jax.io.scene import load_scene
+
+    scene = load_scene(demo_scene_path())
+    if quick:
+        scene = dataclasses.replace(scene, duration=min(scene.duration, DEMO_QUICK_DURATION))
+    r = simulate_scene(scene, out_dir, fps=None, progress=progress, preview=True)
+    atomic_write_text(Path(out_dir) / "scene.yaml",
+                      yaml.safe_dump(scene.to_dict(), sort_keys=False))
+    return r

@@ -1,6 +1,6 @@
 """`physcap silhouettes` and `physcap render`: the commands that make capture directories.
 
-``register(sub, bench_sub, fmt)`` is called by ``physcap_jax.vision.commands``; heavy
+Registered by :mod:`physcap_jax.cli.main`; heavy
 modules (OpenCV, JAX) are imported inside the handlers so that ``--help`` stays fast.
 """
 
@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import argparse
 
-from physcap_jax.cli_args import nonneg_int as _nonneg_int
-from physcap_jax.cli_args import paragraphs as _paragraphs
-from physcap_jax.cli_args import positive_float as _positive_float
-from physcap_jax.cli_args import positive_int as _positive_int
-from physcap_jax.cli_args import unit_interval as _unit_interval
+from physcap_jax.cli.args import nonneg_int as _nonneg_int
+from physcap_jax.cli.args import paragraphs as _paragraphs
+from physcap_jax.cli.args import positive_float as _positive_float
+from physcap_jax.cli.args import positive_int as _positive_int
+from physcap_jax.cli.args import unit_interval as _unit_interval
 
 __all__ = ["register", "run_render", "run_silhouettes"]
 
@@ -38,8 +38,8 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def register(sub, bench_sub, fmt) -> None:
-    """Adds the `silhouettes` and `render` sub-commands (``bench_sub`` is unused)."""
+def register(sub, fmt) -> None:
+    """Adds the `silhouettes` and `render` sub-commands."""
     s = sub.add_parser(
         "silhouettes", formatter_class=fmt,
         help="background subtraction of videos -> capture directory",
@@ -176,7 +176,7 @@ def run_silhouettes(args) -> str:
 
 def run_render(args) -> str:
     """Handler of `physcap render`; returns the one-line summary."""
-    from physcap_jax.vision.synth import render_to_capture
+    from physcap_jax.app.synth import render_to_capture
 
     r = render_to_capture(args.motion, args.camera, args.out, fps=args.fps,
                           corrupt=args.corrupt, seed=args.seed, write_frames=args.frames,

@@ -1,6 +1,6 @@
 """``physcap retarget CLIP --body vondrak18 --out DIR`` (SPEC.md command table).
 
-Registered by :mod:`physcap_jax.mocap.commands` through ``register(sub, bench_sub, fmt)``.
+Registered by :mod:`physcap_jax.cli.main`.
 Heavy modules (JAX) are imported inside the handler so ``physcap --help`` stays fast.
 """
 
@@ -10,13 +10,13 @@ import sys
 import time
 from pathlib import Path
 
-from physcap_jax.cli_args import paragraphs as _p
-from physcap_jax.cli_args import positive_float as _positive_float
+from physcap_jax.cli.args import paragraphs as _p
+from physcap_jax.cli.args import positive_float as _positive_float
 
 __all__ = ["register", "retarget_command"]
 
 
-def register(sub, bench_sub, fmt) -> None:
+def register(sub, fmt) -> None:
     """Adds ``retarget`` to the ``physcap`` subparsers."""
     r = sub.add_parser(
         "retarget", formatter_class=fmt, help="mocap clip (BVH, ASF/AMC) -> motion.npz of a body",
@@ -79,8 +79,8 @@ def retarget_command(args) -> str:
     import numpy as np
 
     from physcap_jax.io.motion import save_motion
+    from physcap_jax.mocap.load import load_clip
     from physcap_jax.mocap.retarget import resample, retarget_clip
-    from physcap_jax.mocap.skeleton import load_clip
 
     clip_path = Path(args.clip)
     if not clip_path.is_file():

@@ -1,7 +1,5 @@
-"""`physcap` subcommands of the vision package (loaded by physcap_jax/cli.py).
+"""`physcap calibrate`: a camera from 2-D/3-D correspondences, or a Qualisys import.
 
-``register`` adds ``calibrate`` (and ``bench render``) here and then whatever
-``physcap_jax.vision.commands_data`` registers (silhouettes, render), if that module exists.
 Heavy imports (JAX, OpenCV) happen inside the handlers so that ``--help`` stays fast.
 """
 
@@ -9,26 +7,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from physcap_jax.cli_args import paragraphs as _paragraphs
-from physcap_jax.cli_args import positive_float as _positive_float
-from physcap_jax.cli_args import positive_int as _positive_int
+from physcap_jax.cli.args import paragraphs as _paragraphs
+from physcap_jax.cli.args import positive_float as _positive_float
+from physcap_jax.cli.args import positive_int as _positive_int
 
 __all__ = ["register"]
 
 
-def register(sub, bench_sub, fmt) -> None:
-    """Adds the vision subcommands to the `physcap` parser (see physcap_jax/cli.py)."""
-    _register_core(sub, bench_sub, fmt)
-    try:
-        from physcap_jax.vision import commands_data
-    except ModuleNotFoundError as e:
-        if e.name != "physcap_jax.vision.commands_data":
-            raise
-        return
-    commands_data.register(sub, bench_sub, fmt)
-
-
-def _register_core(sub, bench_sub, fmt) -> None:
+def register(sub, fmt) -> None:
+    """Adds the vision subcommands to the `physcap` parser (see physcap_jax/cli/main.py)."""
     c = sub.add_parser(
         "calibrate", formatter_class=fmt,
         help="camera from >= 6 2-D/3-D correspondences -> camera.json",
@@ -68,29 +55,11 @@ def _register_core(sub, bench_sub, fmt) -> None:
                         "is camera.json and there is one camera)")
     c.set_defaults(handler=_calibrate)
 
-    from physcap_jax.vision.bench_render import add_arguments
-
-    b = bench_sub.add_parser(
-        "render", formatter_class=fmt, help="soft silhouette poses per second (160x90)",
-        description=_paragraphs(
-            "Soft silhouette rendering throughput of vondrak18 at 160x90 (thesis 5.6) for "
-            "batches of random poses, with compile time and peak RSS, against a naive "
-            "full-image 3-D ray-vs-capsule soft rasterizer measured in the same run. See "
-            "physcap_jax/vision/bench_render.py for the method."))
-    add_arguments(b)
-    b.set_defaults(handler=_bench_render)
-
-
-def _bench_render(args) -> str:
-    from physcap_jax.vision.bench_render import run_from_args
-
-    return run_from_args(args)[1]
-
 
 def _calibrate(args) -> str:
     import numpy as np
 
-    from physcap_jax.vision.camera import import_qualisys, load_cameras, save_cameras
+    from physcap_jax.io.camera import import_qualisys, load_cameras, save_cameras
 
     out = Path(args.out)
     if args.qualisys is not None:
@@ -126,10 +95,10 @@ def _calibrate(args) -> str:
     elif args.fx is not None:
         K = np.array([[args.fx, 0, (width - 1) / 2], [0, args.fx, (height - 1) / 2], [0, 0, 1]])
     elif "K" in extras:
-        from physcap_jax.vision.camera import _as_matrix, _check_K
+        from physcap_jax.io.camera import as_matrix, check_K
 
-        K = _as_matrix(extras["K"], (3, 3), str(args.points), "K")
-        _check_K(K, str(args.points))
+        K = as_matrix(extras["K"], (3, 3), str(args.points), "K")
+        check_K(K, str(args.points))
     res = calibrate(world, image, width, height, K=K, distortion=args.distortion)
     save_cameras(out, [res.camera])
     return (f"calibrate: {len(world)} points, {res.method}: RMS reprojection error "

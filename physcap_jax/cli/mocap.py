@@ -1,8 +1,6 @@
-"""The mocap commands of ``physcap``: ``export`` and ``evaluate`` (SPEC.md command table),
-plus ``retarget`` from :mod:`physcap_jax.mocap.commands_retarget` when that module exists.
+"""`physcap export` and `physcap evaluate` (docs/formats.md, command table).
 
-Loaded by :mod:`physcap_jax.cli` through ``register(sub, bench_sub, fmt)``. Heavy modules
-are imported inside the handlers so ``physcap --help`` stays fast.
+Heavy modules are imported inside the handlers so ``physcap --help`` stays fast.
 """
 
 from __future__ import annotations
@@ -11,12 +9,12 @@ import json
 import sys
 from pathlib import Path
 
-from physcap_jax.cli_args import paragraphs as _p
+from physcap_jax.cli.args import paragraphs as _p
 
 __all__ = ["register"]
 
 
-def register(sub, bench_sub, fmt) -> None:
+def register(sub, fmt) -> None:
     """Adds ``export`` and ``evaluate`` to the ``physcap`` subparsers."""
     e = sub.add_parser(
         "export", formatter_class=fmt, help="motion.npz -> BVH / glTF (GLB) / mp4",
@@ -74,20 +72,10 @@ def register(sub, bench_sub, fmt) -> None:
     v.add_argument("truth", metavar="TRUTH", help="truth.npz, motion.npz, .bvh or .amc")
     v.set_defaults(handler=_evaluate)
 
-    import importlib
-
-    try:
-        commands_retarget = importlib.import_module("physcap_jax.mocap.commands_retarget")
-    except ModuleNotFoundError as err:
-        if err.name != "physcap_jax.mocap.commands_retarget":
-            raise
-    else:
-        commands_retarget.register(sub, bench_sub, fmt)
-
 
 def _export(args) -> str:
+    from physcap_jax.app.export import export_bvh, export_glb, export_mp4, motion_body
     from physcap_jax.io.motion import load_motion
-    from physcap_jax.mocap.export import export_bvh, export_glb, export_mp4, motion_body
 
     targets = {"bvh": args.bvh, "glb": args.glb, "mp4": args.mp4}
     if args.out is not None:

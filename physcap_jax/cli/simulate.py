@@ -1,0 +1,76 @@
+"""`physcap simulate` and `physcap demo`: scene files to motion.npz and preview.mp4."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from physcap_jax.cli.args import paragraphs as _paragraphs
+from physcap_jax.cli.args import positive_float as _positive_float
+
+__all__ = ["register"]
+
+
+def register(sub, fmt) -> None:
+    """Adds ``simulate`` and ``demo`` to the ``physcap`` subparsers."""
+    s = sub.add_parser(
+        "simulate", formatter_class=fmt, help="run a scene file -> motion.npz, preview.mp4",
+        description=_paragraphs("Run a scene (body, environment, free objects, controller, "
+                                "pushes) and write DIR/motion.npz and DIR/preview.mp4."),
+        epilog=_paragraphs(
+            "SCENE.yaml: the scene format of docs/formats.md (every key has a default; "
+            "unknown keys are an error), plus controller.passive_after: seconds after which "
+            "the motors switch off (default null: never).",
+            "motion.npz keys: fps, body_model, joints (T,15,3), q (T,ndof), body_pos (T,B,3), "
+            "body_quat (T,B,4 wxyz), contact (T,B), com (T,3), grf (T,3), torque (T,nang), "
+            "objects_pos (T,N,3), objects_quat (T,N,4), time (T,); frame i at t = i/fps.",
+            "preview.mp4: an OpenCV rendering (mp4v), at most 60 frames/s."))
+    s.add_argument("scene", metavar="SCENE.yaml", help="scene file (YAML)")
+    s.add_argument("--out", metavar="DIR", default=None,
+                   help="output directory, created if needed (default: runs/<scene name>)")
+    s.add_argument("--fps", type=_positive_float, default=None, metavar="F",
+                   help="frame rate of motion.npz, at most 1/dt (default: 1/dt, every step)")
+    s.add_argument("--no-preview", action="store_true", help="do not render preview.mp4")
+    s.add_argument("--no-progress", action="store_true", help="no progress bars")
+    s.set_defaults(handler=_simulate)
+
+    d = sub.add_parser(
+        "demo", formatter_class=fmt, help="the bundled demo: push, passive fall onto stairs",
+        description=_paragraphs(
+            "Simulate the bundled scene configs/demo.yaml: the 18-part body stands with hold "
+            "motors, is pushed at the thorax from the side, its motors switch off and it falls "
+            "passively onto stairs beside it. Writes DIR/motion.npz, DIR/preview.mp4 and "
+            "DIR/scene.yaml (the scene used)."))
+    d.add_argument("--out", metavar="DIR", default="runs/demo",
+                   help="output directory (default: %(default)s)")
+    d.add_argument("--quick", action="store_true",
+                   help="only the push and the fall, without the settling (default: the "
+                        "whole 3 s scene)")
+    d.add_argument("--no-progress", action="store_true", help="no progress bars")
+    d.set_defaults(handler=_demo)
+
+
+def _summary(r: dict, what: str) -> str:
+    files = "motion.npz" + (", preview.mp4" if r["preview"] else "")
+    return (f"{what}: {r['frames']} frames ({r['duration_s']:.2f} s at {r['fps']:g} fps) of "
+            f"{r['body_model']} -> {r['out_dir']}/{{{files}}}; {r['steps']} steps at "
+            f"{r['steps_per_s']:.0f} steps/s (+{r['compile_s']:.1f} s compile), max "
+            f"penetration {1000 * r['max_penetration_m']:.1f} mm")
+
+
+def _simulate(args) -> str:
+    from physcap_jax.app.simulate import simulate_scene
+    from physcap_jax.io.scene import load_scene
+
+    if not Path(args.scene).is_file():
+        raise FileNotFoundError(f"{args.scene}: scene file not found")
+    scene = load_scene(args.scene)
+    out = args.out if args.out is not None else str(Path("runs") / Path(args.scene).stem)
+    r = simulate_scene(scene, out, fps=args.fps, progress=not args.no_progress,
+                       preview=not args.no_preview)
+    return _summary(r, "simulate")
+
+
+def _demo(args) -> str:
+    from physcap_jax.app.simulate import run_demo
+
+    return _summary(run_demo(args.out, quick=args.quick, progress=not args.no_progress), "demo")
