@@ -1,4 +1,4 @@
-# Bundled demo scene of `physcap demo` (also at configs/demo.yaml).
+# Bundled demo scene of `physcap demo` (package data; configs/ holds other examples).
 #
 # The 18-part body stands on the ground with hold motors (they keep the initial joint
 # angles), is pushed from its right side at the thorax, then its motors switch off
