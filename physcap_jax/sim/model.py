@@ -1,15 +1,21 @@
 """Simulator containers and the host-side builder.
 
-Static vs traced (DESIGN.md): everything in `Topology` is static (Python ints/tuples, part
-of the compiled program: body count, joint types, row layout, sweep count); every
-`jax.Array` field of `Model`, `State` and `Control` is traced, so masses, inertias,
-friction, restitution, limits, gains, targets, pushes, gravity and dt can differ between
-vmapped worlds without recompiling.
+Static vs traced (docs/design.md, "Static and traced"): everything in `Topology` is static
+(Python ints/tuples, part of the compiled program: body count, joint types, row layout,
+sweep count); every `jax.Array` field of `Model`, `State` and `Control` is traced, so
+masses, inertias, friction, restitution, limits, gains, targets, pushes, gravity and dt can
+differ between vmapped worlds without recompiling.
+
+`build_model` turns a body model, an environment, free objects, pushes and extra joints
+into a `Model`: bodies and geoms, contact candidates (thesis 3.4.1), joints (3.3.2) with
+their limit (3.5.2) and motor (3.6.1) DOFs, the flat row layout and its colouring for the
+solver (`sim.solver`, thesis 3.2.2.7).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import equinox as eqx
@@ -22,6 +28,28 @@ from physcap_jax.body.models import BOX, CAPSULE, JOINT_DOFS, SPHERE, BodyModel
 from physcap_jax.math.rotations import quat_to_mat, rpy_to_mat
 from physcap_jax.sim.angles import dof_axes_world, euler_angles, relative_rotations
 
+__all__ = [
+    "JOINT_ROWS",
+    "SELF_MIN_GAP",
+    "Control",
+    "HostInfo",
+    "JointSpec",
+    "Model",
+    "SolverOptions",
+    "State",
+    "Topology",
+    "build_model",
+    "dof_axes",
+    "hold_control",
+    "initial_state",
+    "joint_angles",
+    "passive_control",
+    "replace",
+    "stand_on_ground",
+]
+
+# articulation rows per joint type: 3 point rows (thesis eq. 3.107), plus 1 for a saddle
+# (eqs. 3.117-3.118) and 2 for a hinge (eqs. 3.121-3.127)
 JOINT_ROWS = {"ball": 3, "saddle": 4, "hinge": 5}
 
 
@@ -47,11 +75,8 @@ class Topology:
     # self-collision: capsule pairs of non-adjacent character parts, one contact each
     self_pairs: tuple
     nplane: int
-    nbox: int
     # row layout
     nrows: int
-    row_bx: tuple  # first body of each flat row (index nbody = static world)
-    row_by: tuple
     row_friction_of: tuple  # flat index of the normal row bounding a friction row, or -1
     row_warm: tuple  # 1 where warm starting applies (not friction rows)
     colours: tuple  # per colour: (bx tuple, by tuple, idx rows (n_c, m_c) nested tuples,
@@ -66,6 +91,7 @@ class Topology:
 
     @property
     def njnt(self) -> int:
+        """Joints (character joints, then extra articulation-only joints)."""
         return len(self.jnt_child)
 
     @property
@@ -94,23 +120,18 @@ class Topology:
         return sum(g[1] for g in self.cp_groups)
 
     @property
-    def joint_row_start(self) -> int:
-        return 0
-
-    @property
     def njrows(self) -> int:
+        """Articulation rows (the first rows of the flat layout, joint by joint)."""
         return sum(JOINT_ROWS[t] for t in self.jnt_type)
 
     @property
-    def limit_row_start(self) -> int:
-        return self.njrows
-
-    @property
     def motor_row_start(self) -> int:
+        """First motor row (after the articulation rows and one limit row per DOF)."""
         return self.njrows + self.nang
 
     @property
     def contact_row_start(self) -> int:
+        """First contact row (after one motor row per DOF)."""
         return self.njrows + 2 * self.nang
 
 
@@ -224,19 +245,21 @@ class SolverOptions:
     velocities that move the bodies but are not kept (Bullet's split impulse, Box2D's
     relax pass), so stabilisation adds no energy; False (the default) gives Baumgarte
     stabilisation (thesis eq. 3.103) in the real velocities. Measured: split impulse
-    holds joint limits worse in a 5 s humanoid drop (README), so it is off by default.
+    holds joint limits worse in a 5 s humanoid drop (docs/design.md, "Stabilisation and
+    softness"), so it is off by default.
     momentum: heavy-ball acceleration of the sweeps (each sweep starts from
     x_k + momentum (x_k - x_{k-1}), except the last sweep, which is plain); 0 = plain
-    PGS. Measured on batches of humanoid drops
-    (README, scripts/drop_report.py): 0.8 at 20 sweeps holds limits and contacts about as
-    well as 80 plain sweeps.
+    PGS. Measured on batches of humanoid drops (docs/design.md, "Solver: projected
+    Gauss-Seidel"; scripts/drop_report.py): 0.8 at 20 sweeps holds limits and contacts
+    about as well as 80 plain sweeps.
     warmstart_grad: False (the default): automatic differentiation treats the previous
     step's impulses, which start this step's solve, as constants (`jax.lax.stop_gradient`;
     the simulation itself is unchanged). The 16 sweeps do not converge, so the exact
     derivative of the computed solve runs back through every earlier step's impulses, and
     through a standing humanoid's contacts that chain grows without bound (40 steps:
     gradients 1e3-1e5 against central differences of 1). Detached, gradients stay of the
-    size of the differences with the right signs over 1 s (README, "Gradients"). True: the
+    size of the differences with the right signs over 1 s (docs/design.md, "Gradients
+    through rollouts"; docs/accuracy.md, "Gradients"). True: the
     exact derivative, the better choice over a few steps (10 steps: equal to the
     differences).
     """
@@ -253,7 +276,7 @@ class SolverOptions:
     joint_erp: float = 0.5
     joint_cfm: float = 1e-6
     limit_erp: float = 0.5
-    contact_erp: float = 0.2  # standing: deepest corner 1.1 mm (0.3: 1.8-2.0 mm; README)
+    contact_erp: float = 0.2  # standing: deepest corner 1.1 mm (0.3: 1.8-2.0 mm; docs/design.md)
     contact_cfm: float = 1e-6
     limit_projection: float = 0.2
     sweep_unroll: int = 1  # sweeps per iteration of the compiled loop (static; speed only)
@@ -376,8 +399,9 @@ def _self_pairs(body, kin):
 
 
 def _colour_blocks(blocks, nbody):
-    """Greedy colouring: blocks (list of (bx, by, rows)) so no two in a colour share a
-    dynamic body. Joint blocks first (a tree needs few colours), then contact blocks."""
+    """Greedy colouring: blocks (list of (bx, by, rows, kind)) so no two in a colour share a
+    dynamic body and all blocks of a colour are of one kind (`sim.solver` runs the blocks
+    of a colour at once)."""
     colours = []
     for blk in blocks:
         bodies = {b for b in blk[:2] if b < nbody}
@@ -389,6 +413,319 @@ def _colour_blocks(blocks, nbody):
         else:
             colours.append({"bodies": set(bodies), "blocks": [blk], "kind": blk[3]})
     return colours
+
+
+@dataclass
+class _Bodies:
+    """Host lists of the dynamic bodies (character parts, then free objects) and their
+    geoms (render/IO convention)."""
+
+    nchar: int = 0
+    mass: list = dataclasses.field(default_factory=list)
+    inertia: list = dataclasses.field(default_factory=list)
+    name: list = dataclasses.field(default_factory=list)
+    g_type: list = dataclasses.field(default_factory=list)
+    g_size: list = dataclasses.field(default_factory=list)
+    g_body: list = dataclasses.field(default_factory=list)
+    g_pos: list = dataclasses.field(default_factory=list)
+    g_quat: list = dataclasses.field(default_factory=list)
+
+    @property
+    def nbody(self) -> int:
+        return len(self.mass)
+
+    def add_geom(self, gtype, size, body, pos, quat):
+        self.g_type.append(gtype)
+        self.g_size.append(size)
+        self.g_body.append(body)
+        self.g_pos.append(pos)
+        self.g_quat.append(quat)
+
+    def geom_arrays(self) -> dict:
+        """The geoms as arrays (`HostInfo.geoms`)."""
+        return {"type": np.array(self.g_type, int),
+                "size": np.array(self.g_size, float).reshape(-1, 3),
+                "body": np.array(self.g_body, int),
+                "pos": np.array(self.g_pos, float).reshape(-1, 3),
+                "quat": np.array(self.g_quat, float).reshape(-1, 4)}
+
+
+def _collect_bodies(body, objects) -> _Bodies:
+    """Masses, principal inertias, names and geoms of the character parts, then of the
+    free objects (validated: positive masses, inertias and sizes)."""
+    out = _Bodies()
+    if body is not None:
+        for i, p in enumerate(body.parts):
+            if p.mass <= 0 or min(p.inertia) <= 0:
+                raise ValueError(f"{body.name}: part {p.name}: mass and inertia must be positive")
+            out.mass.append(p.mass)
+            out.inertia.append(p.inertia)
+            out.name.append(p.name)
+            for g in p.geoms:
+                if min(g.size[:1]) <= 0:
+                    raise ValueError(f"{body.name}: part {p.name}: geom size must be positive")
+                out.add_geom(g.type, g.size, i, g.pos, g.quat)
+    out.nchar = len(out.mass)
+    for k, obj in enumerate(objects):
+        shape, size, inertia = _object_geom(obj)
+        if obj.mass <= 0:
+            raise ValueError(f"objects[{k}].mass: must be positive")
+        out.mass.append(obj.mass)
+        out.inertia.append(inertia)
+        out.name.append(f"object{k}")
+        out.add_geom(shape, size, out.nchar + k, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+    if out.nbody == 0:
+        raise ValueError("a world needs at least one body (a body model or an object)")
+    return out
+
+
+@dataclass
+class _Candidates:
+    """Host lists of the contact candidates (thesis 3.4.1, docs/physics_collision.md)."""
+
+    body: list = dataclasses.field(default_factory=list)
+    local: list = dataclasses.field(default_factory=list)
+    radius: list = dataclasses.field(default_factory=list)
+    friction: list = dataclasses.field(default_factory=list)
+    restitution: list = dataclasses.field(default_factory=list)
+    groups: list = dataclasses.field(default_factory=list)  # `Topology.cp_groups`
+    slide: list = dataclasses.field(default_factory=list)  # `Model.cp_slide`
+    seg: list = dataclasses.field(default_factory=list)  # `Model.cp_seg`
+
+    def slot_body(self) -> list:
+        """Body of every contact slot (`Topology.slot_body`)."""
+        return [self.body[g[0][0]] for g in self.groups for _ in range(g[1])]
+
+
+def _contact_candidates(bodies: _Bodies, objects, body_friction, box_contacts) -> _Candidates:
+    """Candidate points of every geom with their friction and restitution; per geom the
+    group of its candidates and how many of them get contact slots (a box: its
+    `box_contacts` deepest corners; every other geom: all)."""
+    obj_fric = [getattr(o, "friction", 1.0) for o in objects]
+    obj_rest = [getattr(o, "restitution", 0.0) for o in objects]
+    if not 1 <= int(box_contacts) <= 8:
+        raise ValueError(f"options.box_contacts must be in 1..8, got {box_contacts}")
+    nchar = bodies.nchar
+    out = _Candidates()
+    for gi, gtype in enumerate(bodies.g_type):
+        pts, radii, segs = _geom_points(gtype, bodies.g_size[gi], bodies.g_pos[gi],
+                                        bodies.g_quat[gi])
+        b = bodies.g_body[gi]
+        fr = body_friction if b < nchar else obj_fric[b - nchar]
+        re = 0.0 if b < nchar else obj_rest[b - nchar]
+        keep = min(int(box_contacts), len(pts)) if gtype == BOX else len(pts)
+        out.groups.append((tuple(range(len(out.body), len(out.body) + len(pts))), keep))
+        for p, r, sg in zip(pts, radii, segs):
+            if sg is not None:
+                out.slide.append(len(out.body))
+                out.seg.append(sg)
+            out.body.append(b)
+            out.local.append(p)
+            out.radius.append(r)
+            out.friction.append(fr)
+            out.restitution.append(re)
+    return out
+
+
+@dataclass
+class _Joints:
+    """Host lists of the joints (`Topology.jnt_*`, `Model.jnt_*`, `Model.dof_limits`)."""
+
+    parent: list = dataclasses.field(default_factory=list)
+    child: list = dataclasses.field(default_factory=list)
+    type: list = dataclasses.field(default_factory=list)
+    order: list = dataclasses.field(default_factory=list)
+    dof_start: list = dataclasses.field(default_factory=list)
+    ndof: list = dataclasses.field(default_factory=list)
+    anchor_p: list = dataclasses.field(default_factory=list)
+    anchor_c: list = dataclasses.field(default_factory=list)
+    axis_p: list = dataclasses.field(default_factory=list)
+    axis_c: list = dataclasses.field(default_factory=list)
+    limits: list = dataclasses.field(default_factory=list)
+    nang: int = 0
+
+    def add(self, parent, child, jtype, order, ndof, anchor_p, anchor_c, axis_p, axis_c):
+        self.parent.append(parent)
+        self.child.append(child)
+        self.type.append(jtype)
+        self.order.append(order)
+        self.dof_start.append(self.nang)
+        self.ndof.append(ndof)
+        self.nang += ndof
+        self.anchor_p.append(anchor_p)
+        self.anchor_c.append(anchor_c)
+        self.axis_p.append(axis_p)
+        self.axis_c.append(axis_c)
+
+
+def _character_joints(body, kin, nchar) -> _Joints:
+    """One joint per non-root character part, with limit and motor rows on its angular
+    DOFs; saddle axes (thesis eqs. 3.117-3.118) and hinge axes (eqs. 3.121-3.127) are the
+    first Euler axes of the joint's order (part frames are world-aligned at rest)."""
+    out = _Joints()
+    if body is None:
+        return out
+    e = np.eye(3)
+    for i in range(1, nchar):
+        p = body.parts[i]
+        if p.joint == "saddle":
+            ax_p, ax_c = e["xyz".index(p.order[0])], e["xyz".index(p.order[1])]
+        elif p.joint == "hinge":
+            ax_p = ax_c = e["xyz".index(p.order[0])]
+        else:
+            ax_p, ax_c = np.zeros(3), np.zeros(3)
+        out.add(p.parent, i, p.joint, p.order, JOINT_DOFS[p.joint], kin.anchor_parent[i],
+                kin.anchor_child[i], ax_p, ax_c)
+        out.limits += list(p.limits)
+    return out
+
+
+def _add_extra_joints(out: _Joints, joints, objects, nchar, nbody):
+    """Append the articulation-only `JointSpec`s (no limit or motor rows): anchors and
+    axes from world to the body frames of the objects' initial poses."""
+    for k, js in enumerate(joints):
+        if js.type not in JOINT_ROWS:
+            raise ValueError(f"joints[{k}].type: unknown joint type {js.type!r}")
+        if not (0 <= js.child < nbody) or not (-1 <= js.parent < nbody):
+            raise ValueError(f"joints[{k}]: body index out of range")
+        frames = []
+        for b in (js.child, js.parent):
+            if b < 0:
+                frames.append((np.zeros(3), np.eye(3)))
+            elif b < nchar:
+                raise ValueError(f"joints[{k}]: extra joints connect free objects only")
+            else:
+                o = objects[b - nchar]
+                qq = np.asarray(o.quat, float)
+                rot = np.asarray(quat_to_mat(jnp.asarray(qq / np.linalg.norm(qq))), float)
+                frames.append((np.asarray(o.pos, float), rot))
+        (xc, rc), (xp, rp) = frames
+        anchor = np.asarray(js.anchor, float)
+        a1 = np.asarray(js.axis, float) / np.linalg.norm(js.axis)
+        a2 = np.asarray(js.axis2, float) / np.linalg.norm(js.axis2)
+        out.add(nbody if js.parent < 0 else js.parent, js.child, js.type, "", 0,
+                rp.T @ (anchor - xp), rc.T @ (anchor - xc), rp.T @ a1,
+                rc.T @ (a1 if js.type == "hinge" else a2))
+
+
+def _environment(environment):
+    """Half-spaces (normal, offset, friction, restitution) and static boxes of the
+    environment; None: the ground plane z = 0."""
+    planes, boxes = [], []
+    if environment is None:
+        planes.append(((0.0, 0.0, 1.0), 0.0, 1.0, 0.0))
+        return planes, boxes
+    gnd = environment.ground
+    if gnd is not None:
+        n = np.asarray(gnd.normal, float)
+        planes.append((tuple(n / np.linalg.norm(n)), float(gnd.offset), float(gnd.friction),
+                       float(gnd.restitution)))
+    boxes.extend(environment.boxes)
+    return planes, boxes
+
+
+def _row_layout(jnt: _Joints, slot_body, pairs, world):
+    """The flat row order and the blocks of rows that act on the same two bodies.
+
+    Flat order: the articulation rows of every joint, then one limit row per angular DOF,
+    one motor row per angular DOF, three rows per contact slot (normal, two friction rows
+    bounded by it: thesis 3.4.4), three per self-collision pair. Returns (nrows,
+    friction_of (flat index of the normal row bounding each friction row, or -1), warm
+    (1 where warm starting applies: not friction rows), blocks (bx, by, rows, kind)).
+    """
+    friction_of, warm = [], []
+
+    def joint_row_ranges(counts):
+        """Append `counts[j]` rows for joint j; their flat index ranges."""
+        out = []
+        for n in counts:
+            r = len(friction_of)
+            out.append(list(range(r, r + n)))
+            friction_of.extend([-1] * n)
+            warm.extend([1] * n)
+        return out
+
+    def contact_rows():
+        """Append one contact's normal and friction rows; their flat indices."""
+        r = len(friction_of)
+        friction_of.extend([-1, r, r])
+        warm.extend([1, 0, 0])
+        return [r, r + 1, r + 2]
+
+    jrows = joint_row_ranges([JOINT_ROWS[t] for t in jnt.type])
+    lim_rows = joint_row_ranges(jnt.ndof)
+    mot_rows = joint_row_ranges(jnt.ndof)
+    # Gauss-Seidel order inside a joint block: motors, joint rows, then the limits (the rows
+    # solved last in a sweep hold best)
+    blocks = [(c, p, mot_rows[j] + jrows[j] + lim_rows[j], "joint")
+              for j, (c, p) in enumerate(zip(jnt.child, jnt.parent))]
+    per_body = {}
+    for b in slot_body:
+        per_body.setdefault(b, []).extend(contact_rows())
+    blocks += [(b, world, rows, "contact") for b, rows in sorted(per_body.items())]
+    blocks += [(a, b, contact_rows(), "self") for a, b in pairs]  # two dynamic bodies
+    return len(friction_of), friction_of, warm, blocks
+
+
+def _colour_layout(blocks, nbody, nrows, friction_of) -> tuple:
+    """`Topology.colours`: per colour the blocks' bodies, their rows padded to the
+    colour's longest block (padding index nrows), and the position inside its block of
+    the normal row bounding each friction row (-1 elsewhere)."""
+    # contacts first, joints last: the rows solved last in a sweep hold best, and a broken
+    # joint or limit is worse than a contact that is a little soft
+    order = {"contact": 0, "self": 1, "joint": 2}
+    colours = []
+    for col in sorted(_colour_blocks(blocks, nbody), key=lambda c: order[c["kind"]]):
+        blks = col["blocks"]
+        m = max(len(b[2]) for b in blks)
+        idx, floc = [], []
+        for b in blks:
+            rows = list(b[2]) + [nrows] * (m - len(b[2]))
+            idx.append(tuple(rows))
+            pos = {rr: k for k, rr in enumerate(b[2])}
+            floc.append(tuple(pos[friction_of[rr]] if rr < nrows and friction_of[rr] >= 0
+                              else -1 for rr in rows))
+        colours.append((tuple(b[0] for b in blks), tuple(b[1] for b in blks), tuple(idx),
+                        tuple(floc)))
+    return tuple(colours)
+
+
+def _array(x, dtype, shape=None):
+    a = jnp.asarray(np.asarray(x, float), dtype)
+    return a.reshape(shape) if shape is not None else a
+
+
+def _push_onehot(body, pushes, nbody):
+    """(npush, nbody): the body each push acts on (a part name, or a body index without a
+    body model)."""
+    onehot = np.zeros((len(pushes), nbody))
+    for k, pu in enumerate(pushes):
+        bi = body.part_index(pu.body) if body is not None else int(pu.body)
+        onehot[k, bi] = 1.0
+    return onehot
+
+
+def _environment_arrays(planes, boxes, dtype) -> dict:
+    """`Model` fields of the half-spaces and static boxes."""
+    box_rot = [np.asarray(rpy_to_mat(jnp.asarray(b.rpy, dtype)), float) for b in boxes]
+    npl, nbx = len(planes), len(boxes)
+    return dict(
+        plane_normal=_array([p[0] for p in planes], dtype, (npl, 3)),
+        plane_offset=_array([p[1] for p in planes], dtype),
+        plane_friction=_array([p[2] for p in planes], dtype),
+        plane_restitution=_array([p[3] for p in planes], dtype),
+        box_center=_array([b.center for b in boxes], dtype, (nbx, 3)),
+        box_rot=_array(box_rot, dtype, (nbx, 3, 3)),
+        box_half=_array([0.5 * np.asarray(b.size, float) for b in boxes], dtype, (nbx, 3)),
+        box_friction=_array([getattr(b, "friction", 1.0) for b in boxes], dtype),
+        box_restitution=_array([getattr(b, "restitution", 0.0) for b in boxes], dtype))
+
+
+def _option_arrays(options: SolverOptions, dtype) -> dict:
+    """`Model` fields of the traced solver settings."""
+    names = ("joint_erp", "joint_cfm", "limit_erp", "contact_erp", "contact_cfm", "omega",
+             "momentum", "warm_factor", "limit_projection")
+    return {k: _array(getattr(options, k), dtype) for k in names}
 
 
 def build_model(
@@ -413,269 +750,64 @@ def build_model(
         objects: free rigid bodies (shape, size, mass, friction, restitution, ...).
         pushes: objects with body (part name), force (3), start, duration, point (3).
         dt: step (s), > 0.
+        gravity: (3,) world gravity (m/s^2).
+        options: solver settings (static and traced, see `SolverOptions`).
+        dtype: floating-point type of the traced arrays.
+        body_friction: friction coefficient of the character's geoms.
         joints: extra `JointSpec`s between free objects or an object and the world.
+
+    Returns:
+        (Model, HostInfo).
     """
     if not (dt > 0 and np.isfinite(dt)):
         raise ValueError(f"dt must be positive and finite, got {dt}")
     kin = Kinematics(body) if body is not None else None
-    masses, inertias, names = [], [], []
-    g_type, g_size, g_body, g_pos, g_quat = [], [], [], [], []
-    cp_body, cp_local, cp_radius, cp_fric, cp_rest = [], [], [], [], []
-    if body is not None:
-        for i, p in enumerate(body.parts):
-            if p.mass <= 0 or min(p.inertia) <= 0:
-                raise ValueError(f"{body.name}: part {p.name}: mass and inertia must be positive")
-            masses.append(p.mass)
-            inertias.append(p.inertia)
-            names.append(p.name)
-            for g in p.geoms:
-                if min(g.size[:1]) <= 0:
-                    raise ValueError(f"{body.name}: part {p.name}: geom size must be positive")
-                g_type.append(g.type)
-                g_size.append(g.size)
-                g_body.append(i)
-                g_pos.append(g.pos)
-                g_quat.append(g.quat)
-    nchar = len(masses)
-    for k, obj in enumerate(objects):
-        shape, size, inertia = _object_geom(obj)
-        if obj.mass <= 0:
-            raise ValueError(f"objects[{k}].mass: must be positive")
-        masses.append(obj.mass)
-        inertias.append(inertia)
-        names.append(f"object{k}")
-        g_type.append(shape)
-        g_size.append(size)
-        g_body.append(nchar + k)
-        g_pos.append((0.0, 0.0, 0.0))
-        g_quat.append((1.0, 0.0, 0.0, 0.0))
-    nbody = len(masses)
-    if nbody == 0:
-        raise ValueError("a world needs at least one body (a body model or an object)")
-    obj_fric = [getattr(o, "friction", 1.0) for o in objects]
-    obj_rest = [getattr(o, "restitution", 0.0) for o in objects]
-    if not 1 <= int(options.box_contacts) <= 8:
-        raise ValueError(f"options.box_contacts must be in 1..8, got {options.box_contacts}")
-    cp_groups, cp_slide, cp_seg = [], [], []
-    for gi in range(len(g_type)):
-        pts, radii, segs = _geom_points(g_type[gi], g_size[gi], g_pos[gi], g_quat[gi])
-        b = g_body[gi]
-        fr = body_friction if b < nchar else obj_fric[b - nchar]
-        re = 0.0 if b < nchar else obj_rest[b - nchar]
-        keep = min(int(options.box_contacts), len(pts)) if g_type[gi] == BOX else len(pts)
-        cp_groups.append((tuple(range(len(cp_body), len(cp_body) + len(pts))), keep))
-        for p, r, sg in zip(pts, radii, segs):
-            if sg is not None:
-                cp_slide.append(len(cp_body))
-                cp_seg.append(sg)
-            cp_body.append(b)
-            cp_local.append(p)
-            cp_radius.append(r)
-            cp_fric.append(fr)
-            cp_rest.append(re)
-
-    # joints of the character
-    jp, jc, jt, jo, jds, jnd = [], [], [], [], [], []
-    anc_p, anc_c, ax_p, ax_c = [], [], [], []
-    limits = []
-    nang = 0
-    if body is not None:
-        for i in range(1, nchar):
-            p = body.parts[i]
-            jp.append(p.parent)
-            jc.append(i)
-            jt.append(p.joint)
-            jo.append(p.order)
-            jds.append(nang)
-            jnd.append(JOINT_DOFS[p.joint])
-            nang += JOINT_DOFS[p.joint]
-            anc_p.append(kin.anchor_parent[i])
-            anc_c.append(kin.anchor_child[i])
-            e = np.eye(3)
-            if p.joint == "saddle":
-                ax_p.append(e["xyz".index(p.order[0])])
-                ax_c.append(e["xyz".index(p.order[1])])
-            elif p.joint == "hinge":
-                ax_p.append(e["xyz".index(p.order[0])])
-                ax_c.append(e["xyz".index(p.order[0])])
-            else:
-                ax_p.append(np.zeros(3))
-                ax_c.append(np.zeros(3))
-            limits += list(p.limits)
-    for k, js in enumerate(joints):
-        if js.type not in JOINT_ROWS:
-            raise ValueError(f"joints[{k}].type: unknown joint type {js.type!r}")
-        if not (0 <= js.child < nbody) or not (-1 <= js.parent < nbody):
-            raise ValueError(f"joints[{k}]: body index out of range")
-        frames = []
-        for b in (js.child, js.parent):
-            if b < 0:
-                frames.append((np.zeros(3), np.eye(3)))
-            elif b < nchar:
-                raise ValueError(f"joints[{k}]: extra joints connect free objects only")
-            else:
-                o = objects[b - nchar]
-                qq = np.asarray(o.quat, float)
-                rot = np.asarray(quat_to_mat(jnp.asarray(qq / np.linalg.norm(qq))), float)
-                frames.append((np.asarray(o.pos, float), rot))
-        (xc, rc), (xp, rp) = frames
-        anchor = np.asarray(js.anchor, float)
-        jc.append(js.child)
-        jp.append(nbody if js.parent < 0 else js.parent)
-        jt.append(js.type)
-        jo.append("")
-        jds.append(nang)
-        jnd.append(0)
-        anc_c.append(rc.T @ (anchor - xc))
-        anc_p.append(rp.T @ (anchor - xp))
-        a1 = np.asarray(js.axis, float) / np.linalg.norm(js.axis)
-        a2 = np.asarray(js.axis2, float) / np.linalg.norm(js.axis2)
-        if js.type == "hinge":
-            ax_p.append(rp.T @ a1)
-            ax_c.append(rc.T @ a1)
-        else:
-            ax_p.append(rp.T @ a1)
-            ax_c.append(rc.T @ a2)
-
-    # environment
-    planes, boxes = [], []
-    if environment is None:
-        planes.append(((0.0, 0.0, 1.0), 0.0, 1.0, 0.0))
-    else:
-        gnd = environment.ground
-        if gnd is not None:
-            n = np.asarray(gnd.normal, float)
-            planes.append((tuple(n / np.linalg.norm(n)), float(gnd.offset), float(gnd.friction),
-                           float(gnd.restitution)))
-        for b in environment.boxes:
-            boxes.append(b)
-
-    # rows and blocks
-    world = nbody
-    row_bx, row_by, row_fr, row_warm = [], [], [], []
-    blocks = []
-    r = 0
-
-    def joint_row_ranges(counts):
-        """Append `counts[j]` rows on joint j's bodies; their flat index ranges."""
-        nonlocal r
-        out = []
-        for j, n in enumerate(counts):
-            out.append(list(range(r, r + n)))
-            row_bx.extend([jc[j]] * n)
-            row_by.extend([jp[j]] * n)
-            row_fr.extend([-1] * n)
-            row_warm.extend([1] * n)
-            r += n
-        return out
-
-    jrows = joint_row_ranges([JOINT_ROWS[t] for t in jt])
-    lim_rows = joint_row_ranges(jnd)
-    mot_rows = joint_row_ranges(jnd)
-    for j in range(len(jc)):
-        # Gauss-Seidel order inside a joint block: motors, joint rows, then the limits (the
-        # rows solved last in a sweep hold best)
-        blocks.append((jc[j], jp[j], mot_rows[j] + jrows[j] + lim_rows[j], "joint"))
-    def contact_rows(bx, by):
-        """Append one contact's rows on (bx, by): the normal, then two friction rows bounded
-        by it (warm started: the normal only); their flat indices."""
-        nonlocal r
-        for q in range(3):
-            row_bx.append(bx)
-            row_by.append(by)
-            row_fr.append(-1 if q == 0 else r)
-            row_warm.append(1 if q == 0 else 0)
-        r += 3
-        return [r - 3, r - 2, r - 1]
-
-    per_body = {}
-    slot_body = [cp_body[g[0][0]] for g in cp_groups for _ in range(g[1])]
-    for b in slot_body:
-        per_body.setdefault(b, []).extend(contact_rows(b, world))
-    for b, rows in sorted(per_body.items()):
-        blocks.append((b, world, rows, "contact"))
+    bodies = _collect_bodies(body, objects)
+    nbody = bodies.nbody
+    cand = _contact_candidates(bodies, objects, body_friction, options.box_contacts)
+    jnt = _character_joints(body, kin, bodies.nchar)
+    _add_extra_joints(jnt, joints, objects, bodies.nchar, nbody)
+    planes, boxes = _environment(environment)
     pairs, pair_seg, pair_rad = (_self_pairs(body, kin) if options.self_collision
                                  and body is not None else ((), [], []))
-    for a, b in pairs:  # normal + two friction rows on two dynamic bodies
-        blocks.append((a, b, contact_rows(a, b), "self"))
-    nrows = r
-    colours = []
-    # contacts first, joints last: the rows solved last in a sweep hold best, and a broken
-    # joint or limit is worse than a contact that is a little soft
-    order = {"contact": 0, "self": 1, "joint": 2}
-    ordered = sorted(_colour_blocks(blocks, nbody), key=lambda c: order[c["kind"]])
-    for col in ordered:
-        blks = col["blocks"]
-        m = max(len(b[2]) for b in blks)
-        idx, floc = [], []
-        for b in blks:
-            rows = list(b[2]) + [nrows] * (m - len(b[2]))
-            idx.append(tuple(rows))
-            pos = {rr: k for k, rr in enumerate(b[2])}
-            floc.append(tuple(pos[row_fr[rr]] if rr < nrows and row_fr[rr] >= 0 else -1
-                              for rr in rows))
-        colours.append((tuple(b[0] for b in blks), tuple(b[1] for b in blks), tuple(idx),
-                        tuple(floc)))
-
+    nrows, friction_of, warm, blocks = _row_layout(jnt, cand.slot_body(), pairs, nbody)
     topo = Topology(
-        nbody=nbody, nchar=nchar, jnt_parent=tuple(jp), jnt_child=tuple(jc), jnt_type=tuple(jt),
-        jnt_order=tuple(jo), jnt_dof_start=tuple(jds), jnt_ndof=tuple(jnd), nang=nang,
-        cp_body=tuple(cp_body), cp_groups=tuple(cp_groups), self_pairs=tuple(pairs),
-        nplane=len(planes), nbox=len(boxes), nrows=nrows, row_bx=tuple(row_bx),
-        row_by=tuple(row_by), row_friction_of=tuple(row_fr), row_warm=tuple(row_warm),
-        colours=tuple(colours), nsweeps=int(options.nsweeps), warmstart=bool(options.warmstart),
-        gyroscopic=bool(options.gyroscopic),
-        split_impulse=bool(options.split_impulse),
+        nbody=nbody, nchar=bodies.nchar, jnt_parent=tuple(jnt.parent),
+        jnt_child=tuple(jnt.child), jnt_type=tuple(jnt.type), jnt_order=tuple(jnt.order),
+        jnt_dof_start=tuple(jnt.dof_start), jnt_ndof=tuple(jnt.ndof), nang=jnt.nang,
+        cp_body=tuple(cand.body), cp_groups=tuple(cand.groups), self_pairs=tuple(pairs),
+        nplane=len(planes), nrows=nrows, row_friction_of=tuple(friction_of),
+        row_warm=tuple(warm), colours=_colour_layout(blocks, nbody, nrows, friction_of),
+        nsweeps=int(options.nsweeps), warmstart=bool(options.warmstart),
+        gyroscopic=bool(options.gyroscopic), split_impulse=bool(options.split_impulse),
         project_limits=bool(options.limit_projection > 0),
-        sweep_unroll=int(options.sweep_unroll),
-        warmstart_grad=bool(options.warmstart_grad))
-
-    def arr(x, shape=None):
-        a = jnp.asarray(np.asarray(x, float), dtype)
-        return a.reshape(shape) if shape is not None else a
-
-    npush = len(pushes)
-    onehot = np.zeros((npush, nbody))
-    for k, pu in enumerate(pushes):
-        bi = body.part_index(pu.body) if body is not None else int(pu.body)
-        onehot[k, bi] = 1.0
-    box_rot = [np.asarray(rpy_to_mat(jnp.asarray(b.rpy, dtype)), float) for b in boxes]
+        sweep_unroll=int(options.sweep_unroll), warmstart_grad=bool(options.warmstart_grad))
+    nj, npair, npush, ncand = len(jnt.child), len(pairs), len(pushes), len(cand.body)
+    arr = functools.partial(_array, dtype=dtype)
     model = Model(
         topo=topo,
-        body_mass=arr(masses), body_inertia=arr(inertias, (nbody, 3)),
+        body_mass=arr(bodies.mass), body_inertia=arr(bodies.inertia, shape=(nbody, 3)),
         gravity=arr(gravity), dt=arr(dt),
-        jnt_anchor_p=arr(anc_p, (len(jc), 3)), jnt_anchor_c=arr(anc_c, (len(jc), 3)),
-        jnt_axis_p=arr(ax_p, (len(jc), 3)), jnt_axis_c=arr(ax_c, (len(jc), 3)),
-        dof_limits=arr(limits, (nang, 2)),
-        self_seg=arr(pair_seg, (len(pairs), 2, 2, 3)), self_radius=arr(pair_rad, (len(pairs), 2)),
-        self_friction=arr([body_friction] * len(pairs)),
-        cp_local=arr(cp_local, (len(cp_body), 3)), cp_radius=arr(cp_radius),
-        cp_friction=arr(cp_fric), cp_restitution=arr(cp_rest),
-        cp_slide=tuple(cp_slide), cp_seg=arr(cp_seg, (len(cp_slide), 2, 3)),
-        plane_normal=arr([p[0] for p in planes], (len(planes), 3)),
-        plane_offset=arr([p[1] for p in planes]), plane_friction=arr([p[2] for p in planes]),
-        plane_restitution=arr([p[3] for p in planes]),
-        box_center=arr([b.center for b in boxes], (len(boxes), 3)),
-        box_rot=arr(box_rot, (len(boxes), 3, 3)),
-        box_half=arr([0.5 * np.asarray(b.size, float) for b in boxes], (len(boxes), 3)),
-        box_friction=arr([getattr(b, "friction", 1.0) for b in boxes]),
-        box_restitution=arr([getattr(b, "restitution", 0.0) for b in boxes]),
-        push_onehot=arr(onehot, (npush, nbody)),
-        push_force=arr([p.force for p in pushes], (npush, 3)),
-        push_point=arr([getattr(p, "point", (0.0, 0.0, 0.0)) for p in pushes], (npush, 3)),
+        jnt_anchor_p=arr(jnt.anchor_p, shape=(nj, 3)),
+        jnt_anchor_c=arr(jnt.anchor_c, shape=(nj, 3)),
+        jnt_axis_p=arr(jnt.axis_p, shape=(nj, 3)), jnt_axis_c=arr(jnt.axis_c, shape=(nj, 3)),
+        dof_limits=arr(jnt.limits, shape=(jnt.nang, 2)),
+        self_seg=arr(pair_seg, shape=(npair, 2, 2, 3)),
+        self_radius=arr(pair_rad, shape=(npair, 2)),
+        self_friction=arr([body_friction] * npair),
+        cp_local=arr(cand.local, shape=(ncand, 3)), cp_radius=arr(cand.radius),
+        cp_friction=arr(cand.friction), cp_restitution=arr(cand.restitution),
+        cp_slide=tuple(cand.slide), cp_seg=arr(cand.seg, shape=(len(cand.slide), 2, 3)),
+        **_environment_arrays(planes, boxes, dtype),
+        push_onehot=arr(_push_onehot(body, pushes, nbody), shape=(npush, nbody)),
+        push_force=arr([p.force for p in pushes], shape=(npush, 3)),
+        push_point=arr([getattr(p, "point", (0.0, 0.0, 0.0)) for p in pushes],
+                       shape=(npush, 3)),
         push_start=arr([p.start for p in pushes]),
         push_duration=arr([p.duration for p in pushes]),
-        joint_erp=arr(options.joint_erp), joint_cfm=arr(options.joint_cfm),
-        limit_erp=arr(options.limit_erp), contact_erp=arr(options.contact_erp),
-        contact_cfm=arr(options.contact_cfm), omega=arr(options.omega),
-        momentum=arr(options.momentum),
-        warm_factor=arr(options.warm_factor),
-        limit_projection=arr(options.limit_projection),
+        **_option_arrays(options, dtype),
     )
-    geoms = {"type": np.array(g_type, int), "size": np.array(g_size, float).reshape(-1, 3),
-             "body": np.array(g_body, int), "pos": np.array(g_pos, float).reshape(-1, 3),
-             "quat": np.array(g_quat, float).reshape(-1, 4)}
-    info = HostInfo(body, kin, tuple(names), geoms, tuple(objects))
+    info = HostInfo(body, kin, tuple(bodies.name), bodies.geom_arrays(), tuple(objects))
     return model, info
 
 
