@@ -6,7 +6,12 @@ J v after the step, thesis eqs. 3.103 and 3.105 with stabilisation), a softness 
 (thesis 3.2.2.6: the diagonal of A^s = A + S, eq. 3.75) and bounds lo <= lambda <= hi on
 the impulse; friction rows get their bounds +-mu lambda_n from their normal row during the
 solve (3.4.4). All rows are velocity-level (impulses), the thesis' preferred formulation
-(footnote 5 of 3.7): the solver never special-cases a kind of row.
+(footnote 5 of 3.7): the solver never special-cases a kind of row (docs/design.md, "One
+row type").
+
+Flat order (`sim.model.Topology`): articulation rows (thesis 3.3.2), one limit row per
+angular DOF (3.5.2), one motor row per angular DOF (3.6.1), three rows per contact slot
+(3.4.2-3.4.4), three per self-collision pair.
 """
 
 from __future__ import annotations
@@ -23,7 +28,21 @@ from physcap_jax.sim.collision import collide_bodies
 from physcap_jax.sim.model import dof_axes, joint_angles
 from physcap_jax.sim.projection import limit_correction
 
-INF = 1e10
+__all__ = [
+    "INF",
+    "Rows",
+    "build_rows",
+    "closest_segment_points",
+    "contact_rows",
+    "contact_slots",
+    "joint_rows",
+    "limit_rows",
+    "motor_rows",
+    "select_contacts",
+    "self_rows",
+]
+
+INF = 1e10  # the bound of an unbounded row
 
 
 class Rows(eqx.Module):
@@ -41,19 +60,6 @@ class Rows(eqx.Module):
     mu: jax.Array  # (R,) friction coefficient of friction rows (0 elsewhere)
 
 
-def _point_row(n, rx, ry):
-    """Row for n . (p_y - p_x) with p = x + r (eqs. 3.109-3.110, 3.135-3.136)."""
-    jx = jnp.concatenate([-n, -jnp.cross(rx, n)], -1)
-    jy = jnp.concatenate([n, jnp.cross(ry, n)], -1)
-    return jx, jy
-
-
-def _ang_row(w):
-    """Row for w . (omega_y - omega_x)."""
-    z = jnp.zeros_like(w)
-    return jnp.concatenate([z, -w], -1), jnp.concatenate([z, w], -1)
-
-
 def _friction_direction(vt, n):
     """First friction direction: along the tangential sliding velocity `vt` (so sliding
     friction opposes the motion exactly), a fixed tangent of `n` when not sliding.
@@ -61,7 +67,7 @@ def _friction_direction(vt, n):
     A constant for automatic differentiation (`jax.lax.stop_gradient`): the direction only
     orients the friction pyramid, and its derivative, of size 1/|vt|, is huge for a contact
     at rest; through a standing humanoid's feet it made gradients of a 40-step rollout
-    1e3-1e5 times too large (README, "Gradients")."""
+    1e3-1e5 times too large (docs/design.md, "Gradients through rollouts")."""
     t1a, _ = _orthonormal(n)
     return jax.lax.stop_gradient(safe_normalize(vt, t1a, eps=1e-8))
 
@@ -101,8 +107,20 @@ def _joint_row_plan(topo):
 
 
 def joint_rows(model, mats, xpos):
-    """Articulation rows of every joint (thesis 3.3.2), stabilised with joint_erp; all
-    joints at once (per-joint code made hundreds of tiny kernels per step on CPU)."""
+    """Articulation rows of every joint (thesis 3.3.2), stabilised with joint_erp (eq.
+    3.103); all joints at once (per-joint code made hundreds of tiny kernels per step on
+    CPU, docs/performance.md).
+
+    Args:
+        model: the Model.
+        mats: (nb, 3, 3) world rotations of the bodies.
+        xpos: (nb, 3) world CoM positions.
+
+    Returns:
+        jx, jy (njrows, 6) and the stabilisation term (njrows,) in the flat joint-major
+        order: 3 point rows per joint (eqs. 3.107-3.110), a saddle's perpendicularity row
+        (eqs. 3.117-3.118), a hinge's two alignment rows (eqs. 3.121-3.127).
+    """
     t = model.topo
     dtype = xpos.dtype
     if not t.njnt:
@@ -144,7 +162,8 @@ def joint_rows(model, mats, xpos):
 
 
 def _dof_rows(model, state):
-    """Angles, dual axes and body masses of the angular DOFs."""
+    """Per angular DOF (nang): its angle, world dual axis (nang, 3) and the parent and
+    child body of its joint (static index arrays)."""
     t = model.topo
     angles = joint_angles(model, state)
     axes = dof_axes(model, state, angles)
@@ -155,9 +174,13 @@ def _dof_rows(model, state):
 
 
 def limit_rows(model, angles, axes):
-    """Joint-angle limit rows (thesis 3.5.2): one one-sided row per DOF, on the side of the
-    nearer limit. Speculative: far from the limit the row allows the approach that just
-    reaches it in this step (so it is inactive), at or past it the error is stabilised."""
+    """Joint-angle limit rows (thesis 3.5.2, eqs. 3.164-3.165): one one-sided row per DOF,
+    on the side of the nearer limit. Speculative: far from the limit the row allows the
+    approach that just reaches it in this step (so it is inactive), at or past it the error
+    is stabilised (docs/design.md, "Joint limits: rows plus a position projection").
+
+    angles (nang,), axes (nang, 3) world dual axes. Returns jx, jy (nang, 6), rhs, prhs
+    (nang,)."""
     dt = model.dt
     lo_lim, hi_lim = model.dof_limits[:, 0], model.dof_limits[:, 1]
     c_lo = angles - lo_lim  # eq. 3.164
@@ -179,7 +202,12 @@ def limit_rows(model, angles, axes):
 
 
 def motor_rows(model, angles, axes, ctrl, par, chi):
-    """Actuation rows (thesis 3.6.1, eqs. 3.178-3.188)."""
+    """Actuation rows (thesis 3.6.1, eqs. 3.178-3.188): drive each DOF towards
+    `ctrl.target`, removing the fraction alpha of the error per step, with softness
+    `ctrl.softness` and impulse bounds +-gamma (m_X + m_Y)/2 dt (eqs. 3.186-3.187).
+
+    angles (nang,), axes (nang, 3), par/chi (nang,) body indices. Returns jx, jy (nang,
+    6), rhs, cfm, bound (nang,)."""
     dt = model.dt
     c = angles - ctrl.target  # eq. 3.178
     jx = jnp.concatenate([jnp.zeros_like(axes), axes], -1)  # child
@@ -222,17 +250,19 @@ def contact_slots(topo, dist):
 
 
 def select_contacts(con, sel):
-    """The contacts of the slots `sel` (indices into the candidates)."""
+    """The contacts of the slots `sel` (ncp,) (indices into the candidates)."""
     return jax.tree_util.tree_map(lambda a: a[sel], con)
 
 
 def contact_rows(model, state, vel, angvel, mats):
-    """Contact rows (thesis 3.4.2-3.4.4): normal with restitution, two friction rows.
+    """Contact rows (thesis 3.4.2-3.4.4): normal with restitution (eq. 3.141), two friction
+    rows.
 
     The first friction direction follows the tangential sliding velocity when there is one
     (so sliding friction opposes the motion exactly, as Coulomb's law asks), otherwise a
     fixed basis of the normal. Every candidate is tested against the environment; the rows
-    go to the contact slots (`contact_slots`).
+    go to the contact slots (`contact_slots`). Returns jx (ncp, 3, 6), rhs, prhs (ncp, 3),
+    the slots' Contacts and their normal approach speeds vn (ncp,).
     """
     t = model.topo
     dt = model.dt
@@ -320,7 +350,12 @@ def self_rows(model, state, vel, angvel, mats):
 def build_rows(model, state, vel, angvel, ctrl):
     """All rows of the current state in the flat layout of `model.topo`.
 
-    Returns the rows plus contact data needed for reporting.
+    Args:
+        model, state, ctrl: one world.
+        vel, angvel: (nb, 3) predicted velocities (after the external forces).
+
+    Returns:
+        (Rows, the contact slots' Contacts, their normal approach speeds vn (ncp,)).
     """
     t = model.topo
     mats = quat_to_mat(state.xquat)
