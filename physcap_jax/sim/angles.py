@@ -22,13 +22,26 @@ import numpy as np
 from physcap_jax.body.kinematics import _MIN_COS
 from physcap_jax.math.rotations import AXES, quat_mul, rotate
 
+__all__ = [
+    "JointPlan",
+    "dof_axes_world",
+    "euler_angles",
+    "euler_quats",
+    "joint_plan",
+    "padded",
+    "relative_rotations",
+]
+
 
 def _parity(i, j, k):
+    """+1 for a cyclic axis order (i, j, k), -1 for an anticyclic one."""
     return 1.0 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
 
 
 class JointPlan:
-    """Static index plan of the angular joints of a topology (numpy)."""
+    """Static index plan of the angular joints of a topology (numpy): the joints with
+    limit and motor rows (thesis 3.5.1 pose representation), their bodies, the matrix
+    entries each Euler order reads, and the three padded Euler slots per joint."""
 
     def __init__(self, topo):
         dj = tuple(topo.dof_joints)
@@ -158,9 +171,6 @@ def _slot_quats(topo, slots):
     axis = jnp.asarray(joint_plan(topo).slot_axis, slots.dtype)  # (nj, 3, 3)
     h = 0.5 * slots
     return jnp.concatenate([jnp.cos(h)[..., None], jnp.sin(h)[..., None] * axis], -1)
-
-
-
 
 
 def dof_axes_world(topo, mats, angles):

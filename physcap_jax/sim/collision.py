@@ -22,6 +22,16 @@ import numpy as np
 
 from physcap_jax.math.rotations import safe_norm, safe_normalize
 
+__all__ = [
+    "SLIDE_ITERS",
+    "SLIDE_TIE",
+    "Contacts",
+    "candidate_geometry",
+    "collide",
+    "collide_bodies",
+    "segment_box_closest",
+]
+
 
 class Contacts(eqx.Module):
     """Per candidate: signed distance, world normal (from the surface to the body), world
@@ -120,7 +130,8 @@ def candidate_geometry(model, xpos, mats):
 
 
 def collide_bodies(model, xpos, mats):
-    """Contacts of every candidate (fixed and sliding) of the bodies at xpos, mats."""
+    """Contacts of every candidate (fixed and sliding) of the bodies at xpos (nb, 3), mats
+    (nb, 3, 3) (thesis 3.4.1): `collide` of `candidate_geometry`."""
     return collide(model, *candidate_geometry(model, xpos, mats))
 
 
@@ -129,7 +140,8 @@ def collide(model, centres, seg=None):
 
     seg: world segment ends (nslide, 2, 3) of the sliding candidates `model.cp_slide`
     (`candidate_geometry`); against static boxes those candidates use their segment's
-    closest point instead of their centre. None: every candidate is a fixed point."""
+    closest point instead of their centre. None: every candidate is a fixed point.
+    Returns per-candidate Contacts (ncand,): the closest surface of each."""
     n_pl = model.plane_normal.shape[0]
     n_bx = model.box_center.shape[0]
     r = model.cp_radius

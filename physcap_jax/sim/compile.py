@@ -1,7 +1,8 @@
 """XLA compiler options for simulator code on the CPU.
 
 The PGS solve is a long chain of small reductions and element-wise updates. Five of XLA
-CPU's settings are slow on this chain (measured, README "Performance"):
+CPU's settings are slow on this chain (measured, docs/performance.md, "XLA compiler
+options"):
 
 - the YNNPACK reduction fusions that XLA (jaxlib 0.10) gives the small set-up
   reductions (``xla_cpu_experimental_ynn_fusion_type=""`` turns them off);
@@ -47,6 +48,7 @@ CPU_OPTIONS = {
 
 @functools.lru_cache(maxsize=None)
 def _accepted(backend: str) -> bool:
+    """Whether this jaxlib compiles with `CPU_OPTIONS` on `backend` (the CPU only)."""
     if backend != "cpu":
         return False
     try:

@@ -1,4 +1,6 @@
-"""Constraint-quality measurements of simulated trajectories (used by tests and benches)."""
+"""Constraint-quality measurements of simulated trajectories (used by tests and benches):
+how far the articulation (thesis 3.3.2) and the joint-angle limits (3.5.2) are from
+holding, for one state (vmap over a trajectory). docs/accuracy.md reports them."""
 
 from __future__ import annotations
 
@@ -9,9 +11,12 @@ from physcap_jax.math.rotations import quat_to_mat
 from physcap_jax.sim.angles import euler_angles, relative_rotations
 from physcap_jax.sim.projection import limit_correction
 
+__all__ = ["axis_errors", "joint_gaps", "limit_overshoot"]
+
 
 def joint_gaps(model, xpos, xquat):
-    """Anchor separation (nj,) of every joint for one state."""
+    """Anchor separation (nj,) of every joint (|C_p| of thesis eq. 3.107) for one state:
+    xpos (nb, 3), xquat (nb, 4)."""
     t = model.topo
     mats = jnp.concatenate([quat_to_mat(xquat), jnp.eye(3, dtype=xquat.dtype)[None]], 0)
     xpos = jnp.concatenate([xpos, jnp.zeros((1, 3), xpos.dtype)], 0)
@@ -23,8 +28,9 @@ def joint_gaps(model, xpos, xquat):
 
 
 def axis_errors(model, xquat):
-    """Misalignment (radians) of hinge axes and of saddle axis perpendicularity (nj,);
-    0 for ball joints."""
+    """Misalignment (radians) of hinge axes (thesis eqs. 3.121-3.127) and of saddle axis
+    perpendicularity (eqs. 3.117-3.118) (nj,) for orientations xquat (nb, 4); 0 for ball
+    joints."""
     t = model.topo
     mats = jnp.concatenate([quat_to_mat(xquat), jnp.eye(3, dtype=xquat.dtype)[None]], 0)
     out = []

@@ -6,7 +6,7 @@ PGS solve) does not spread over cores by itself. Several host devices do: with
 `physcap_jax.sim.step.rollout_batch` (devices="auto") splits the worlds over them with
 `jax.shard_map`. The flag must be set before JAX starts its CPU backend, so call
 `use_cpu_cores` first thing (the `physcap` command does); on a GPU machine it changes
-nothing for the GPU.
+nothing for the GPU. Measured speed-ups: docs/performance.md.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ _FLAG = "--xla_force_host_platform_device_count"
 
 
 def _backend_started() -> bool:
+    """Whether JAX has already created its backends (XLA_FLAGS no longer take effect)."""
     xb = sys.modules.get("jax._src.xla_bridge")
     return bool(xb is not None and getattr(xb, "_backends", None))
 

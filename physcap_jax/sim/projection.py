@@ -5,15 +5,16 @@ converges. At impacts the fixed number of PGS sweeps leaves them short (humanoid
 overshot limits by 1-2 degrees at 16 momentum sweeps, up to 10 in one of 32 drops, and
 by 2.4 at 80 plain sweeps; the linearised angle prediction of the solved velocities
 matched the measured overshoot, so it is the velocity solve, not the integration; see
-README "Measured accuracy"), and Baumgarte stabilisation then takes several steps to
-bring the joint back. Here the positions are projected onto the limits at the end of
-each step instead, as in post-stabilisation (Cline and Pai, "Post-stabilization for rigid
-body simulation with contact and constraints", ICRA 2003) and the position pass of
-Box2D: every angular DOF past a limit is clamped to it, and the child's whole subtree is
-turned rigidly about the joint anchor by the joint's correction. The relative rotations
-and anchor gaps of all other joints stay as they were (the projection moves no joint
-apart), velocities are untouched (the limit row of the next step stops the approach
-from exactly the limit), and a DOF inside its limits is not moved.
+docs/design.md, "Joint limits: rows plus a position projection"), and Baumgarte
+stabilisation then takes several steps to bring the joint back. Here the positions are
+projected onto the limits at the end of each step instead, as in post-stabilisation
+(Cline and Pai, "Post-stabilization for rigid body simulation with contact and
+constraints", ICRA 2003) and the position pass of Box2D: every angular DOF past a limit
+is clamped to it, and the child's whole subtree is turned rigidly about the joint anchor
+by the joint's correction. The relative rotations and anchor gaps of all other joints
+stay as they were (the projection moves no joint apart), velocities are untouched (the
+limit row of the next step stops the approach from exactly the limit), and a DOF inside
+its limits is not moved.
 
 The correction of one DOF per step is bounded by `Model.limit_projection` (radians), so
 a badly violating initial pose is brought back over several steps instead of jumping.
@@ -28,6 +29,8 @@ import numpy as np
 
 from physcap_jax.math.rotations import quat_conj, quat_mul, quat_to_mat, rotate
 from physcap_jax.sim.angles import euler_angles, euler_quats, joint_plan, padded, relative_rotations
+
+__all__ = ["limit_correction", "project_limits"]
 
 
 @functools.lru_cache(maxsize=64)
@@ -65,7 +68,10 @@ def _ancestors(topo):
 def limit_correction(angles, lo, hi, cap):
     """Signed change that brings each angle back to its nearer violated limit, measured
     around the circle (an angle just past +180 degrees is near a high limit, not far
-    below a low one), bounded by +-cap; 0 inside the limits and for infinite limits."""
+    below a low one), bounded by +-cap; 0 inside the limits and for infinite limits.
+
+    angles, lo, hi: arrays of one shape (e.g. (nang,)) (the limits of thesis eqs.
+    3.164-3.165); cap: scalar. Returns the change, of the angles' shape."""
     two_pi = 2.0 * jnp.pi
     below = lo - angles  # > 0: under the low limit
     above = angles - hi  # > 0: over the high limit
