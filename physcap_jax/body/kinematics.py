@@ -22,10 +22,13 @@ from physcap_jax.body.models import JOINT_DOFS, BodyModel
 from physcap_jax.math.rotations import (
     euler_rate_matrix,
     euler_to_mat,
+    euler_to_mat_np,
     mat_to_euler,
     mat_to_quat,
     quat_to_mat,
 )
+
+__all__ = ["ROOT_ORDER", "Kinematics"]
 
 ROOT_ORDER = "zyx"
 # the middle Euler angle's cosine is clamped away from 0 when inverting rate matrices
@@ -63,17 +66,54 @@ class Kinematics:
 
     def forward(self, q):
         """q (ndof,) -> body CoM positions (B, 3), orientations wxyz (B, 4)."""
+        pos, mats = self.forward_mats(q)
+        return pos, mat_to_quat(mats)
+
+    def forward_mats(self, q, anchor_parent=None, anchor_child=None):
+        """q (ndof,) -> body CoM positions (B, 3) and orientation matrices (B, 3, 3).
+
+        Args:
+            q: (ndof,) pose.
+            anchor_parent, anchor_child: (B, 3) joint anchors in the parent and child
+                frames of another (e.g. per-segment scaled) geometry of the same topology,
+                possibly traced; default this model's.
+        """
+        ap = self.anchor_parent if anchor_parent is None else anchor_parent
+        ac = self.anchor_child if anchor_child is None else anchor_child
         rel = self.joint_rotations(q)
         pos = [q[0:3]]
         mats = [rel[0]]
         for i in range(1, self.nbody):
             p = self.parent[i]
             r = mats[p] @ rel[i]
-            x = pos[p] + mats[p] @ self.anchor_parent[i] - r @ self.anchor_child[i]
+            x = pos[p] + mats[p] @ ap[i] - r @ ac[i]
             mats.append(r)
             pos.append(x)
-        mats = jnp.stack(mats)
-        return jnp.stack(pos), mat_to_quat(mats)
+        return jnp.stack(pos), jnp.stack(mats)
+
+    def forward_np(self, q, anchor_parent=None, anchor_child=None):
+        """Numpy twin of `forward` for a batch: host-side float64, no compilation.
+
+        Args:
+            q: (T, ndof) poses.
+            anchor_parent, anchor_child: (B, 3) joint anchors in the parent and child
+                frames of another (e.g. per-segment scaled) geometry of the same topology;
+                default this model's.
+
+        Returns:
+            CoM positions (T, B, 3) and orientation matrices (T, B, 3, 3).
+        """
+        q = np.asarray(q, float)
+        ap = self.anchor_parent if anchor_parent is None else np.asarray(anchor_parent, float)
+        ac = self.anchor_child if anchor_child is None else np.asarray(anchor_child, float)
+        pos = [q[:, 0:3]]
+        mats = [euler_to_mat_np(q[:, 3:6], ROOT_ORDER)]
+        for i in range(1, self.nbody):
+            p = self.parent[i]
+            r = mats[p] @ euler_to_mat_np(q[:, self.slices[i]], self.orders[i])
+            pos.append(pos[p] + mats[p] @ ap[i] - r @ ac[i])
+            mats.append(r)
+        return np.stack(pos, 1), np.stack(mats, 1)
 
     def forward_velocity(self, q, qdot):
         """Body linear and angular velocities (B, 3) each from (q, qdot)."""

@@ -1,1 +1,3 @@
 """Rotations and safe numerics shared by every layer."""
+
+__all__: list[str] = []
