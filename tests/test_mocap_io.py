@@ -450,3 +450,15 @@ def test_crlf_and_tabs(tmp_path, all_clips):
     p = tmp_path / "crlf.bvh"
     p.write_bytes(text.encode())
     np.testing.assert_array_equal(load_clip(p).positions, all_clips["02_01.bvh"].positions)
+
+
+def test_asf_axis_rotation_is_acclaim_order():
+    """ASF ``axis ax ay az XYZ`` (row vectors, v R_x R_y R_z) is scipy's extrinsic "xyz"."""
+    from physcap_jax.mocap.asf import _euler_column
+
+    rng = np.random.default_rng(5)
+    for order in ("XYZ", "ZYX", "YZX", "XZY", "ZXY", "YXZ"):
+        for a in rng.uniform(-180, 180, (20, 3)):
+            np.testing.assert_allclose(_euler_column(order, a),
+                                       Rotation.from_euler(order.lower(), a, degrees=True)
+                                       .as_matrix(), atol=1e-12)

@@ -146,11 +146,11 @@ def test_part_markers_eq_5_18(random_states):
                                atol=1e-5)
     # marker 0 of a child part is its joint centre: the same point seen from the parent
     for i, part in enumerate(body.parts[1:], 1):
-        from physcap_jax.mocap.bodyclip import _quat_to_mat_np
+        from physcap_jax.math.rotations import quat_to_mat_np
 
         p = part.parent
         anchor_in_parent = np.asarray(part.anchor) - np.asarray(body.parts[p].com)
-        Rp = _quat_to_mat_np(quat[:, p])
+        Rp = quat_to_mat_np(quat[:, p])
         from_parent = pos[:, p] + np.einsum("tij,j->ti", Rp, anchor_in_parent)
         np.testing.assert_allclose(pm[:, i, 0], from_parent, atol=1e-5)
     # the markers determine the pose: Kabsch on the triangle recovers the orientation
@@ -161,7 +161,7 @@ def test_part_markers_eq_5_18(random_states):
             U, _, Vt = np.linalg.svd(Y.T @ X)
             D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
             R = U @ D @ Vt
-            Rq = _quat_to_mat_np(quat[t, i][None])[0]
+            Rq = quat_to_mat_np(quat[t, i][None])[0]
             np.testing.assert_allclose(R, Rq, atol=1e-4)
 
 

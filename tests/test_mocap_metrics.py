@@ -135,7 +135,7 @@ def test_penetration_from_geoms(sliding):
 def test_lowest_geom_z_matches_meshes():
     """Analytic lowest points of boxes/capsules vs the vertices of trimesh meshes."""
     from physcap_jax.app.export import _part_mesh
-    from physcap_jax.mocap.bodyclip import _quat_to_mat_np
+    from physcap_jax.math.rotations import quat_to_mat_np
 
     for name in ("vondrak18", "vondrak13"):
         body = get_body_model(name)
@@ -148,7 +148,7 @@ def test_lowest_geom_z_matches_meshes():
         pos, quat, _ = _states(body, q)
         pos, quat = pos[:8], quat[:8]
         low = lowest_geom_z(body, pos, quat)
-        R = _quat_to_mat_np(quat)
+        R = quat_to_mat_np(quat)
         for i, part in enumerate(body.parts):
             v, _, _ = _part_mesh(part, count=(64, 32), subdivisions=4)
             mesh_low = (pos[:, i, None, :] + np.einsum("tij,vj->tvi", R[:, i], v))[..., 2]

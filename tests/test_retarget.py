@@ -10,7 +10,7 @@ import pytest
 from physcap_jax.body import scaling as S
 from physcap_jax.body.kinematics import Kinematics
 from physcap_jax.body.models import MARKER_NAMES, get_body_model
-from physcap_jax.math.rotations import quat_to_mat
+from physcap_jax.math.rotations import mat_to_quat_np, quat_to_mat
 from physcap_jax.mocap import retarget as R
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "mocap")
@@ -39,7 +39,7 @@ def _trajectory(body, T=24, fps=30.0, seed=0):
 
 def _synthetic(body, q):
     """Our FK -> named points (canonical names), markers and part orientations."""
-    xp, mats = R.fk_numpy(Kinematics(body), None, q)  # checked against Kinematics below
+    xp, mats = Kinematics(body).forward_np(q)  # checked against Kinematics.forward below
     com = np.array([p.com for p in body.parts])
     pts = {n: xp[:, pi] + np.einsum("tij,j->ti", mats[:, pi], w - com[pi])
            for n, (pi, w) in S.rest_points(body).items()}
@@ -47,11 +47,11 @@ def _synthetic(body, q):
     return pts, markers, mats
 
 
-def test_fk_numpy_matches_kinematics(synthetic):
+def test_forward_np_matches_kinematics(synthetic):
     body, q, _, markers, mats = synthetic
     kin = Kinematics(body)
     xp, xq = kin.forward(jnp.asarray(q[3], jnp.float32))
-    np.testing.assert_allclose(R.fk_numpy(kin, None, q[3:4])[0][0], np.asarray(xp), atol=1e-5)
+    np.testing.assert_allclose(kin.forward_np(q[3:4])[0][0], np.asarray(xp), atol=1e-5)
     np.testing.assert_allclose(mats[3], np.asarray(quat_to_mat(xq)), atol=1e-5)
     np.testing.assert_allclose(markers[3], np.asarray(kin.markers(xp, xq)), atol=1e-5)
 
@@ -138,8 +138,8 @@ def test_contacts_standing():
     kin = Kinematics(body)
     q = np.zeros((5, body.ndof))
     q[:, 0:3] = kin.rest_com[0]
-    pos, mats = R.fk_numpy(kin, None, q)
-    quat = R.mat_to_quat_np(mats)
+    pos, mats = kin.forward_np(q)
+    quat = mat_to_quat_np(mats)
     c = R.contacts(body, pos, quat, 30.0)
     feet = [body.part_index(n) for n in ("l_foot", "r_foot", "l_toes", "r_toes")]
     assert c[:, feet].all() and c.sum() == 5 * len(feet)
@@ -193,17 +193,6 @@ def test_cli_handler_and_errors(tmp_path):
 
 def test_marker_names_order():
     assert R.MARKER_NAMES == MARKER_NAMES
-
-
-def test_numpy_rotation_helpers_match_jax():
-    rng = np.random.default_rng(3)
-    q = rng.normal(size=(50, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    m = R.quat_to_mat_np(q)
-    np.testing.assert_allclose(m, np.asarray(quat_to_mat(jnp.asarray(q, jnp.float32))),
-                               atol=1e-6)
-    back = R.mat_to_quat_np(m)
-    np.testing.assert_allclose(np.abs(np.sum(back * q, 1)), 1.0, atol=1e-9)
 
 
 @needs_data

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from physcap_jax.mocap.bvh import axis_rotations
+from physcap_jax.math.rotations import axis_rot_np
 from physcap_jax.mocap.skeleton import (
     Y_UP_TO_Z_UP,
     Clip,
@@ -60,10 +60,12 @@ class AsfSkeleton:
 
 
 def _euler_column(order: str, angles_deg) -> np.ndarray:
-    """Acclaim order "XYZ" (row vectors, v R_x R_y R_z) as a column-vector matrix."""
+    """Acclaim order "XYZ" (row vectors, v R_x R_y R_z) as a column-vector matrix: the
+    reversed intrinsic product R_z R_y R_x of `physcap_jax.math.rotations` (angles in
+    degrees)."""
     R = np.eye(3)
     for ax, a in zip(order.upper(), angles_deg):
-        R = axis_rotations("XYZ".index(ax), np.deg2rad(a)) @ R
+        R = axis_rot_np("XYZ".index(ax), np.deg2rad(a)) @ R
     return R
 
 
@@ -279,7 +281,7 @@ def read_amc(path: str | os.PathLike, skel: AsfSkeleton) -> Clip:
                 root_pos[:, "xyz".index(d[1])] = vals[:, c]
                 continue
             a = np.deg2rad(vals[:, c]) if deg else vals[:, c]
-            M = axis_rotations("xyz".index(d[1]), a) @ M
+            M = axis_rot_np("xyz".index(d[1]), a) @ M
         C = skel.axis[j]
         local[:, j] = C @ M @ C.T
     P, u = Y_UP_TO_Z_UP, skel.unit

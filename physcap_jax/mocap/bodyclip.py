@@ -16,23 +16,11 @@ import numpy as np
 
 from physcap_jax.body.models import BODY_MODELS, get_body_model
 from physcap_jax.body.scaling import scale_segments
-from physcap_jax.math.rotations import quat_to_mat_np as _quat_to_mat_np
+from physcap_jax.math.rotations import mat_to_quat_np, quat_to_mat_np
 from physcap_jax.mocap.skeleton import Clip
 
 __all__ = ["body_clip", "body_from_offsets", "clip_body_states", "infer_height",
            "joint_positions", "motion_body", "part_scales_from_offsets"]
-
-
-
-
-def _mat_to_quat_np(m: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    sh = m.shape[:-2]
-    xyzw = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_quat()
-    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], -1)
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q.reshape(sh + (4,))
 
 
 def _rest(body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -46,7 +34,7 @@ def _rest(body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def joint_positions(body, body_pos, body_quat) -> np.ndarray:
     """(T, B, 3) world joint centres of every part: body_pos + R (anchor - com)."""
     _, anchor, com = _rest(body)
-    R = _quat_to_mat_np(body_quat)
+    R = quat_to_mat_np(body_quat)
     return np.asarray(body_pos, float) + np.einsum("tbij,bj->tbi", R, anchor - com)
 
 
@@ -59,7 +47,7 @@ def infer_height(body, body_pos, body_quat) -> float:
 
     ref = get_body_model(body.name)
     parents, anchor, com = _rest(ref)
-    R = _quat_to_mat_np(body_quat)
+    R = quat_to_mat_np(body_quat)
     pos = np.asarray(body_pos, float)
     c = np.arange(1, len(parents))
     p = parents[1:]
@@ -81,7 +69,7 @@ def body_clip(body, body_pos, body_quat, fps: float, name: str = "motion") -> Cl
     """
     parents, anchor, com = _rest(body)
     pos = joint_positions(body, body_pos, body_quat)
-    R = _quat_to_mat_np(body_quat)
+    R = quat_to_mat_np(body_quat)
     offsets = np.zeros_like(anchor)
     offsets[1:] = anchor[1:] - anchor[parents[1:]]
     leaves = [i for i in range(len(parents)) if i not in parents[1:]]
@@ -146,12 +134,7 @@ def body_from_offsets(body_name: str, offsets: np.ndarray,
     base = get_body_model(body_name, height=1.75 * k)
     if np.allclose(scales, k, rtol=1e-6):
         return base
-    return scaled_segments(base, scales / k)
-
-
-def scaled_segments(body, scales: np.ndarray):
-    """``body`` stretched per part by ``physcap_jax.body.scaling.scale_segments``."""
-    return scale_segments(body, np.asarray(scales, float))
+    return scale_segments(base, scales / k)
 
 
 def clip_body_states(clip: Clip):
@@ -177,7 +160,7 @@ def clip_body_states(clip: Clip):
     _, anchor, com = _rest(body)
     R = clip.rotations
     xpos = clip.positions + np.einsum("tbij,bj->tbi", R, com - anchor)
-    return body, xpos, _mat_to_quat_np(R)
+    return body, xpos, mat_to_quat_np(R)
 
 
 def motion_body(motion, source: str = "<motion>"):
@@ -200,7 +183,7 @@ def motion_body(motion, source: str = "<motion>"):
                              f"got shape {sc.shape}")
         if h is None:
             raise ValueError(f"{source}: height: required with body_scale")
-        return scaled_segments(get_body_model(name, height=h), sc)
+        return scale_segments(get_body_model(name, height=h), sc)
     if h is None:
         h = infer_height(BODY_MODELS[name], motion["body_pos"], motion["body_quat"])
     if not (np.isfinite(h) and 0.5 < h < 3.0):

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from physcap_jax.math.rotations import axis_rot_np
 from physcap_jax.mocap.skeleton import (
     Y_UP_TO_Z_UP,
     Clip,
@@ -43,8 +44,7 @@ from physcap_jax.mocap.skeleton import (
     unit_from_name,
 )
 
-__all__ = ["BvhData", "axis_rotations", "bvh_local_rotations", "parse_bvh", "read_bvh",
-           "write_bvh"]
+__all__ = ["BvhData", "bvh_local_rotations", "parse_bvh", "read_bvh", "write_bvh"]
 
 _CHANNELS = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 
@@ -132,6 +132,18 @@ class _Tokens:
         return "_".join(parts)
 
 
+@dataclass
+class _Hierarchy:
+    """The HIERARCHY section as it is parsed (lists grow joint by joint, file order)."""
+
+    names: list[str] = field(default_factory=list)
+    parents: list[int] = field(default_factory=list)
+    offsets: list[list[float]] = field(default_factory=list)
+    channels: list[list[str]] = field(default_factory=list)
+    end_parents: list[int] = field(default_factory=list)
+    end_offsets: list[np.ndarray] = field(default_factory=list)
+
+
 def parse_bvh(path: str | os.PathLike) -> BvhData:
     """Parses a BVH file without converting axes or units.
 
@@ -140,85 +152,119 @@ def parse_bvh(path: str | os.PathLike) -> BvhData:
         ValueError: ``"<file>:<line>: <problem>"`` (syntax, channel count, truncated or
             non-finite motion data).
     """
+    src, lines = _read_lines(path)
+    tk = _Tokens(src, lines)
+    h = _parse_hierarchy(tk)
+    if tk.motion_line is None:
+        raise ValueError(f"{src}:{len(lines)}: no MOTION section (file truncated?)")
+    n_frames, frame_time, first = _parse_motion_header(src, lines, tk.motion_line + 1)
+    data_lines = _frame_lines(src, lines, first, n_frames)
+    motion = _parse_frames(src, data_lines, h)
+    return BvhData(src, h.names, np.array(h.parents), np.array(h.offsets, float), h.channels,
+                   motion, frame_time, h.end_parents, h.end_offsets,
+                   np.array([ln for ln, _ in data_lines]))
+
+
+def _read_lines(path: str | os.PathLike) -> tuple[str, list[str]]:
+    """The file name and its lines."""
     src = os.fspath(path)
     if not os.path.isfile(src):
         raise FileNotFoundError(f"{src}: BVH file not found")
     try:
         with open(src, encoding="utf-8", errors="replace") as f:
-            lines = f.read().splitlines()
+            return src, f.read().splitlines()
     except OSError as e:
         raise ValueError(f"{src}: cannot read BVH file ({e.strerror})") from None
-    tk = _Tokens(src, lines)
+
+
+# --------------------------------------------------------------------------- HIERARCHY
+
+
+def _parse_hierarchy(tk: _Tokens) -> _Hierarchy:
+    """``HIERARCHY ROOT name { ... }``: one root joint and everything below it."""
     if not tk.toks or tk.toks[0][0] != "HIERARCHY":
-        raise ValueError(f"{src}:1: not a BVH file (expected 'HIERARCHY')")
+        raise ValueError(f"{tk.path}:1: not a BVH file (expected 'HIERARCHY')")
     tk.i = 1
-    names: list[str] = []
-    parents: list[int] = []
-    offsets: list[list[float]] = []
-    channels: list[list[str]] = []
-    end_parents: list[int] = []
-    end_offsets: list[np.ndarray] = []
-
-    def offset() -> list[float]:
-        tk.expect("OFFSET")
-        return [tk.number("OFFSET x"), tk.number("OFFSET y"), tk.number("OFFSET z")]
-
-    def joint(parent: int, kw_line: int) -> None:
-        name = tk.name_rest_of_line(kw_line)
-        if name in names:
-            raise tk.error(f"duplicate joint name {name!r}", kw_line)
-        tk.expect("{")
-        j = len(names)
-        names.append(name)
-        parents.append(parent)
-        offsets.append(offset())
-        t, ln = tk.next("CHANNELS")
-        if t != "CHANNELS":
-            raise tk.error(f"joint {name!r}: expected CHANNELS, found {t!r}", ln)
-        t, ln = tk.next("channel count")
-        try:
-            n = int(t)
-        except ValueError:
-            raise tk.error(f"joint {name!r}: channel count must be an integer, found {t!r}",
-                           ln) from None
-        ch = []
-        while tk.i < len(tk.toks) and tk.toks[tk.i][0] in _CHANNELS:
-            ch.append(tk.toks[tk.i][0])
-            tk.i += 1
-        if len(ch) != n:
-            raise tk.error(f"joint {name!r}: CHANNELS declares {n} channels but lists "
-                           f"{len(ch)} ({' '.join(ch) or 'none'})", ln)
-        if len(set(ch)) != len(ch):
-            raise tk.error(f"joint {name!r}: repeated channel in {' '.join(ch)}", ln)
-        channels.append(ch)
-        while True:
-            t, ln = tk.next("JOINT, End Site or '}'")
-            if t == "}":
-                return
-            if t == "JOINT":
-                joint(j, ln)
-            elif t == "End":
-                tk.expect("Site")
-                tk.expect("{")
-                end_parents.append(j)
-                end_offsets.append(np.array(offset()))
-                tk.expect("}")
-            else:
-                raise tk.error(f"joint {name!r}: unexpected {t!r}", ln)
-
+    h = _Hierarchy()
     t, ln = tk.next("ROOT")
     if t != "ROOT":
         raise tk.error(f"expected ROOT, found {t!r}", ln)
-    joint(-1, ln)
+    _parse_joint(tk, h, -1, ln)
     if tk.i < len(tk.toks):
         t, ln = tk.toks[tk.i]
         raise tk.error(f"unexpected {t!r} after the root joint (one ROOT per file is "
                        "supported)", ln)
-    if tk.motion_line is None:
-        raise ValueError(f"{src}:{len(lines)}: no MOTION section (file truncated?)")
+    return h
 
-    # MOTION header
-    i = tk.motion_line + 1
+
+def _parse_joint(tk: _Tokens, h: _Hierarchy, parent: int, kw_line: int) -> None:
+    """A joint after its ROOT/JOINT keyword: name, ``{``, OFFSET, CHANNELS, then child
+    joints and End Sites up to the closing ``}`` (recursive)."""
+    name = tk.name_rest_of_line(kw_line)
+    if name in h.names:
+        raise tk.error(f"duplicate joint name {name!r}", kw_line)
+    tk.expect("{")
+    j = len(h.names)
+    h.names.append(name)
+    h.parents.append(parent)
+    h.offsets.append(_parse_offset(tk))
+    h.channels.append(_parse_channels(tk, name))
+    while True:
+        t, ln = tk.next("JOINT, End Site or '}'")
+        if t == "}":
+            return
+        if t == "JOINT":
+            _parse_joint(tk, h, j, ln)
+        elif t == "End":
+            tk.expect("Site")
+            tk.expect("{")
+            h.end_parents.append(j)
+            h.end_offsets.append(np.array(_parse_offset(tk)))
+            tk.expect("}")
+        else:
+            raise tk.error(f"joint {name!r}: unexpected {t!r}", ln)
+
+
+def _parse_offset(tk: _Tokens) -> list[float]:
+    """``OFFSET x y z``."""
+    tk.expect("OFFSET")
+    return [tk.number("OFFSET x"), tk.number("OFFSET y"), tk.number("OFFSET z")]
+
+
+def _parse_channels(tk: _Tokens, name: str) -> list[str]:
+    """``CHANNELS n c_1 ... c_n`` of joint ``name``: the channel names, checked against n
+    and for repeats."""
+    t, ln = tk.next("CHANNELS")
+    if t != "CHANNELS":
+        raise tk.error(f"joint {name!r}: expected CHANNELS, found {t!r}", ln)
+    t, ln = tk.next("channel count")
+    try:
+        n = int(t)
+    except ValueError:
+        raise tk.error(f"joint {name!r}: channel count must be an integer, found {t!r}",
+                       ln) from None
+    ch = []
+    while tk.i < len(tk.toks) and tk.toks[tk.i][0] in _CHANNELS:
+        ch.append(tk.toks[tk.i][0])
+        tk.i += 1
+    if len(ch) != n:
+        raise tk.error(f"joint {name!r}: CHANNELS declares {n} channels but lists "
+                       f"{len(ch)} ({' '.join(ch) or 'none'})", ln)
+    if len(set(ch)) != len(ch):
+        raise tk.error(f"joint {name!r}: repeated channel in {' '.join(ch)}", ln)
+    return ch
+
+
+# --------------------------------------------------------------------------- MOTION
+
+
+def _parse_motion_header(src: str, lines: list[str], start: int) -> tuple[int, float, int]:
+    """``Frames: N`` and ``Frame Time: DT`` from line index ``start`` on.
+
+    Returns:
+        (N, DT, index of the line after the header).
+    """
+    i = start
     n_frames = frame_time = None
     while i < len(lines) and (n_frames is None or frame_time is None):
         s = lines[i].strip()
@@ -243,20 +289,33 @@ def parse_bvh(path: str | os.PathLike) -> BvhData:
         raise ValueError(f"{src}:{i}: Frames must be >= 1, got {n_frames}")
     if not (math.isfinite(frame_time) and frame_time > 0):
         raise ValueError(f"{src}:{i}: Frame Time must be > 0, got {frame_time}")
+    return n_frames, frame_time, i
 
-    n_ch = sum(len(c) for c in channels)
+
+def _frame_lines(src: str, lines: list[str], start: int, n_frames: int
+                 ) -> list[tuple[int, list[str]]]:
+    """(1-based line number, tokens) of the non-blank lines from index ``start``: exactly
+    ``n_frames`` of them."""
     data_lines = []
-    for k in range(i, len(lines)):
+    for k in range(start, len(lines)):
         s = lines[k].split()
         if s:
             data_lines.append((k + 1, s))
     if len(data_lines) < n_frames:
-        last = data_lines[-1][0] if data_lines else i
+        last = data_lines[-1][0] if data_lines else start
         raise ValueError(f"{src}:{last}: motion section truncated: 'Frames: {n_frames}' but "
                          f"only {len(data_lines)} frame lines")
     if len(data_lines) > n_frames:
         raise ValueError(f"{src}:{data_lines[n_frames][0]}: more frame lines than "
                          f"'Frames: {n_frames}'")
+    return data_lines
+
+
+def _parse_frames(src: str, data_lines: list[tuple[int, list[str]]], h: _Hierarchy
+                  ) -> np.ndarray:
+    """(T, C) channel values of the frame lines: C per line as the hierarchy declares,
+    numbers, finite."""
+    n_ch = sum(len(c) for c in h.channels)
     for ln, s in data_lines:
         if len(s) != n_ch:
             raise ValueError(f"{src}:{ln}: frame has {len(s)} values but the hierarchy "
@@ -273,12 +332,10 @@ def parse_bvh(path: str | os.PathLike) -> BvhData:
         raise
     if not np.all(np.isfinite(motion)):
         f_, c_ = (int(v) for v in np.argwhere(~np.isfinite(motion))[0])
-        j, k = _channel_owner(channels, c_)
+        j, k = _channel_owner(h.channels, c_)
         raise ValueError(f"{src}:{data_lines[f_][0]}: frame {f_}: NaN or inf in joint "
-                         f"{names[j]!r} channel {channels[j][k]}")
-    return BvhData(src, names, np.array(parents), np.array(offsets, float), channels, motion,
-                   frame_time, end_parents, end_offsets,
-                   np.array([ln for ln, _ in data_lines]))
+                         f"{h.names[j]!r} channel {h.channels[j][k]}")
+    return motion
 
 
 def _channel_owner(channels: list[list[str]], c: int) -> tuple[int, int]:
@@ -287,19 +344,6 @@ def _channel_owner(channels: list[list[str]], c: int) -> tuple[int, int]:
             return j, c
         c -= len(ch)
     raise IndexError(c)
-
-
-def axis_rotations(axis: int, angle_rad: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations about coordinate axis 0/1/2 by ``angle_rad`` (...)."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    out = np.zeros(np.shape(angle_rad) + (3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    out[..., axis, axis] = 1.0
-    out[..., i, i] = c
-    out[..., j, j] = c
-    out[..., i, j] = -s
-    out[..., j, i] = s
-    return out
 
 
 def bvh_local_rotations(data: BvhData) -> tuple[np.ndarray, np.ndarray]:
@@ -317,7 +361,7 @@ def bvh_local_rotations(data: BvhData) -> tuple[np.ndarray, np.ndarray]:
         for k, ch in enumerate(data.channels[j]):
             axis = "XYZ".index(ch[0])
             if ch.endswith("rotation"):
-                rot[:, j] = rot[:, j] @ axis_rotations(axis, np.deg2rad(vals[:, k]))
+                rot[:, j] = rot[:, j] @ axis_rot_np(axis, np.deg2rad(vals[:, k]))
             else:
                 pos[:, j, axis] = vals[:, k]
     return rot, pos

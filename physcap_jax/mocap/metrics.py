@@ -33,8 +33,15 @@ from typing import Any
 
 import numpy as np
 
+from physcap_jax.body.models import BODY_MODELS, BOX, CAPSULE, MARKER_NAMES, SPHERE
+from physcap_jax.io.motion import REQUIRED_KEYS, load_motion
+from physcap_jax.math.rotations import quat_to_mat_np
+from physcap_jax.mocap.bodyclip import clip_body_states, motion_body
+from physcap_jax.mocap.load import load_clip
+from physcap_jax.mocap.markers import clip_markers
+
 __all__ = ["CONTACT_HEIGHT", "evaluate", "evaluate_files", "foot_skate", "jitter",
-           "load_truth", "lowest_geom_z", "match_frames", "mpjpe"]
+           "load_truth", "lowest_geom_z", "match_frames", "mpjpe", "penetration"]
 
 CONTACT_HEIGHT = 0.02  # m
 _ANKLE_MARGIN = 0.03  # m
@@ -73,8 +80,6 @@ def match_frames(motion: dict, truth: dict) -> tuple[np.ndarray, np.ndarray, str
 
 def mpjpe(pred: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
     """Mean per-joint position errors (mm): absolute, pelvis-relative, per marker."""
-    from physcap_jax.mocap.markers import MARKER_NAMES
-
     err = np.linalg.norm(pred - ref, axis=-1) * 1000
     rel = np.linalg.norm((pred - pred[:, :1]) - (ref - ref[:, :1]), axis=-1) * 1000
     return {"mpjpe_mm": float(err.mean()), "mpjpe_rel_mm": float(rel.mean()),
@@ -91,9 +96,6 @@ def jitter(joints: np.ndarray, fps: float) -> float | None:
 
 
 def _body_for(d: dict):
-    from physcap_jax.body.models import BODY_MODELS
-    from physcap_jax.mocap.bodyclip import motion_body
-
     if d.get("body") is not None:
         return d["body"]
     if d.get("body_model") not in BODY_MODELS or "body_pos" not in d:
@@ -101,23 +103,15 @@ def _body_for(d: dict):
     return motion_body(d)
 
 
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    from physcap_jax.mocap.bodyclip import _quat_to_mat_np
-
-    return _quat_to_mat_np(q)
-
-
 def lowest_geom_z(body, body_pos: np.ndarray, body_quat: np.ndarray) -> np.ndarray:
     """(T, B) lowest z of each part's collision geometry (inf for parts without geoms)."""
-    from physcap_jax.body.models import BOX, CAPSULE, SPHERE
-
     T, B = body_pos.shape[:2]
-    R = _quat_to_mat(body_quat)  # (T, B, 3, 3)
+    R = quat_to_mat_np(body_quat)  # (T, B, 3, 3)
     out = np.full((T, B), np.inf)
     for i, part in enumerate(body.parts):
         for g in part.geoms:
             c = body_pos[:, i] + R[:, i] @ np.asarray(g.pos, float)
-            Rg = R[:, i] @ _quat_to_mat(np.asarray(g.quat, float)[None])[0]
+            Rg = R[:, i] @ quat_to_mat_np(np.asarray(g.quat, float)[None])[0]
             size = np.asarray(g.size, float)
             if g.type == SPHERE:
                 z = c[:, 2] - size[0]
@@ -197,20 +191,13 @@ def evaluate(motion: dict, truth: dict) -> dict[str, Any]:
 def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     """The reference of ``physcap evaluate``: a capture ``truth.npz`` (joints, fps), a
     ``motion.npz``, or a mocap clip (.bvh, .amc with its ASF; its SPEC markers)."""
-    from physcap_jax.io.motion import REQUIRED_KEYS, load_motion
-
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: truth file not found")
     if p.suffix.lower() in (".bvh", ".amc"):
-        from physcap_jax.mocap.load import load_clip
-        from physcap_jax.mocap.markers import clip_markers
-
         clip = load_clip(p)
         d: dict[str, Any] = {"joints": clip_markers(clip), "fps": clip.fps}
         if clip.skeleton == "ours":
-            from physcap_jax.mocap.bodyclip import clip_body_states
-
             body, xpos, xquat = clip_body_states(clip)
             d.update(body_model=body.name, body_pos=xpos, body_quat=xquat, body=body)
         return d
@@ -251,8 +238,6 @@ def load_truth(path: str | os.PathLike) -> dict[str, Any]:
 def evaluate_files(motion_path: str | os.PathLike, truth_path: str | os.PathLike
                    ) -> dict[str, Any]:
     """Loads a motion.npz and a truth (see :func:`load_truth`) and evaluates."""
-    from physcap_jax.io.motion import load_motion
-
     if not Path(motion_path).is_file():
         raise FileNotFoundError(f"{motion_path}: motion file not found")
     motion = load_motion(motion_path)

@@ -82,12 +82,17 @@ from physcap_jax.body.scaling import (
     scale_segments,
     segment_scales,
 )
-from physcap_jax.math.rotations import quat_to_mat_np
+from physcap_jax.math.rotations import (
+    euler_to_mat_np,
+    mat_to_quat_np,
+    quat_to_mat_np,
+    so3_log_np,
+)
 from physcap_jax.mocap.markers import canonical_joints, canonical_positions, clip_markers
 
 __all__ = [
     "RetargetResult", "Retargeter", "retarget_clip", "retarget_points", "pose_velocity",
-    "contacts", "lowest_points", "resample", "fk_numpy", "make_problem", "get_retargeter",
+    "contacts", "lowest_points", "resample", "make_problem", "get_retargeter",
 ]
 
 CALIBRATED = ("pelvis", "thorax", "head")
@@ -153,19 +158,8 @@ class Retargeter:
         self._solve_chunk = jax.jit(self._chunk_impl)
 
     # -- kinematics with traced geometry --------------------------------------------------
-    def _forward_mats(self, geom, q):
-        rel = self.kin.joint_rotations(q)
-        pos, mats = [q[0:3]], [rel[0]]
-        ap, ac = geom["anchor_parent"], geom["anchor_child"]
-        for i in range(1, self.kin.nbody):
-            p = self.kin.parent[i]
-            r = mats[p] @ rel[i]
-            pos.append(pos[p] + mats[p] @ ap[i] - r @ ac[i])
-            mats.append(r)
-        return jnp.stack(pos), jnp.stack(mats)
-
     def _points(self, geom, q):
-        pos, mats = self._forward_mats(geom, q)
+        pos, mats = self.kin.forward_mats(q, geom["anchor_parent"], geom["anchor_child"])
         part = geom["part"]
         return pos[part] + jnp.einsum("kij,kj->ki", mats[part], geom["local"]), mats
 
@@ -295,7 +289,7 @@ class Retargeter:
     def _best_limbs(self, geom, cands, target):
         """Combine candidate solutions: per limb the one with the smallest point error."""
         qs = np.stack(cands)
-        pos, mats = fk_numpy(self.kin, geom, qs)
+        pos, mats = self.kin.forward_np(qs, geom["anchor_parent"], geom["anchor_child"])
         part = np.asarray(geom["part"])
         pts = pos[:, part] + np.einsum("tkij,kj->tki", mats[:, part], np.asarray(geom["local"]))
         w = np.asarray(geom["weight"])
@@ -310,76 +304,8 @@ class Retargeter:
 
     def forward(self, geom: dict, q: np.ndarray):
         """Body CoM positions (T, B, 3) and orientations wxyz (T, B, 4) of poses q (T, ndof)."""
-        pos, mats = fk_numpy(self.kin, geom, q)
+        pos, mats = self.kin.forward_np(q, geom["anchor_parent"], geom["anchor_child"])
         return pos, mat_to_quat_np(mats)
-
-
-
-
-def mat_to_quat_np(m) -> np.ndarray:
-    """Unit wxyz quaternions (w >= 0) of rotation matrices (..., 3, 3), numpy (Shepperd)."""
-    m = np.asarray(m, float)
-    shape = m.shape[:-2]
-    m = m.reshape(-1, 3, 3)
-    tr = np.trace(m, axis1=1, axis2=2)
-    cand = np.stack([1 + tr, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-                     1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-                     1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
-    k = np.argmax(cand, -1)
-    s = 0.5 / np.sqrt(np.maximum(cand[np.arange(len(k)), k], 1e-12))
-    d = lambda i, j: m[:, i, j] - m[:, j, i]
-    a = lambda i, j: m[:, i, j] + m[:, j, i]
-    opts = [np.stack([0.25 / s, d(2, 1) * s, d(0, 2) * s, d(1, 0) * s], -1),
-            np.stack([d(2, 1) * s, 0.25 / s, a(0, 1) * s, a(0, 2) * s], -1),
-            np.stack([d(0, 2) * s, a(0, 1) * s, 0.25 / s, a(1, 2) * s], -1),
-            np.stack([d(1, 0) * s, a(0, 2) * s, a(1, 2) * s, 0.25 / s], -1)]
-    q = np.choose(k[:, None], opts)
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    return q.reshape(shape + (4,))
-
-
-def _axis_rot_np(axis: int, a: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    r = np.zeros(a.shape + (3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    r[..., axis, axis] = 1.0
-    r[..., i, i] = c
-    r[..., j, j] = c
-    r[..., i, j] = -s
-    r[..., j, i] = s
-    return r
-
-
-def _euler_np(angles: np.ndarray, order: str) -> np.ndarray:
-    r = None
-    for k, ax in enumerate(order):
-        rk = _axis_rot_np("xyz".index(ax), angles[..., k])
-        r = rk if r is None else r @ rk
-    return r
-
-
-def fk_numpy(kin: Kinematics, geom: dict | None, q: np.ndarray):
-    """Host-side forward kinematics (float64, no compilation) of poses q (T, ndof).
-
-    Args:
-        kin: kinematic tables (topology, Euler orders).
-        geom: `Retargeter.geometry` (anchors of the scaled model) or None for kin's own.
-
-    Returns:
-        CoM positions (T, B, 3) and orientation matrices (T, B, 3, 3).
-    """
-    q = np.asarray(q, float)
-    ap = kin.anchor_parent if geom is None else np.asarray(geom["anchor_parent"], float)
-    ac = kin.anchor_child if geom is None else np.asarray(geom["anchor_child"], float)
-    pos = [q[:, 0:3]]
-    mats = [_euler_np(q[:, 3:6], ROOT_ORDER)]
-    for i in range(1, kin.nbody):
-        p = kin.parent[i]
-        r = mats[p] @ _euler_np(q[:, kin.slices[i]], kin.orders[i])
-        pos.append(pos[p] + mats[p] @ ap[i] - r @ ac[i])
-        mats.append(r)
-    return np.stack(pos, 1), np.stack(mats, 1)
 
 
 def _pad(a, s, e, n):
@@ -570,7 +496,7 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
     prog = None if progress is None else (lambda n: progress(n / n_pass))
     q, cost = rt.solve(geom, targets, q0, rotations, progress=prog)
     if calibrate:
-        pos, mats = fk_numpy(rt.kin, geom, q)
+        pos, mats = rt.kin.forward_np(q, geom["anchor_parent"], geom["anchor_child"])
         new_markers = list(body.markers)
         for n in CALIBRATED:
             k = MARKER_NAMES.index(n)
@@ -664,7 +590,7 @@ def retarget_clip(clip, body_name: str = "vondrak18", **kwargs) -> RetargetResul
 
 def _states(body: BodyModel, q: np.ndarray):
     """Part positions (T, B, 3), quaternions wxyz (T, B, 4) and the 15 markers (T, 15, 3)."""
-    pos, mats = fk_numpy(Kinematics(body), None, q)
+    pos, mats = Kinematics(body).forward_np(q)
     part = np.array([i for i, _ in body.markers])
     off = np.array([o for _, o in body.markers], float)
     joints = pos[:, part] + np.einsum("tkij,kj->tki", mats[:, part], off)
@@ -707,25 +633,14 @@ def pose_velocity(q: np.ndarray, fps: float) -> np.ndarray:
         return np.zeros_like(q)
     dt = 1.0 / fps
     qd = np.gradient(q, dt, axis=0)
-    rot = _euler_np(q[:, 3:6], ROOT_ORDER)
+    rot = euler_to_mat_np(q[:, 3:6], ROOT_ORDER)
     nxt = np.concatenate([rot[1:], rot[-1:]])
     prv = np.concatenate([rot[:1], rot[:-1]])
     span = np.full(T, 2.0 * dt)
     span[0] = span[-1] = dt
     rel = np.einsum("tij,tkj->tik", nxt, prv)  # R_next R_prev^T (world-frame increment)
-    qd[:, 3:6] = _log_so3(rel) / span[:, None]
+    qd[:, 3:6] = so3_log_np(rel) / span[:, None]
     return qd
-
-
-def _log_so3(r: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3) of rotation matrices (..., 3, 3)."""
-    tr = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    ang = np.arccos(tr)
-    v = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
-                  r[..., 1, 0] - r[..., 0, 1]], -1)
-    s = np.sin(ang)
-    fac = np.where(s > 1e-8, ang / np.where(s > 1e-8, 2 * s, 1.0), 0.5)
-    return v * fac[..., None]
 
 
 def contacts(body: BodyModel, pos: np.ndarray, quat: np.ndarray, fps: float,
