@@ -15,13 +15,14 @@ from physcap_jax.io.scene import (
     Environment,
     Ground,
     Scene,
+    StaticBox,
     environment_from_dict,
     load_environment,
     load_scene,
     parse_scene,
     resolve_part,
-    rpy_to_matrix,
 )
+from physcap_jax.math.rotations import rpy_to_mat_np
 
 SPEC_EXAMPLE = """\
 body: vondrak18            # vondrak13 | vondrak18 | none (objects only)
@@ -171,8 +172,14 @@ def test_vondrak13_parts():
 
 
 def test_part_names_and_resolve():
-    assert len(PART_NAMES["vondrak18"]) == 18 and len(PART_NAMES["vondrak13"]) == 13
-    assert PART_NAMES["vondrak18"][2] == "thorax"
+    # the SPEC part order (motion.npz body_pos/body_quat/contact), written out
+    assert PART_NAMES["vondrak18"] == (
+        "pelvis", "abdomen", "thorax", "head", "r_upper_arm", "r_forearm", "r_hand",
+        "l_upper_arm", "l_forearm", "l_hand", "r_thigh", "r_shin", "r_foot", "r_toes",
+        "l_thigh", "l_shin", "l_foot", "l_toes")
+    assert PART_NAMES["vondrak13"] == (
+        "pelvis", "torso", "head", "r_clavicle", "r_upper_arm", "r_forearm", "l_clavicle",
+        "l_upper_arm", "l_forearm", "r_thigh", "r_shin", "l_thigh", "l_shin")
     assert resolve_part("vondrak18", "torso") == 2
     assert resolve_part("vondrak13", "torso") == 1
     assert resolve_part("vondrak18", "l_toes") == 17
@@ -180,16 +187,21 @@ def test_part_names_and_resolve():
         resolve_part("vondrak13", "r_toes")
 
 
-def test_rpy_to_matrix():
+def test_rpy_convention():
     # Yaw of 90 degrees takes x to y.
-    np.testing.assert_allclose(rpy_to_matrix((0, 0, math.pi / 2)) @ [1, 0, 0], [0, 1, 0],
+    np.testing.assert_allclose(rpy_to_mat_np((0, 0, math.pi / 2)) @ [1, 0, 0], [0, 1, 0],
                                atol=1e-12)
     # Roll is applied first, then pitch, then yaw, all about fixed axes.
     r, p, y = 0.3, -0.2, 1.1
-    rx = rpy_to_matrix((r, 0, 0))
-    ry = rpy_to_matrix((0, p, 0))
-    rz = rpy_to_matrix((0, 0, y))
-    np.testing.assert_allclose(rpy_to_matrix((r, p, y)), rz @ ry @ rx, atol=1e-12)
+    rx = rpy_to_mat_np((r, 0, 0))
+    ry = rpy_to_mat_np((0, p, 0))
+    rz = rpy_to_mat_np((0, 0, y))
+    np.testing.assert_allclose(rpy_to_mat_np((r, p, y)), rz @ ry @ rx, atol=1e-12)
+    # a static box's rotation is its rpy's
+    box = StaticBox(center=(0.0, 0.0, 0.0), size=(1.0, 1.0, 1.0), rpy=(r, p, y))
+    np.testing.assert_array_equal(box.rotation(), rpy_to_mat_np((r, p, y)))
+    c, s = math.cos(p), math.sin(p)
+    np.testing.assert_allclose(ry, [[c, 0, s], [0, 1, 0], [-s, 0, c]], atol=1e-15)
 
 
 def test_to_dict_round_trip():

@@ -25,6 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+__all__ = ["BODY_MODELS", "BOX", "CAPSULE", "DE_LEVA", "GEOM_NAMES", "JOINT_DOFS",
+           "MARKER_NAMES", "SPHERE", "BodyModel", "Geom", "Part", "get_body_model"]
+
 D = np.pi / 180.0
 
 # geom type codes shared by collision, rendering and I/O
@@ -355,6 +358,7 @@ def _vondrak18() -> BodyModel:
     l_arm, l_leg = _limb_parts("l", 2, 0, True, True, "saddle")
     for chain in (r_arm, l_arm, r_leg, l_leg):
         parts += _chain(chain, len(parts))
+    # the thesis pushes "the torso"; on vondrak18 that is the thorax (scene-file alias)
     return _finish("vondrak18", parts, {"torso": "thorax"})
 
 

@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from physcap_jax.body.models import BODY_MODELS, MARKER_NAMES
 from physcap_jax.io.atomic import atomic_open
 from physcap_jax.io.npz import read_npz
-from physcap_jax.io.scene import PART_NAMES
 
 __all__ = ["OPTIONAL_KEYS", "REQUIRED_KEYS", "load_motion", "read_npz", "save_motion",
            "validate_motion"]
@@ -41,7 +41,7 @@ REQUIRED_KEYS: tuple[str, ...] = (
 )
 OPTIONAL_KEYS: tuple[str, ...] = ("grf", "torque", "objects_pos", "objects_quat")
 
-N_JOINTS = 15
+N_JOINTS = len(MARKER_NAMES)  # the SPEC evaluation markers
 
 # Loose on purpose: a float32 simulation drifts a little; this catches xyzw/zero mistakes.
 _QUAT_NORM_TOL = 1e-2
@@ -130,7 +130,7 @@ def validate_motion(arrays: Mapping[str, Any], source: str = "<motion>") -> dict
         raise _err(source, "joints", "must have at least one frame (T >= 1)")
     out["joints"] = joints
 
-    n_parts = len(PART_NAMES[body_model]) if body_model in PART_NAMES else None
+    n_parts = BODY_MODELS[body_model].nbody if body_model in BODY_MODELS else None
     b_expect = f"(T={T}, B={n_parts}" if n_parts is not None else f"(T={T}, B"
     out["q"] = _float_array(source, "q", arrays["q"], 2, {0: T}, f"(T={T}, ndof)")
     out["body_pos"] = _float_array(source, "body_pos", arrays["body_pos"], 3,

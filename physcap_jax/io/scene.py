@@ -29,6 +29,9 @@ from typing import Any
 import numpy as np
 import yaml
 
+from physcap_jax.body.models import BODY_MODELS as _BODIES
+from physcap_jax.math.rotations import rpy_to_mat_np
+
 __all__ = [
     "BODY_MODELS",
     "PART_ALIASES",
@@ -46,31 +49,16 @@ __all__ = [
     "load_scene",
     "parse_scene",
     "resolve_part",
-    "rpy_to_matrix",
 ]
 
-# Part order is part of the external contract (motion.npz body_pos/body_quat/contact).
-PART_NAMES: dict[str, tuple[str, ...]] = {
-    "vondrak18": (
-        "pelvis", "abdomen", "thorax", "head",
-        "r_upper_arm", "r_forearm", "r_hand",
-        "l_upper_arm", "l_forearm", "l_hand",
-        "r_thigh", "r_shin", "r_foot", "r_toes",
-        "l_thigh", "l_shin", "l_foot", "l_toes",
-    ),
-    "vondrak13": (
-        "pelvis", "torso", "head",
-        "r_clavicle", "r_upper_arm", "r_forearm",
-        "l_clavicle", "l_upper_arm", "l_forearm",
-        "r_thigh", "r_shin", "l_thigh", "l_shin",
-    ),
-}
-
-# The thesis pushes "the torso"; on vondrak18 that is the thorax.
-PART_ALIASES: dict[str, dict[str, str]] = {"vondrak18": {"torso": "thorax"}, "vondrak13": {}}
+# Part names and their order (part of the external contract: motion.npz body_pos/body_quat/
+# contact) and part aliases (the thesis pushes "the torso"; on vondrak18 that is the
+# thorax) are the body models' own.
+PART_NAMES: dict[str, tuple[str, ...]] = {n: b.part_names for n, b in _BODIES.items()}
+PART_ALIASES: dict[str, dict[str, str]] = {n: dict(b.aliases) for n, b in _BODIES.items()}
 
 # "none" simulates free objects only.
-BODY_MODELS: tuple[str, ...] = ("vondrak13", "vondrak18", "none")
+BODY_MODELS: tuple[str, ...] = (*_BODIES, "none")
 
 SHAPE_SIZE_LEN: dict[str, int] = {"box": 3, "sphere": 1, "capsule": 2}
 
@@ -131,7 +119,7 @@ class StaticBox:
 
     def rotation(self) -> np.ndarray:
         """Returns the (3, 3) local-to-world rotation matrix of the box."""
-        return rpy_to_matrix(self.rpy)
+        return rpy_to_mat_np(self.rpy)
 
 
 @dataclass(frozen=True)
@@ -303,23 +291,8 @@ class Scene:
 # --------------------------------------------------------------------------- helpers
 
 
-def rpy_to_matrix(rpy) -> np.ndarray:
-    """Rotation matrix of roll-pitch-yaw angles about the fixed x, y, z axes.
-
-    Args:
-        rpy: (roll, pitch, yaw) in radians.
-
-    Returns:
-        (3, 3) matrix ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
-    """
-    r, p, y = (float(a) for a in rpy)
-    cr, sr = math.cos(r), math.sin(r)
-    cp, sp = math.cos(p), math.sin(p)
-    cy, sy = math.cos(y), math.sin(y)
-    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return rz @ ry @ rx
+# scene-API name of math.rotations.rpy_to_mat_np (tests/test_sim_capsule_box.py uses it)
+rpy_to_matrix = rpy_to_mat_np
 
 
 def resolve_part(body_model: str, name: str) -> int:
