@@ -44,6 +44,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from physcap_jax.math.rotations import quat_to_mat_np
+
 __all__ = [
     "corrupt_mask",
     "moving_ellipse_video",
@@ -65,12 +67,6 @@ LIMB_PROB = 0.5
 
 
 # --------------------------------------------------------------------------- motion
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    from physcap_jax.app.preview import quat_to_matrix
-
-    return quat_to_matrix(q)
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -163,7 +159,7 @@ def _check_joint_fit(src: str, body, pos: np.ndarray, quat: np.ndarray) -> None:
     parents = np.array([p.parent for p in body.parts])
     anchor = np.array([p.anchor for p in body.parts], float)
     com = np.array([p.com for p in body.parts], float)
-    R = _quat_to_mat(quat)
+    R = quat_to_mat_np(quat)
     c = np.arange(1, len(parents))
     p = parents[1:]
     from_p = pos[:, p] + np.einsum("tbij,bj->tbi", R[:, p], anchor[c] - com[p])
@@ -237,16 +233,6 @@ def _signed_distance(m: np.ndarray) -> np.ndarray:
     inside = cv2.distanceTransform(m8, cv2.DIST_L2, 3)
     outside = cv2.distanceTransform(1 - m8, cv2.DIST_L2, 3)
     return np.where(m8 > 0, inside, -outside + 1.0).astype(np.float32) - 0.5
-
-
-def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], corr: float
-                  ) -> np.ndarray:
-    """Zero-mean, unit-std Gaussian random field with correlation length ``corr`` px."""
-    n = rng.standard_normal(shape).astype(np.float32)
-    if corr > 0.5:
-        n = cv2.GaussianBlur(n, (0, 0), corr)
-    sd = float(n.std())
-    return n / sd if sd > 0 else n
 
 
 def corrupt_mask(mask: np.ndarray, severity: float, rng: np.random.Generator) -> np.ndarray:

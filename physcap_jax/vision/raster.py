@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physcap_jax.body.kinematics import Kinematics
+from physcap_jax.body.kinematics import ROOT_ORDER, Kinematics
 from physcap_jax.body.models import BOX, CAPSULE, SPHERE, BodyModel
-from physcap_jax.math.rotations import quat_to_mat
+from physcap_jax.math.rotations import mat_to_euler_np, quat_to_mat, quat_to_mat_np
 from physcap_jax.vision.camera import DEFAULT_NEAR, CameraArrays, project
 
 __all__ = ["DEFAULT_HEIGHT", "DEFAULT_SHARPNESS", "DEFAULT_WIDTH", "Rasterizer",
@@ -75,13 +75,6 @@ def _box_tables():
 _CORNER_SIGNS, _EDGE_ENDS, _EDGE_FACES = _box_tables()
 
 
-def _np_quat_to_mat(q):
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 class Rasterizer:
     """Soft silhouette renderer of one body model; static geometry, jit-compiled calls.
 
@@ -111,7 +104,7 @@ class Rasterizer:
         caps, sph, boxes = [], [], []
         for i, part in enumerate(body.parts):
             for g in part.geoms:
-                rot = _np_quat_to_mat(g.quat)
+                rot = quat_to_mat_np(g.quat)
                 if g.type == CAPSULE:
                     caps.append((i, np.asarray(g.pos, float), rot[:, 2] * g.size[1], g.size[0]))
                 elif g.type == SPHERE:
@@ -356,10 +349,7 @@ def random_poses(body: BodyModel, n: int, seed: int = 0, centre=(0.0, 0.0, 1.0))
     # uniform rotation -> zyx Euler angles of the root
     quat = rng.standard_normal((n, 4))
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
-    m = np.stack([_np_quat_to_mat(x) for x in quat])
-    q[:, 3] = np.arctan2(m[:, 1, 0], m[:, 0, 0])
-    q[:, 4] = np.arcsin(np.clip(-m[:, 2, 0], -1, 1))
-    q[:, 5] = np.arctan2(m[:, 2, 1], m[:, 2, 2])
+    q[:, 3:6] = mat_to_euler_np(quat_to_mat_np(quat), ROOT_ORDER)
     q[:, 6:] = rng.uniform(lim[:, 0], lim[:, 1], (n, len(lim)))
     return q
 
@@ -409,13 +399,6 @@ def _cone_eval(u, v, cu, cv, eu, ev, a, b, hh, ah, rr1, rr2):
     return -jnp.where(below | above, corner, side)
 
 
-def _round_cone(u, v, u1, v1, u2, v2, r1, r2):
-    """Signed distance (positive inside) to the convex hull of two circles (exact;
-    Quilez's uneven capsule). Broadcasts the pixel grid (u, v) against the parameters."""
-    p = _cone_params(u1, v1, u2, v2, r1, r2)
-    return _cone_eval(u, v, *(p[..., j] for j in range(10)))
-
-
 def naive_ray_capsules(body: BodyModel, width: int = DEFAULT_WIDTH,
                        height: int = DEFAULT_HEIGHT):
     """The benchmark reference: a naive full-image 3-D soft rasterizer.
@@ -428,7 +411,7 @@ def naive_ray_capsules(body: BodyModel, width: int = DEFAULT_WIDTH,
     seg_part, seg_pos, seg_half, seg_r = [], [], [], []
     for i, part in enumerate(body.parts):
         for g in part.geoms:
-            rot = _np_quat_to_mat(g.quat)
+            rot = quat_to_mat_np(g.quat)
             if g.type == BOX:
                 ax = int(np.argmax(g.size))
                 others = [g.size[k] for k in range(3) if k != ax]

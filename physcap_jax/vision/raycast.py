@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from physcap_jax.body.models import BOX, CAPSULE, SPHERE, BodyModel
-from physcap_jax.math.rotations import quat_to_mat_np as _quat_to_mat
+from physcap_jax.math.rotations import quat_to_mat_np
 
 __all__ = ["exact_depth", "exact_silhouettes", "pixel_rays", "world_geoms"]
 
@@ -33,12 +33,12 @@ def world_geoms(body: BodyModel, xpos, xquat) -> list:
         xpos: (B, 3) part CoM positions; xquat: (B, 4) part orientations, wxyz.
     """
     xpos = np.asarray(xpos, float)
-    rot = _quat_to_mat(xquat)
+    rot = quat_to_mat_np(xquat)
     out = []
     for i, part in enumerate(body.parts):
         for g in part.geoms:
             c = xpos[i] + rot[i] @ np.asarray(g.pos, float)
-            r = rot[i] @ _quat_to_mat(g.quat)
+            r = rot[i] @ quat_to_mat_np(g.quat)
             out.append((g.type, c, r, np.asarray(g.size, float)))
     return out
 
