@@ -1,4 +1,4 @@
-"""Accuracy figures of the physics core on vondrak18 (the README's "Measured accuracy"):
+"""Accuracy figures of the physics core on vondrak18 (docs/accuracy.md):
 
 - 5 s passive drops from 0.3 m with a sideways and a spinning velocity in `--drops`
   directions (one batch): joint-anchor gaps (RMS and worst), hinge/saddle axis errors,
@@ -20,6 +20,8 @@ import argparse
 import json
 
 import numpy as np
+
+__all__ = ["main"]
 
 
 def main() -> None:
@@ -49,29 +51,21 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from physcap_jax.body.models import get_body_model
     from physcap_jax.sim.compile import jit
     from physcap_jax.sim.diagnostics import axis_errors, joint_gaps, limit_overshoot
-    from physcap_jax.sim.model import (
-        SolverOptions,
-        State,
-        build_model,
-        hold_control,
-        initial_state,
-        joint_angles,
-        passive_control,
-        stand_on_ground,
-    )
+    from physcap_jax.sim.model import SolverOptions, State, passive_control
+    from physcap_jax.sim.setup import standing_world
     from physcap_jax.sim.step import rollout
 
     opt = SolverOptions(nsweeps=a.sweeps, box_contacts=a.box_contacts, omega=a.omega,
                         warm_factor=a.warm, momentum=a.momentum,
                         limit_projection=a.limit_projection,
                         **({} if a.contact_erp is None else {"contact_erp": a.contact_erp}))
-    body = get_body_model("vondrak18")
-    model, info = build_model(body, options=opt, dt=a.dt)
+    # vondrak18 standing on the ground with hold motors: the start of the drops (lifted
+    # below) and of the standing test
+    world = standing_world(options=opt, dt=a.dt)
+    model, s = world.model, world.state
     n5, n2, n1 = (round(t / a.dt) for t in (5.0, 2.0, 1.0))
-    s = initial_state(model, info)
     # drop k: from 0.3 m, drifting at 0.3 m/s and spinning at 0.5 rad/s in horizontal
     # directions turned by k * 360 / drops degrees (drop 0: drift along +y, spin about +x)
     th = 2 * np.pi * np.arange(a.drops) / a.drops
@@ -97,10 +91,7 @@ def main() -> None:
     deg = 180 / jnp.pi
     per_drop_limit = deg * ov.max((1, 2))
 
-    q = stand_on_ground(model, info)
-    s0 = initial_state(model, info, q)
-    hold = hold_control(model, joint_angles(model, s0))
-    _, (_, sinf) = jit(lambda s: rollout(model, s, hold, n2))(s0)
+    _, (_, sinf) = jit(lambda s: rollout(model, s, world.ctrl, n2))(world.state)
     pressed = sinf.contact_force[-n1:] > 0
     depth = jnp.where(pressed, -sinf.contact_point[-n1:, :, 2], 0.0)
     out = {

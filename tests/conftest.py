@@ -14,19 +14,13 @@ def drifting_stand():
     motors, joints and limits all active in one step)."""
 
     def make(options):
-        from physcap_jax.body.models import get_body_model
-        from physcap_jax.sim.model import (
-            State,
-            build_model,
-            hold_control,
-            initial_state,
-            joint_angles,
-        )
+        from physcap_jax.sim.model import State
+        from physcap_jax.sim.setup import standing_world
 
-        model, info = build_model(get_body_model("vondrak18"), options=options)
-        s = initial_state(model, info)
+        world = standing_world(options=options)
+        s = world.state
         s = State(s.xpos, s.xquat, s.vel.at[:, 1].add(0.3), s.angvel.at[:, 0].add(0.5),
                   s.time, s.lam)
-        return model, s, hold_control(model, joint_angles(model, s))
+        return world.model, s, world.ctrl
 
     return make

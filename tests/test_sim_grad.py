@@ -13,16 +13,9 @@ import jax
 import numpy as np
 import pytest
 
-from physcap_jax.body.models import get_body_model
 from physcap_jax.sim.compile import jit
-from physcap_jax.sim.model import (
-    SolverOptions,
-    build_model,
-    hold_control,
-    initial_state,
-    joint_angles,
-    stand_on_ground,
-)
+from physcap_jax.sim.model import SolverOptions, hold_control, joint_angles
+from physcap_jax.sim.setup import standing_world
 from physcap_jax.sim.step import rollout
 
 
@@ -34,8 +27,8 @@ def _head(xpos):
 def _standing(nsteps, **options):
     """(model, s0, tgt0, loss): vondrak18 standing on both feet with hold motors;
     loss(targets) = `_head` after nsteps with those motor targets."""
-    model, info = build_model(get_body_model("vondrak18"), options=SolverOptions(**options))
-    s0 = initial_state(model, info, stand_on_ground(model, info))
+    world = standing_world(options=SolverOptions(**options))
+    model, s0 = world.model, world.state
 
     def loss(tgt):
         final, _ = rollout(model, s0, hold_control(model, tgt), nsteps)

@@ -12,28 +12,21 @@ import pytest
 
 from physcap_jax.body.models import get_body_model
 from physcap_jax.sim.diagnostics import axis_errors, joint_gaps, limit_overshoot
-from physcap_jax.sim.model import (
-    State,
-    build_model,
-    hold_control,
-    initial_state,
-    joint_angles,
-    passive_control,
-)
+from physcap_jax.sim.model import State, hold_control, joint_angles, passive_control
+from physcap_jax.sim.setup import standing_world
 from physcap_jax.sim.step import rollout, rollout_batch, step
 
 
 @pytest.fixture(scope="session")
 def humanoid():
-    model, info = build_model(get_body_model("vondrak18"))
-    return model, info
+    """vondrak18 standing on the ground, hold motors on every DOF (sim.setup.World)."""
+    return standing_world()
 
 
 @pytest.fixture(scope="session")
 def drop(humanoid):
     """5 s passive drop from 0.3 m with a sideways drift and a spin."""
-    model, info = humanoid
-    s = initial_state(model, info)
+    model, s = humanoid.model, humanoid.state
     s = State(s.xpos.at[:, 2].add(0.3), s.xquat, s.vel.at[:, 1].add(0.3),
               s.angvel.at[:, 0].add(0.5), s.time, s.lam)
     _, (traj, infos) = jax.jit(lambda s: rollout(model, s, passive_control(model), 600))(s)
@@ -41,7 +34,7 @@ def drop(humanoid):
 
 
 def test_passive_drop_joints_hold(humanoid, drop):
-    model, _ = humanoid
+    model = humanoid.model
     traj, infos = drop
     assert not bool(infos.nonfinite.any())
     gaps = jax.vmap(lambda x, q: joint_gaps(model, x, q))(traj.xpos, traj.xquat)
@@ -69,9 +62,7 @@ def test_passive_drop_joints_hold(humanoid, drop):
 
 
 def test_standing_with_motors_rests_on_ground(humanoid):
-    model, info = humanoid
-    s = initial_state(model, info)
-    ctrl = hold_control(model, joint_angles(model, s), gamma=120.0)
+    model, s, ctrl = humanoid.model, humanoid.state, humanoid.ctrl  # hold motors, gamma 120
     _, (traj, infos) = jax.jit(lambda s: rollout(model, s, ctrl, 240))(s)
     cp = infos.contact_point[-120:]
     pressed = infos.contact_force[-120:] > 0
@@ -85,9 +76,9 @@ def test_standing_with_motors_rests_on_ground(humanoid):
     np.testing.assert_allclose(total, 75.0 * 9.81, rtol=0.05)
 
 
-def _arm_test(model, info, gamma):
+def _arm_test(world, gamma):
     """Hold everything; the right shoulder targets 90 degrees of forward flexion."""
-    s = initial_state(model, info)
+    model, s = world.model, world.state
     target = joint_angles(model, s)
     body = get_body_model("vondrak18")
     k = body.dof_names()[6:].index("r_shoulder_y")
@@ -103,29 +94,25 @@ def _arm_test(model, info, gamma):
 
 
 def test_motor_holds_arm_against_gravity(humanoid):
-    model, info = humanoid
-    ang, _ = _arm_test(model, info, gamma=120.0)
+    ang, _ = _arm_test(humanoid, gamma=120.0)
     assert abs(ang + np.pi / 2) < np.deg2rad(5.0), np.rad2deg(ang)
 
 
 def test_weak_motor_cannot_hold_arm(humanoid):
-    model, info = humanoid
-    m = np.asarray(model.body_mass)
+    m = np.asarray(humanoid.model.body_mass)
     arm = m[4] + m[5] + m[6]
     # gravity torque of the horizontal arm about the shoulder exceeds the motor bound
     # gamma (m_thorax + m_upper_arm) / 2 (eq. 3.186) for gamma = 1
     torque_needed = arm * 9.81 * 0.25
     assert 1.0 * 0.5 * (m[2] + m[4]) < torque_needed
-    ang, _ = _arm_test(model, info, gamma=1.0)
+    ang, _ = _arm_test(humanoid, gamma=1.0)
     assert ang > -np.pi / 2 + np.deg2rad(30.0), np.rad2deg(ang)
 
 
 def test_no_retrace_when_only_traced_values_change(humanoid):
-    model, info = humanoid
-    s = initial_state(model, info)
+    model, s, ctrl = humanoid.model, humanoid.state, humanoid.ctrl
     # a wrapper of its own: jit caches are shared by every jax.jit(step) in the session
     f = jax.jit(lambda m, st, c: step(m, st, c))
-    ctrl = hold_control(model, joint_angles(model, s))
     f(model, s, ctrl)
     m2 = eqx.tree_at(lambda m: (m.body_mass, m.cp_friction, m.plane_friction),
                      model, (model.body_mass * 1.1, model.cp_friction * 0.3,
@@ -140,8 +127,7 @@ def test_no_retrace_when_only_traced_values_change(humanoid):
 def test_batch_of_different_worlds_matches_single_worlds(humanoid):
     """vmapped worlds with different friction and initial heights: the batched (batch-last)
     solver gives the same result as running each world alone."""
-    model, info = humanoid
-    s0 = initial_state(model, info)
+    model, s0 = humanoid.model, humanoid.state
     lifts = jnp.array([0.0, 0.05, 0.1, 0.2])
     states = jax.vmap(lambda d: State(s0.xpos.at[:, 2].add(d), s0.xquat, s0.vel, s0.angvel,
                                       s0.time, s0.lam))(lifts)

@@ -9,12 +9,11 @@ SCRIPT = textwrap.dedent("""
     from physcap_jax.sim.parallel import use_cpu_cores
     assert use_cpu_cores(2) == 2
     import equinox as eqx, jax, jax.numpy as jnp, numpy as np
-    from physcap_jax.body.models import get_body_model
-    from physcap_jax.sim.model import State, build_model, initial_state, passive_control
+    from physcap_jax.sim.model import State
+    from physcap_jax.sim.setup import standing_world
     from physcap_jax.sim.step import batch_axes, rollout_batch
     assert jax.local_device_count() == 2, jax.local_devices()
-    model, info = build_model(get_body_model("vondrak13"), dt=1 / 120)
-    s0 = initial_state(model, info)
+    model, _, s0, ctrl, _ = standing_world("vondrak13", dt=1 / 120, hold=False)
     lifts = jnp.linspace(0.0, 0.2, 8)
     states = jax.vmap(lambda d: State(s0.xpos.at[:, 2].add(d), s0.xquat, s0.vel, s0.angvel,
                                       s0.time, s0.lam))(lifts)
@@ -22,7 +21,6 @@ SCRIPT = textwrap.dedent("""
     models = eqx.tree_at(lambda m: m.plane_friction, model,
                          fric[:, None] * model.plane_friction[None])
     axes = batch_axes(model, ("plane_friction",))
-    ctrl = passive_control(model)
     run = lambda devices: jax.jit(lambda m, s: rollout_batch(
         m, s, ctrl, 40, model_axes=axes, chunk=2, collect=True, devices=devices))(models, states)
     (f2, i2), (f1, i1) = run("auto"), run(None)
