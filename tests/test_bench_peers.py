@@ -52,18 +52,18 @@ def test_peak_rss_mb_is_at_least_current_rss():
 
 
 def test_load_overrides_timestep(xml):
-    assert peers._load(xml, None).opt.timestep == pytest.approx(0.005)
-    assert peers._load(xml, 0.002).opt.timestep == pytest.approx(0.002)
+    assert peers.load_model(xml, None).opt.timestep == pytest.approx(0.005)
+    assert peers.load_model(xml, 0.002).opt.timestep == pytest.approx(0.002)
 
 
 def test_perturbed_qpos_moves_only_hinges_and_is_seeded(xml):
-    model = peers._load(xml, None)
-    qpos = peers._perturbed_qpos(model, 64)
+    model = peers.load_model(xml, None)
+    qpos = peers.perturbed_qpos(model, 64)
     assert qpos.shape == (64, model.nq)
     np.testing.assert_array_equal(qpos[:, :7], np.tile(model.qpos0[:7], (64, 1)))
     noise = qpos[:, 7:] - model.qpos0[7:]
     assert 0.008 < noise.std() < 0.012
-    np.testing.assert_array_equal(qpos, peers._perturbed_qpos(model, 64))
+    np.testing.assert_array_equal(qpos, peers.perturbed_qpos(model, 64))
 
 
 def test_mujoco_single_thread(xml):
@@ -76,7 +76,7 @@ def test_mujoco_batch(xml, method):
     result = peers.mujoco_batch(xml, nworld=8, steps=20, method=method)
     _check_throughput(result, "mujoco-c-batch8 humanoid_floorall.xml")
     assert result["nthread"] == os.cpu_count()
-    expected = "batch" if peers._has_batch_api() else "threadpool"
+    expected = "batch" if peers.has_batch_api() else "threadpool"
     assert result["method"] == (expected if method == "auto" else method)
 
 

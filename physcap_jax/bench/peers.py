@@ -18,6 +18,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+__all__ = ["has_batch_api", "load_model", "mjx_batch", "mujoco_batch", "mujoco_single_thread",
+           "perturbed_qpos", "reference_model_path"]
+
 _RESET_EVERY = 1000  # single-thread steps between resets, so a fallen body does not dominate
 _WARMUP_STEPS = 100
 _QPOS_NOISE = 0.01  # rad or m added to hinge and slide joints of each batched world
@@ -66,7 +69,7 @@ def mujoco_single_thread(xml_path: str, steps: int = 5000, dt: float | None = No
     Returns:
         ``{"per_s", "compile_s", "reference"}``.
     """
-    model = _load(xml_path, dt)
+    model = load_model(xml_path, dt)
     data = mujoco.MjData(model)
     for _ in range(_WARMUP_STEPS):
         mujoco.mj_step(model, data)
@@ -116,14 +119,14 @@ def mujoco_batch(
     """
     if method not in _BATCH_METHODS:
         raise ValueError(f"method must be one of {_BATCH_METHODS}, got {method!r}")
-    has_batch = _has_batch_api()
+    has_batch = has_batch_api()
     if method == "batch" and not has_batch:
         raise ValueError(f"mujoco {mujoco.__version__} has no mujoco.batch API")
     if method == "auto":
         method = "batch" if has_batch else "threadpool"
     nthread = nthread or os.cpu_count() or 1
-    model = _load(xml_path, dt)
-    qpos = _perturbed_qpos(model, nworld)
+    model = load_model(xml_path, dt)
+    qpos = perturbed_qpos(model, nworld)
     run = _batch_api if method == "batch" else _thread_pool
     elapsed = run(model, qpos, steps, nthread)
     return {
@@ -161,10 +164,10 @@ def mjx_batch(xml_path: str, batch: int = 1024, steps: int = 100, dt: float | No
     with contextlib.redirect_stdout(sys.stderr):
         from mujoco import mjx
 
-    model = _load(xml_path, dt)
+    model = load_model(xml_path, dt)
     mx = mjx.put_model(model)
     dx = mjx.make_data(mx)
-    qpos = jax.numpy.asarray(_perturbed_qpos(model, batch), dtype=dx.qpos.dtype)
+    qpos = jax.numpy.asarray(perturbed_qpos(model, batch), dtype=dx.qpos.dtype)
     d0 = jax.vmap(lambda q: dx.replace(qpos=q))(qpos)
     step = jax.vmap(mjx.step, in_axes=(None, 0))
 
@@ -185,7 +188,7 @@ def mjx_batch(xml_path: str, batch: int = 1024, steps: int = 100, dt: float | No
     }
 
 
-def _load(xml_path: str, dt: float | None) -> mujoco.MjModel:
+def load_model(xml_path: str, dt: float | None) -> mujoco.MjModel:
     """Load an MJCF model, with its time step replaced by ``dt`` unless None."""
     model = mujoco.MjModel.from_xml_path(str(xml_path))
     if dt is not None:
@@ -193,7 +196,7 @@ def _load(xml_path: str, dt: float | None) -> mujoco.MjModel:
     return model
 
 
-def _has_batch_api() -> bool:
+def has_batch_api() -> bool:
     """Whether this MuJoCo has the batched simulation API ``mujoco.batch``."""
     try:
         from mujoco import batch  # noqa: F401
@@ -202,7 +205,7 @@ def _has_batch_api() -> bool:
     return True
 
 
-def _perturbed_qpos(model: mujoco.MjModel, n: int, seed: int = 0) -> np.ndarray:
+def perturbed_qpos(model: mujoco.MjModel, n: int, seed: int = 0) -> np.ndarray:
     """Return ``(n, nq)`` copies of ``qpos0`` with Gaussian noise on hinge and slide joints."""
     qpos = np.tile(model.qpos0, (n, 1))
     scalar = np.isin(model.jnt_type, (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE))

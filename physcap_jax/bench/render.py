@@ -45,7 +45,8 @@ def _time_calls(fn, args, min_time: float) -> float:
 
 def bench_render(batches=DEFAULT_BATCHES, views: int = 1, seed: int = 0,
                  min_time: float = 1.0, reference: bool = True, progress=None) -> list[dict]:
-    """Measures the rasterizer (and the naive reference) at each batch; SPEC rows."""
+    """Measures the rasterizer (and the naive reference) at each batch; benchmark rows
+    (docs/formats.md, "Benchmark output")."""
     import jax
     import jax.numpy as jnp
     import numpy as np

@@ -113,42 +113,27 @@ def typed_overrides(raw: dict) -> dict:
 
 
 def _world(scenario: str, solver: dict | None = None):
-    import jax.numpy as jnp
+    """The scenario's world (:class:`physcap_jax.sim.setup.World`): vondrak18 (1.75 m,
+    75 kg) at dt = 1/120 s on the ground plane with the solver overrides `solver`."""
+    from physcap_jax.sim.model import SolverOptions
+    from physcap_jax.sim.setup import standing_world
 
-    from physcap_jax.body.models import get_body_model
-    from physcap_jax.sim.model import (
-        SolverOptions,
-        build_model,
-        hold_control,
-        initial_state,
-        joint_angles,
-        passive_control,
-        stand_on_ground,
-    )
-
-    body = get_body_model("vondrak18", 1.75, 75.0)
-    model, info = build_model(body, None, (), (), dt=1.0 / 120.0,
-                              options=SolverOptions(**(solver or {})))
-    q = stand_on_ground(model, info)
-    if scenario == "passive_fall":
-        q = q.at[2].add(FALL_HEIGHT)
-        ctrl = passive_control(model)
-    elif scenario == "motor_stand":
-        ctrl = None
-    else:
+    if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r} (one of {', '.join(SCENARIOS)})")
-    s0 = initial_state(model, info, q)
-    if ctrl is None:
-        ctrl = hold_control(model, joint_angles(model, s0))
-    return model, info, jnp.asarray(q), s0, ctrl
+    fall = scenario == "passive_fall"
+    return standing_world("vondrak18", height=1.75, mass=75.0, dt=1.0 / 120.0,
+                          options=SolverOptions(**(solver or {})),
+                          lift=FALL_HEIGHT if fall else 0.0, hold=not fall)
 
 
-def _batched_inputs(model, info, q, s0, batch: int, seed: int):
-    """Per-world ground friction (batch, nplane) and initial states (batch leading axis)."""
+def _batched_inputs(world, batch: int, seed: int):
+    """Per-world ground friction (batch, nplane) and initial states (batch leading axis) of
+    `batch` copies of `world` (:class:`physcap_jax.sim.setup.World`)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
+    model, info, s0, q = world.model, world.info, world.state, world.q
     rng = np.random.default_rng(seed)
     lo, hi = FRICTION_RANGE
     friction = model.plane_friction[None] * jnp.asarray(
@@ -337,7 +322,8 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
               seed: int = 0, min_time: float = 0.3, log=None,
               solvers: list[dict] | None = None,
               compilers: list[str] | None = None) -> list[dict]:
-    """Measure the simulator (and the peers) and return the SPEC benchmark rows.
+    """Measure the simulator (and the peers) and return the benchmark rows
+    (docs/performance.md).
 
     Args:
         batches: Batch sizes (worlds per call), each >= 1.
@@ -352,17 +338,24 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
             "default" (XLA's defaults), crossed with the solver variants.
 
     Returns:
-        A list of dicts with the SPEC keys (name, batch, per_s, unit, compile_s,
+        A list of dicts with the benchmark keys (name, batch, per_s, unit, compile_s,
         peak_rss_mb, reference, reference_per_s, ratio) plus method, steps,
         nonfinite_worlds, devices, solver and compiler.
 
     Raises:
-        ValueError: On a batch or steps below 1.
+        ValueError: On a batch or steps below 1, an unknown solver key or compiler.
     """
-    import jax
-
     if log is None:
         log = partial(print, file=sys.stderr, flush=True)
+    batches, solvers, compilers = _checked_args(batches, steps, solvers, compilers)
+    rows = _measure_batches(batches, steps, seed, min_time, log, solvers, compilers)
+    peer = _peers(steps, log, compilers) if with_peers else {}
+    return _with_references(rows, peer) + _peer_rows(peer)
+
+
+def _checked_args(batches, steps: int, solvers, compilers):
+    """(sorted distinct batches, typed solver overrides, distinct compilers); ValueError
+    on a bad one."""
     batches = [int(b) for b in batches]
     if not batches or min(batches) < 1:
         raise ValueError(f"--batches: must be integers >= 1, got {batches}")
@@ -372,84 +365,108 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
     compilers = list(dict.fromkeys(compilers or ["tuned"]))
     for c in compilers:
         _compiler_options(c)  # validates the name
+    return sorted(set(batches)), solvers, compilers
+
+
+def _measure_batches(batches, steps, seed, min_time, log, solvers, compilers) -> list[dict]:
+    """Rows of our simulator: every batch, method (`_methods`), solver and compiler variant
+    and scenario, in that nesting. The methods of batches above COMPARE_BATCH depend on
+    which was fastest at COMPARE_BATCH."""
     variants = [(k, v, c) for k, v in enumerate(solvers) for c in compilers]
     worlds = {(k, s): _world(s, v) for k, v in enumerate(solvers) for s in SCENARIOS}
+    tagged = (len(solvers) > 1, len(compilers) > 1)
     rows: list[dict] = []
     best_large = None
-    compare = {}
-    for batch in sorted(set(batches)):
-        methods = _methods(batch, best_large)
-        for method, (k, solver, comp) in ((m, v) for m in methods for v in variants):
-            fn = _batched_fn(steps, method, comp)
-            compiled, compile_s, sig = None, 0.0, None
-            tag = (f" solver {solver}" if len(solvers) > 1 else "") + (
-                f" compiler {comp}" if len(compilers) > 1 else "")
-            for scenario in SCENARIOS:
-                model, info, q, s0, ctrl = worlds[(k, scenario)]
-                friction, states = _batched_inputs(model, info, q, s0, batch, seed)
-                args = (model, friction, states, ctrl)
-                new_sig = str(jax.tree.map(lambda x: (x.shape, str(x.dtype)), args)) + str(
-                    model.topo)
-                if compiled is None or new_sig != sig:  # scenarios share one executable
-                    log(f"bench sim: compiling batch {batch} ({method}){tag}")
-                    t0 = time.perf_counter()
-                    compiled = fn.lower(*args).compile()
-                    compile_s = time.perf_counter() - t0
-                    sig = new_sig
-                log(f"bench sim: vondrak18 {scenario} batch {batch} ({method}){tag}")
-                per_s, bad = _measure(compiled, *args, batch, steps, min_time)
-                if bad:
-                    log(f"bench sim: warning: {bad} of {batch} worlds became non-finite")
-                rows.append({
-                    "name": f"vondrak18 {scenario}", "batch": batch, "per_s": per_s,
-                    "unit": "steps", "compile_s": compile_s, "peak_rss_mb": peak_rss_mb(),
-                    "reference": None, "reference_per_s": None, "ratio": None,
-                    "method": method, "steps": steps, "nonfinite_worlds": bad,
-                    "devices": _devices_used(method, batch), "solver": solver,
-                    "compiler": comp,
-                })
+    compare: dict[str, list[float]] = {}  # method -> per_s at COMPARE_BATCH (first variant)
+    for batch in batches:
+        for method in _methods(batch, best_large):
+            for k, solver, comp in variants:
+                new = _measure_scenarios(worlds, k, solver, comp, method, batch, steps, seed,
+                                         min_time, log, tagged)
+                rows += new
                 if batch == COMPARE_BATCH and k == 0 and comp == compilers[0]:
-                    compare.setdefault(method, []).append(per_s)
-            del compiled
+                    compare.setdefault(method, []).extend(r["per_s"] for r in new)
         if batch == COMPARE_BATCH:
             best_large = max(compare, key=lambda m: sum(compare[m]))
             log(f"bench sim: mean at batch {batch}: " + ", ".join(
                 f"{m} {sum(v) / len(v):.0f} steps/s" for m, v in compare.items())
                 + f"; using {best_large} for larger batches")
+    return rows
 
-    peer = _peers(steps, log, compilers) if with_peers else {}
-    peer_rows = []
+
+def _measure_scenarios(worlds, k, solver, comp, method, batch, steps, seed, min_time, log,
+                       tagged) -> list[dict]:
+    """One row per scenario for one batch, method, solver variant `k` and compiler; the
+    scenarios share one executable when their argument shapes agree."""
+    import jax
+
+    fn = _batched_fn(steps, method, comp)
+    compiled, compile_s, sig = None, 0.0, None
+    tag = (f" solver {solver}" if tagged[0] else "") + (f" compiler {comp}" if tagged[1]
+                                                          else "")
+    rows = []
+    for scenario in SCENARIOS:
+        world = worlds[(k, scenario)]
+        friction, states = _batched_inputs(world, batch, seed)
+        args = (world.model, friction, states, world.ctrl)
+        new_sig = str(jax.tree.map(lambda x: (x.shape, str(x.dtype)), args)) + str(
+            world.model.topo)
+        if compiled is None or new_sig != sig:  # scenarios share one executable
+            log(f"bench sim: compiling batch {batch} ({method}){tag}")
+            t0 = time.perf_counter()
+            compiled = fn.lower(*args).compile()
+            compile_s = time.perf_counter() - t0
+            sig = new_sig
+        log(f"bench sim: vondrak18 {scenario} batch {batch} ({method}){tag}")
+        per_s, bad = _measure(compiled, *args, batch, steps, min_time)
+        if bad:
+            log(f"bench sim: warning: {bad} of {batch} worlds became non-finite")
+        rows.append({
+            "name": f"vondrak18 {scenario}", "batch": batch, "per_s": per_s,
+            "unit": "steps", "compile_s": compile_s, "peak_rss_mb": peak_rss_mb(),
+            "reference": None, "reference_per_s": None, "ratio": None,
+            "method": method, "steps": steps, "nonfinite_worlds": bad,
+            "devices": _devices_used(method, batch), "solver": solver,
+            "compiler": comp,
+        })
+    return rows
+
+
+def _peer_rows(peer: dict) -> list[dict]:
+    """Rows of the peers themselves (`_peers` output), with ``reference: null``."""
     listed = [(m, peer[k]) for k, m in (("single", "mj_step"), ("batch", None))
               if k in peer] + [("jax.vmap", v) for v in peer.get("mjx_all", [])]
-    for method, (res, b) in listed:
-        peer_rows.append({
-            "name": res["reference"], "batch": b, "per_s": res["per_s"], "unit": "steps",
-            "compile_s": res["compile_s"], "peak_rss_mb": res["peak_rss_mb"],
-            "reference": None, "reference_per_s": None, "ratio": None,
-            "method": method or res.get("method"), "steps": None, "nonfinite_worlds": None,
-            "devices": 1, "solver": None, "compiler": res.get("compiler"),
-        })
+    return [{
+        "name": res["reference"], "batch": b, "per_s": res["per_s"], "unit": "steps",
+        "compile_s": res["compile_s"], "peak_rss_mb": res["peak_rss_mb"],
+        "reference": None, "reference_per_s": None, "ratio": None,
+        "method": method or res.get("method"), "steps": None, "nonfinite_worlds": None,
+        "devices": 1, "solver": None, "compiler": res.get("compiler"),
+    } for method, (res, b) in listed]
 
-    def ref(row, key):
-        if key not in peer:
-            return row
-        res = peer[key][0]
-        return dict(row, reference=res["reference"], reference_per_s=res["per_s"],
-                    ratio=row["per_s"] / res["per_s"])
 
-    out = []
-    for row in rows:
-        out.append(ref(row, "single" if row["batch"] == 1 else "batch" if row["batch"] >= 64
-                       else None))
-    if "mjx" in peer:  # the fastest method of each scenario and batch >= 1024
+def _referenced(row: dict, peer: dict, key: str | None) -> dict:
+    """`row` with the reference fields of peer `key` (unchanged without that peer)."""
+    if key not in peer:
+        return row
+    res = peer[key][0]
+    return dict(row, reference=res["reference"], reference_per_s=res["per_s"],
+                ratio=row["per_s"] / res["per_s"])
+
+
+def _with_references(rows: list[dict], peer: dict) -> list[dict]:
+    """Our rows against MuJoCo C (batch 1: one thread; batch >= 64: many worlds), then
+    the fastest method of each scenario, batch >= PEER_BATCH and variant against MJX
+    (name suffix `` vs mjx``) when MJX was measured."""
+    out = [_referenced(row, peer, "single" if row["batch"] == 1 else
+                       "batch" if row["batch"] >= 64 else None) for row in rows]
+    if "mjx" in peer:
         best: dict = {}
         for row in rows:
             key = (row["name"], row["batch"], str(row["solver"]), row["compiler"])
             if row["batch"] >= PEER_BATCH and (key not in best
                                                or row["per_s"] > best[key]["per_s"]):
                 best[key] = row
-        out += [ref(dict(r, name=r["name"] + " vs mjx"), "mjx") for r in best.values()]
-    return out + peer_rows
-
-
-
+        out += [_referenced(dict(r, name=r["name"] + " vs mjx"), peer, "mjx")
+                for r in best.values()]
+    return out
