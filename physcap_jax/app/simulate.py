@@ -2,9 +2,9 @@
 
 Host-side orchestration of the simulator: validate the scene, build the world, choose the
 initial state and the controller, step the world in jit-compiled chunks with a progress
-bar, and write ``DIR/motion.npz`` (SPEC.md keys) and ``DIR/preview.mp4``.
+bar, and write ``DIR/motion.npz`` (docs/formats.md, "Motion file") and ``DIR/preview.mp4``.
 
-Output conventions (beyond SPEC.md's table):
+Output conventions (beyond the table of docs/formats.md):
 
 - Frame 0 is the initial state at t = 0; frame i is the state at t = i / fps, the
   simulation state at the step nearest to that time (the simulation runs at 1/dt, the
@@ -151,8 +151,16 @@ def _frame_steps(n_steps: int, dt: float, fps: float) -> np.ndarray:
 
 
 def _camera_for(body_pos: np.ndarray, obj_pos: np.ndarray, com: np.ndarray, size):
-    """A camera that keeps the whole motion in view, looking across the main direction of
-    travel (so a fall or a push reads as motion in the image plane)."""
+    """A :class:`physcap_jax.io.camera.Camera` of ``size`` (width, height) that keeps the
+    whole motion in view, looking across the main direction of travel (so a fall or a push
+    reads as motion in the image plane).
+
+    Args:
+        body_pos: (T, B, 3) part positions.
+        obj_pos: (T, N, 3) free object positions.
+        com: (T, 3) centre of mass.
+        size: (width, height) in pixels.
+    """
     from physcap_jax.app.preview import default_camera
 
     pts = np.concatenate([body_pos.reshape(-1, 3), obj_pos.reshape(-1, 3)])
@@ -198,58 +206,75 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         FloatingPointError: The simulation became non-finite (names world and step);
             nothing is written.
     """
-    from tqdm import tqdm
-
-    from physcap_jax.io.atomic import atomic_path
-    from physcap_jax.io.motion import save_motion
-    from physcap_jax.sim.model import (
-        build_model,
-        hold_control,
-        initial_state,
-        joint_angles,
-        passive_control,
-        stand_on_ground,
-    )
-    from physcap_jax.sim.step import check_finite
-
     out_dir = Path(out_dir)
     fps, body = _validate(scene, out_dir, fps)
+    world = _scene_world(scene, body)
+    steps, sim_s, compile_s = _run_steps(scene, world, progress)
+    arrays = _motion_arrays(scene, world, steps, fps)
+    motion_path, preview_path = _write_outputs(out_dir, scene, world.info, arrays, fps,
+                                               preview, preview_size, progress)
+    n_steps = scene.n_steps
+    return {
+        "out_dir": str(out_dir), "motion": str(motion_path),
+        "preview": None if preview_path is None else str(preview_path),
+        "body_model": scene.body, "frames": len(arrays["time"]), "fps": fps,
+        "steps": n_steps, "duration_s": n_steps * scene.dt, "sim_s": sim_s,
+        "compile_s": compile_s, "steps_per_s": n_steps / max(sim_s, 1e-9),
+        "max_penetration_m": float(np.max(steps["penetration"])),
+        "max_impact_speed": float(np.max(steps["impact"])),
+        "max_residual": float(np.max(steps["residual"])),
+        "final_com": [float(v) for v in arrays["com"][-1]],
+    }
+
+
+def _scene_world(scene: Scene, body):
+    """The scene's world (:class:`physcap_jax.sim.setup.World`): its initial pose (the
+    rest pose standing on the ground unless ``initial.q``) and its controller (hold
+    motors on the initial joint angles, or passive)."""
+    from physcap_jax.sim.model import build_model
+    from physcap_jax.sim.setup import start_world
+
     src = scene.source
     try:
         model, info = build_model(body, scene.environment, scene.objects, scene.pushes,
                                   dt=scene.dt)
     except ValueError as e:
         raise ValueError(f"{src}: {e}") from None
-    topo = model.topo
-    nchar = topo.nchar
-    if body is None:
-        s0 = initial_state(model, info)
-    else:
-        q0 = (stand_on_ground(model, info) if scene.initial.q is None
-              else jnp.asarray(scene.initial.q, model.dt.dtype))
-        try:
-            s0 = initial_state(model, info, q0)
-        except ValueError as e:
-            raise ValueError(f"{src}: initial: {e}") from None
     ctl = scene.controller
-    if ctl.type == "hold" and nchar:
-        ctrl = hold_control(model, joint_angles(model, s0), ctl.alpha, ctl.softness, ctl.gamma)
-    else:
-        ctrl = passive_control(model)
+    try:
+        return start_world(model, info, q=scene.initial.q, hold=ctl.type == "hold",
+                           alpha=ctl.alpha, softness=ctl.softness, gamma=ctl.gamma)
+    except ValueError as e:
+        raise ValueError(f"{src}: initial: {e}") from None
+
+
+def _run_steps(scene: Scene, world, progress: bool) -> tuple[dict, float, float]:
+    """Steps the world for ``scene.n_steps`` steps in compiled chunks of CHUNK_STEPS.
+
+    Returns:
+        (per-step outputs of :func:`_make_chunk`, each (n_steps, ...); wall seconds
+        stepping; seconds compiling).
+
+    Raises:
+        FloatingPointError: At the first non-finite step.
+    """
+    from tqdm import tqdm
+
+    from physcap_jax.sim.step import check_finite
+
+    model, ctrl = world.model, world.ctrl
     n_steps = scene.n_steps
     off_step = n_steps + 1
-    if ctl.passive_after is not None:
-        off_step = int(math.ceil(ctl.passive_after / scene.dt - 1e-6))
-
-    # ---- simulate in compiled chunks
+    if scene.controller.passive_after is not None:
+        off_step = int(math.ceil(scene.controller.passive_after / scene.dt - 1e-6))
     chunk_len = min(CHUNK_STEPS, n_steps)
     chunk = _make_chunk(chunk_len)
     t0 = time.perf_counter()
     start_arg = jnp.asarray(0, jnp.int32)
-    compiled = chunk.lower(model, s0, ctrl, start_arg, start_arg).compile()
+    compiled = chunk.lower(model, world.state, ctrl, start_arg, start_arg).compile()
     compile_s = time.perf_counter() - t0
     pieces: list[dict] = []
-    state = s0
+    state = world.state
     t0 = time.perf_counter()
     with tqdm(total=n_steps, desc="simulate", unit="step", disable=not progress,
               leave=False) as bar:
@@ -261,50 +286,62 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
             take = min(chunk_len, n_steps - done)
             out = {k: v[:take] for k, v in out.items()}
             flags = np.concatenate([np.zeros(done, bool), out["nonfinite"]])
-            check_finite(flags, f"{src}: simulation")
+            check_finite(flags, f"{scene.source}: simulation")
             pieces.append(out)
             done += take
             bar.update(take)
     sim_s = time.perf_counter() - t0
     steps = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
+    return steps, sim_s, compile_s
 
-    # ---- per-state arrays (index 0 = initial state), subsampled to the output rate
+
+def _per_state(a: np.ndarray) -> np.ndarray:
+    """Per-step reports (n_steps, ...) -> per-state (n_steps + 1, ...): step k's report
+    belongs to state k + 1; state 0 takes step 0's."""
+    return np.concatenate([a[:1], a])
+
+
+def _motion_arrays(scene: Scene, world, steps: dict, fps: float) -> dict:
+    """The motion.npz arrays (module docstring) at the output rate ``fps``."""
+    s0, nchar = world.state, world.model.topo.nchar
     xpos = np.concatenate([np.asarray(s0.xpos)[None], steps["xpos"]]).astype(np.float64)
     xquat = np.concatenate([np.asarray(s0.xquat)[None], steps["xquat"]]).astype(np.float64)
-
-    def per_state(a):  # step k's report belongs to state k + 1; state 0 takes step 0's
-        return np.concatenate([a[:1], a])
-
-    idx = _frame_steps(n_steps, scene.dt, fps)
-    T = len(idx)
+    idx = _frame_steps(scene.n_steps, scene.dt, fps)
     pos, quat = xpos[idx], xquat[idx]
     quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
-    masses = np.asarray(model.body_mass, np.float64)
-    body_pos, body_quat = pos[:, :nchar], quat[:, :nchar]
-    obj_pos, obj_quat = pos[:, nchar:], quat[:, nchar:]
     arrays = {"fps": fps, "body_model": scene.body, "time": idx * scene.dt,
-              "body_pos": body_pos, "body_quat": body_quat, "objects_pos": obj_pos,
-              "objects_quat": obj_quat,
-              "contact": per_state(steps["supported"])[idx].astype(bool),
-              "penetration": per_state(steps["penetration"])[idx].astype(np.float64)}
-    if body is not None:
-        kin = info.kin
-        fx = jnp.asarray(body_pos, jnp.float32)
-        fq = jnp.asarray(body_quat, jnp.float32)
-        arrays["joints"] = np.asarray(jax.jit(jax.vmap(kin.markers))(fx, fq), np.float64)
-        arrays["q"] = np.asarray(jax.jit(jax.vmap(kin.inverse))(fx, fq), np.float64)
-        m = masses[:nchar]
-        arrays["com"] = np.einsum("b,tbi->ti", m, body_pos) / m.sum()
-        arrays["grf"] = per_state(steps["grf"])[idx].astype(np.float64)
-        arrays["grf_normal"] = per_state(steps["grf_normal"])[idx].astype(np.float64)
-        arrays["torque"] = per_state(steps["torque"])[idx].astype(np.float64)
-    else:
+              "body_pos": pos[:, :nchar], "body_quat": quat[:, :nchar],
+              "objects_pos": pos[:, nchar:], "objects_quat": quat[:, nchar:],
+              "contact": _per_state(steps["supported"])[idx].astype(bool),
+              "penetration": _per_state(steps["penetration"])[idx].astype(np.float64)}
+    masses = np.asarray(world.model.body_mass, np.float64)
+    if world.info.kin is None:
+        T = len(idx)
         arrays["joints"] = np.zeros((T, 0, 3))
         arrays["q"] = np.zeros((T, 0))
         m = masses[nchar:]
-        arrays["com"] = np.einsum("b,tbi->ti", m, obj_pos) / m.sum()
+        arrays["com"] = np.einsum("b,tbi->ti", m, arrays["objects_pos"]) / m.sum()
+        return arrays
+    kin = world.info.kin
+    fx = jnp.asarray(arrays["body_pos"], jnp.float32)
+    fq = jnp.asarray(arrays["body_quat"], jnp.float32)
+    arrays["joints"] = np.asarray(jax.jit(jax.vmap(kin.markers))(fx, fq), np.float64)
+    arrays["q"] = np.asarray(jax.jit(jax.vmap(kin.inverse))(fx, fq), np.float64)
+    m = masses[:nchar]
+    arrays["com"] = np.einsum("b,tbi->ti", m, arrays["body_pos"]) / m.sum()
+    for key in ("grf", "grf_normal", "torque"):
+        arrays[key] = _per_state(steps[key])[idx].astype(np.float64)
+    return arrays
 
-    # ---- write: preview first (atomic), motion.npz renamed into place only after it
+
+def _write_outputs(out_dir: Path, scene: Scene, info, arrays: dict, fps: float,
+                   preview: bool, preview_size, progress: bool):
+    """Writes DIR/preview.mp4 (when ``preview``), then renames DIR/motion.npz into place
+    (both atomic); on failure removes DIR again if it was created here and is empty.
+    Returns (motion path, preview path or None)."""
+    from physcap_jax.io.atomic import atomic_path
+    from physcap_jax.io.motion import save_motion
+
     motion_path = out_dir / "motion.npz"
     preview_path = out_dir / "preview.mp4" if preview else None
     created = not out_dir.exists()
@@ -320,17 +357,7 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
             except OSError:
                 pass
         raise
-    return {
-        "out_dir": str(out_dir), "motion": str(motion_path),
-        "preview": None if preview_path is None else str(preview_path),
-        "body_model": scene.body, "frames": T, "fps": fps, "steps": n_steps,
-        "duration_s": n_steps * scene.dt, "sim_s": sim_s, "compile_s": compile_s,
-        "steps_per_s": n_steps / max(sim_s, 1e-9),
-        "max_penetration_m": float(np.max(steps["penetration"])),
-        "max_impact_speed": float(np.max(steps["impact"])),
-        "max_residual": float(np.max(steps["residual"])),
-        "final_com": [float(v) for v in arrays["com"][-1]],
-    }
+    return motion_path, preview_path
 
 
 def _render(path, scene, info, arrays, fps, size, progress):
