@@ -15,13 +15,13 @@ from physcap_jax.app.preview import (
     SPHERE,
     default_camera,
     geoms_from_objects,
-    look_at,
     project_points,
-    quat_to_matrix,
     render_frame,
     render_preview,
 )
+from physcap_jax.io.camera import Camera
 from physcap_jax.io.scene import Environment, FreeObject, Ground, StaticBox
+from physcap_jax.math.rotations import quat_to_mat_np
 
 ENV = Environment(Ground(), (StaticBox(center=(1.0, 0.5, 0.1), size=(0.3, 1.0, 0.2),
                                        rpy=(0.0, 0.0, 0.4)),))
@@ -44,8 +44,8 @@ def stick_figure(T: int = 6):
 
 
 def test_project_points_hand_computed():
-    cam = {"K": [[100, 0, 50], [0, 100, 40], [0, 0, 1]],
-           "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [0, 0, 2], "width": 100, "height": 80}
+    cam = Camera(100, 80, K=[[100, 0, 50], [0, 100, 40], [0, 0, 1]],
+                 R=[[1, 0, 0], [0, 1, 0], [0, 0, 1]], t=[0, 0, 2])
     uv, depth = project_points(cam, [[1.0, 2.0, 3.0], [0.0, 0.0, -3.0]])
     # (1, 2, 3) -> camera (1, 2, 5) -> (50 + 100 * 1/5, 40 + 100 * 2/5)
     np.testing.assert_allclose(uv[0], [70.0, 80.0])
@@ -57,9 +57,9 @@ def test_default_camera_geometry():
     # Camera 4 m along -y from (0, 0, 1), looking along +y: right = +x, down = -z.
     cam = default_camera((0.0, 0.0, 1.0), 640, 360, direction=(0, -1, 0))
     f = 320 / math.tan(math.radians(30))
-    np.testing.assert_allclose(cam["K"], [[f, 0, 320], [0, f, 180], [0, 0, 1]])
-    np.testing.assert_allclose(cam["R"], [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
-    np.testing.assert_allclose(cam["t"], [0, 1, 4], atol=1e-12)  # t = -R @ eye
+    np.testing.assert_allclose(cam.K, [[f, 0, 320], [0, f, 180], [0, 0, 1]])
+    np.testing.assert_allclose(cam.R, [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+    np.testing.assert_allclose(cam.t, [0, 1, 4], atol=1e-12)  # t = -R @ eye
     uv, depth = project_points(cam, np.array([[1.0, 0.0, 1.5], [0.0, 0.0, 1.0]]))
     np.testing.assert_allclose(depth, [4.0, 4.0])
     np.testing.assert_allclose(uv[0], [320 + f / 4, 180 - 0.5 * f / 4])
@@ -69,10 +69,10 @@ def test_default_camera_geometry():
 def test_default_view_looks_at_center_from_distance():
     c = np.array([0.3, -0.2, 1.0])
     cam = default_camera(c, 320, 180)
-    R = np.asarray(cam["R"])
+    R = cam.R
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
     assert np.linalg.det(R) == pytest.approx(1.0)
-    eye = -R.T @ cam["t"]
+    eye = -R.T @ cam.t
     assert np.linalg.norm(eye - c) == pytest.approx(4.0)
     assert eye[1] < c[1] and eye[2] > c[2]  # from -y, above
     # World up projects to image up (negative v).
@@ -81,16 +81,25 @@ def test_default_view_looks_at_center_from_distance():
     np.testing.assert_allclose(uv[0], [160, 90])
 
 
-def test_look_at_straight_down():
-    cam = look_at((0, 0, 5), (0, 0, 0))
+def test_view_straight_down():
+    # the camera at (0, 0, 5) looking down at the origin: world up is the view direction
+    cam = default_camera((0, 0, 0), distance=5.0, direction=(0, 0, 1))
     _, depth = project_points(cam, [[0, 0, 0]])
     assert depth[0] == pytest.approx(5.0)
 
 
-def test_quat_to_matrix():
+def test_rotation_of_the_renderer():
+    # the renderer turns geoms with math.rotations.quat_to_mat_np
     q = [math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)]  # 90 degrees about z
-    np.testing.assert_allclose(quat_to_matrix(q) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
-    assert quat_to_matrix(np.tile([1.0, 0, 0, 0], (2, 5, 1))).shape == (2, 5, 3, 3)
+    np.testing.assert_allclose(quat_to_mat_np(q) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    assert quat_to_mat_np(np.tile([1.0, 0, 0, 0], (2, 5, 1))).shape == (2, 5, 3, 3)
+
+
+def test_camera_must_be_a_camera_record():
+    pos, quat, geoms = stick_figure(1)
+    cam = default_camera(pos[0].mean(0), 160, 90)
+    with pytest.raises(TypeError, match="Camera"):
+        render_frame(pos[0], quat[0], geoms, ENV, camera=cam.to_dict(), size=(160, 90))
 
 
 def test_render_frame_draws_something():

@@ -3,8 +3,9 @@
 Host-side numpy + OpenCV only, so a preview can be written without JAX. The
 renderer is a painter's-algorithm rasteriser of primitive shapes: good enough
 to judge a motion (balance, contacts, penetration), not a photorealistic
-render. Cameras follow SPEC.md: OpenCV pinhole, ``x_cam = R @ x_world + t``,
-x right, y down, z forward; world z up, metres.
+render. Cameras are :class:`physcap_jax.io.camera.Camera` records (docs/formats.md,
+"Cameras"): OpenCV pinhole, ``x_cam = R @ x_world + t``, x right, y down, z forward;
+world z up, metres; the renderer does not apply lens distortion.
 
 Geometry input (``geoms``) is a dict of numpy arrays, G primitives:
     type (G,) int: 0 sphere, 1 capsule, 2 box.
@@ -27,6 +28,7 @@ import cv2
 import numpy as np
 
 from physcap_jax.io.atomic import atomic_path
+from physcap_jax.io.camera import Camera
 from physcap_jax.io.scene import Environment, FreeObject
 from physcap_jax.math.rotations import quat_to_mat_np
 
@@ -37,9 +39,7 @@ __all__ = [
     "default_camera",
     "geoms_from_model",
     "geoms_from_objects",
-    "look_at",
     "project_points",
-    "quat_to_matrix",
     "render_frame",
     "render_preview",
 ]
@@ -68,107 +68,65 @@ _SCALE = 1 << _SHIFT
 _MAX_PX = 1e5  # clamp projected coordinates so that int32 drawing cannot overflow
 
 
-# --------------------------------------------------------------------------- maths
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of (w, x, y, z) quaternions (normalised first)."""
-    return quat_to_mat_np(q)
-
-
-def _intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
-    f = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
-    return np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
-
-
-def look_at(eye, target, width: int = 640, height: int = 360, hfov_deg: float = 60.0,
-            up=(0.0, 0.0, 1.0)) -> dict[str, Any]:
-    """Pinhole camera at ``eye`` looking at ``target`` (OpenCV convention).
-
-    Args:
-        eye: Camera centre in world coordinates.
-        target: Point on the optical axis.
-        width, height: Image size in pixels.
-        hfov_deg: Horizontal field of view.
-        up: World direction that appears up in the image.
-
-    Returns:
-        ``dict(K, R, t, width, height)`` with (3, 3), (3, 3), (3,) float arrays.
-    """
-    eye = np.asarray(eye, dtype=np.float64)
-    fwd = np.asarray(target, dtype=np.float64) - eye
-    if np.linalg.norm(fwd) < 1e-12:
-        raise ValueError("look_at: eye and target coincide")
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, np.asarray(up, dtype=np.float64))
-    if np.linalg.norm(right) < 1e-9:
-        # Looking straight along `up`: any perpendicular right vector will do.
-        right = np.cross(fwd, [0.0, 1.0, 0.0] if abs(fwd[1]) < 0.9 else [1.0, 0.0, 0.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)  # y axis of the camera points down in the image
-    R = np.stack([right, down, fwd])
-    return {"K": _intrinsics(width, height, hfov_deg), "R": R, "t": -R @ eye,
-            "width": int(width), "height": int(height)}
+# --------------------------------------------------------------------------- cameras
 
 
 def default_camera(center, width: int = 640, height: int = 360, distance: float = 4.0,
-                   direction=(0.8, -1.0, 0.4), hfov_deg: float = 60.0) -> dict[str, Any]:
+                   direction=(0.8, -1.0, 0.4), hfov_deg: float = 60.0) -> Camera:
     """Three-quarter view of ``center`` from ``distance`` metres.
 
     The default ``direction`` (from the centre towards the camera) is -y and
     +x, raised by about 17 degrees: the body models stand facing +x with their
     left along +y, so the character is seen from its front-right, the sagittal
     plane (walking, falls, pushes along x) stays readable and the ground grid
-    is visible.
+    is visible. World z appears up in the image (in a view straight along z, world y
+    does, or x when the view is close to y).
 
     Args:
-        center: Point looked at (world, m).
+        center: (3,) point looked at (world, m).
         width, height: Image size in pixels.
         distance: Camera-to-centre distance (m).
-        direction: Direction from the centre to the camera (normalised here).
+        direction: (3,) direction from the centre to the camera (normalised here).
         hfov_deg: Horizontal field of view (deg).
 
     Returns:
-        ``dict(K, R, t, width, height)`` (see :func:`look_at`).
+        A distortion-free :class:`physcap_jax.io.camera.Camera` of ``width`` x ``height``
+        pixels (:meth:`Camera.look_at`) whose principal point is (width / 2, height / 2).
     """
     d = np.asarray(direction, dtype=np.float64)
     d /= np.linalg.norm(d)
     c = np.asarray(center, dtype=np.float64)
-    return look_at(c + distance * d, c, width, height, hfov_deg)
+    eye = c + distance * d
+    fwd = c - eye
+    if np.linalg.norm(fwd) < 1e-12:
+        raise ValueError("default_camera: distance must be > 0")
+    fwd /= np.linalg.norm(fwd)
+    up = np.array([0.0, 0.0, 1.0])
+    if np.linalg.norm(np.cross(fwd, up)) < 1e-9:  # looking along z: any image right will do
+        up = np.array([0.0, 1.0, 0.0]) if abs(fwd[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    cam = Camera.look_at(eye, c, width, height, fov_x_deg=hfov_deg, up=up)
+    K = cam.K.copy()
+    K[:2, 2] = (width / 2, height / 2)
+    return Camera(cam.width, cam.height, K, cam.R, cam.t)
 
 
-def _camera(cam: Mapping[str, Any], size: tuple[int, int] | None = None
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
-    K = np.asarray(cam["K"], dtype=np.float64).reshape(3, 3)
-    R = np.asarray(cam["R"], dtype=np.float64).reshape(3, 3)
-    t = np.asarray(cam["t"], dtype=np.float64).reshape(3)
-    w, h = int(cam.get("width", 0) or 0), int(cam.get("height", 0) or 0)
-    if size is not None:
-        W, H = int(size[0]), int(size[1])
-        if w > 0 and h > 0 and (w, h) != (W, H):
-            # SPEC.md: resizing an image to another width/height scales K accordingly.
-            K = np.diag([W / w, H / h, 1.0]) @ K
-        w, h = W, H
-    return K, R, t, w, h
-
-
-def project_points(cam: Mapping[str, Any], pts) -> tuple[np.ndarray, np.ndarray]:
-    """Projects world points with a pinhole camera (no distortion).
+def project_points(camera: Camera, pts) -> tuple[np.ndarray, np.ndarray]:
+    """Projects world points as the renderer does (pinhole; distortion is not applied).
 
     Args:
-        cam: ``dict(K, R, t, ...)``, arrays or nested lists (camera.json style).
+        camera: The camera (its own image size; see :func:`render_preview` for rendering
+            at another size).
         pts: (..., 3) world points.
 
     Returns:
         ``(uv, depth)``: (..., 2) pixel coordinates and (...,) camera-z depths.
         ``uv`` is NaN for points with depth <= 0 (behind the camera).
     """
-    K, R, t, _, _ = _camera(cam)
-    p = np.asarray(pts, dtype=np.float64) @ R.T + t
+    p = np.asarray(pts, dtype=np.float64) @ camera.R.T + camera.t
     depth = p[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         xy = p[..., :2] / depth[..., None]
-    uv = xy @ K[:2, :2].T + K[:2, 2]
+    uv = xy @ camera.K[:2, :2].T + camera.K[:2, 2]
     uv[depth <= 0] = np.nan
     return uv, depth
 
@@ -264,8 +222,14 @@ def _check_frames(pos, quat, what: str) -> tuple[np.ndarray, np.ndarray]:
 class _View:
     """Camera for one render: world -> camera transform, projection, clipping."""
 
-    def __init__(self, cam: Mapping[str, Any], size: tuple[int, int]):
-        self.K, self.R, self.t, self.w, self.h = _camera(cam, size)
+    def __init__(self, camera: Camera, size: tuple[int, int]):
+        if not isinstance(camera, Camera):
+            raise TypeError(f"camera: expected a physcap_jax.io.camera.Camera, got "
+                            f"{type(camera).__name__}")
+        W, H = int(size[0]), int(size[1])
+        self.K = np.diag([W / camera.width, H / camera.height, 1.0]) @ camera.K \
+            if (camera.width, camera.height) != (W, H) else camera.K
+        self.R, self.t, self.w, self.h = camera.R, camera.t, W, H
         self.f = 0.5 * (self.K[0, 0] + self.K[1, 1])
         self.eye = -self.R.T @ self.t
 
@@ -429,8 +393,8 @@ def _ground_layer(view: _View, env: Environment | None, center: np.ndarray,
 def _world_geoms(pos: np.ndarray, quat: np.ndarray, g: dict[str, np.ndarray]
                  ) -> tuple[np.ndarray, np.ndarray]:
     """World centres (T, G, 3) and rotations (T, G, 3, 3) of all geoms in all frames."""
-    rb = quat_to_matrix(quat)[:, g["body"]]  # (T, G, 3, 3)
-    rg = quat_to_matrix(g["quat"])  # (G, 3, 3)
+    rb = quat_to_mat_np(quat)[:, g["body"]]  # (T, G, 3, 3)
+    rg = quat_to_mat_np(g["quat"])  # (G, 3, 3)
     centres = pos[:, g["body"]] + np.einsum("tgij,gj->tgi", rb, g["pos"])
     return centres, rb @ rg
 
@@ -582,7 +546,8 @@ class _Scene:
         return img
 
 
-def render_frame(body_pos, body_quat, geoms, env: Environment | None, camera=None,
+def render_frame(body_pos, body_quat, geoms, env: Environment | None,
+                 camera: Camera | None = None,
                  size: tuple[int, int] = (640, 360), objects=None, colors=None, contact=None,
                  label: str | None = None) -> np.ndarray:
     """Renders one frame (BGR uint8 image of shape (height, width, 3)).
@@ -604,7 +569,7 @@ def render_frame(body_pos, body_quat, geoms, env: Environment | None, camera=Non
 
 
 def render_preview(path_mp4: str | os.PathLike, body_pos, body_quat, geoms,
-                   env: Environment | None, fps: float, camera: Mapping[str, Any] | None = None,
+                   env: Environment | None, fps: float, camera: Camera | None = None,
                    size: tuple[int, int] = (640, 360), objects: Mapping[str, Any] | None = None,
                    *, colors=None, contact=None, title: str | None = None,
                    progress: Callable[[int, int], None] | None = None) -> Path:
@@ -620,9 +585,11 @@ def render_preview(path_mp4: str | os.PathLike, body_pos, body_quat, geoms,
         geoms: Geometry of the parts (module docstring), or None for none.
         env: Static environment (ground grid, static boxes), or None.
         fps: Video frame rate (> 0); frame i is labelled t = i / fps.
-        camera: ``dict(K, R, t, width, height)`` (camera.json style); its K is
-            scaled to ``size``. Default: :func:`default_camera` at the mean
-            position of frame 0.
+        camera: The view (:class:`physcap_jax.io.camera.Camera`; distortion is not
+            applied). For a camera of another image size the rows of K are scaled by
+            the width and height ratios (a principal point at the image centre
+            (width / 2, height / 2) stays there). Default: :func:`default_camera` at
+            the mean position of frame 0.
         size: (width, height) of the video in pixels.
         objects: Free objects: ``{"pos": (T, N, 3), "quat": (T, N, 4),
             "geoms": geoms with body = object index}``; instead of ``geoms``,
