@@ -37,8 +37,11 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["GLB_MAGIC", "MAX_JOINT_GAP", "export_bvh", "export_glb", "export_mp4",
-           "joint_gaps", "motion_body", "read_glb"]
+from physcap_jax.math.rotations import quat_to_mat_np
+
+__all__ = ["BVH_JOINT_TOL", "GLB_MAGIC", "MAX_JOINT_GAP", "MAX_VIDEO_FPS", "accessor_array",
+           "assembled_body", "export_bvh", "export_glb", "export_mp4", "glb_bytes",
+           "joint_gaps", "part_mesh", "read_glb"]
 
 GLB_MAGIC = 0x46546C67  # "glTF"
 _JSON_CHUNK = 0x4E4F534A
@@ -50,12 +53,17 @@ BVH_JOINT_TOL = 0.5e-3  # m: joints a rigid BVH would misplace by more get posit
 MAX_JOINT_GAP = 0.05  # m: a larger gap between a joint's two sides means unassembled parts
 
 
-def motion_body(motion: dict[str, Any], source: str = "<motion>"):
+def assembled_body(motion: dict[str, Any], source: str = "<motion>"):
     """The body model of a motion (:func:`physcap_jax.mocap.bodyclip.motion_body`), checked
-    to be assembled: every joint's two sides within ``MAX_JOINT_GAP``."""
-    from physcap_jax.mocap.bodyclip import motion_body as _motion_body
+    to be assembled: every joint's two sides within ``MAX_JOINT_GAP`` in every frame.
 
-    body = _motion_body(motion, source)
+    Raises:
+        ValueError: Naming ``source``: no such body model, an implausible height, or the
+            part and frame of the largest joint gap above ``MAX_JOINT_GAP``.
+    """
+    from physcap_jax.mocap.bodyclip import motion_body
+
+    body = motion_body(motion, source)
     gap = joint_gaps(body, motion["body_pos"], motion["body_quat"])
     if gap.max() > MAX_JOINT_GAP:
         t, i = np.unravel_index(np.argmax(gap), gap.shape)
@@ -68,13 +76,20 @@ def motion_body(motion: dict[str, Any], source: str = "<motion>"):
 
 
 def joint_gaps(body, body_pos, body_quat) -> np.ndarray:
-    """(T, B-1) distance between each joint's two anchor points (child and parent side)."""
-    from physcap_jax.mocap.bodyclip import _quat_to_mat_np
+    """Distance between each joint's two anchor points (child and parent side).
 
+    Args:
+        body: The body model.
+        body_pos: (T, B, 3) part centre-of-mass positions.
+        body_quat: (T, B, 4) part orientations (w, x, y, z).
+
+    Returns:
+        (T, B - 1) gaps in metres, column i for the joint of part i + 1.
+    """
     parents = np.array([p.parent for p in body.parts])
     anchor = np.array([p.anchor for p in body.parts], float)
     com = np.array([p.com for p in body.parts], float)
-    R = _quat_to_mat_np(body_quat)
+    R = quat_to_mat_np(body_quat)
     pos = np.asarray(body_pos, float)
     c, par = np.arange(1, len(parents)), parents[1:]
     child_side = pos[:, c] + np.einsum("tbij,bj->tbi", R[:, c], anchor[c] - com[c])
@@ -95,23 +110,29 @@ def export_bvh(motion: dict[str, Any], path: str | os.PathLike, source: str = "<
     from physcap_jax.mocap.bodyclip import body_clip
     from physcap_jax.mocap.bvh import write_bvh
 
-    body = motion_body(motion, source)
+    body = assembled_body(motion, source)
     clip = body_clip(body, motion["body_pos"], motion["body_quat"], motion["fps"],
                      name=Path(path).stem)
     return write_bvh(path, clip, unit=0.01,
                      joint_translations=False if rigid else BVH_JOINT_TOL)
 
 
-def _part_mesh(part, count: tuple[int, int] = (16, 8), subdivisions: int = 2
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vertices, vertex normals and triangles of a part's geoms in the part frame.
+def part_mesh(part, count: tuple[int, int] = (16, 8), subdivisions: int = 2
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangle mesh of a part's geoms in the part frame (trimesh primitives).
 
-    ``count`` is the capsule tessellation (around, along), ``subdivisions`` the icosphere's.
+    Args:
+        part: A body model part (its ``geoms``: type, size, pos, quat).
+        count: Capsule tessellation (around, along).
+        subdivisions: Icosphere subdivisions of spheres.
+
+    Returns:
+        (V, 3) vertices, (V, 3) vertex normals, (F, 3) int64 triangles; empty arrays for
+        a part without geoms.
     """
     import trimesh
 
     from physcap_jax.body.models import BOX, CAPSULE, SPHERE
-    from physcap_jax.mocap.bodyclip import _quat_to_mat_np
 
     meshes = []
     for g in part.geoms:
@@ -125,7 +146,7 @@ def _part_mesh(part, count: tuple[int, int] = (16, 8), subdivisions: int = 2
         else:
             continue
         tf = np.eye(4)
-        tf[:3, :3] = _quat_to_mat_np(np.asarray(g.quat, float)[None])[0]
+        tf[:3, :3] = quat_to_mat_np(np.asarray(g.quat, float)[None])[0]
         tf[:3, 3] = g.pos
         m.apply_transform(tf)
         meshes.append(m)
@@ -134,6 +155,10 @@ def _part_mesh(part, count: tuple[int, int] = (16, 8), subdivisions: int = 2
     m = trimesh.util.concatenate(meshes)
     return (np.asarray(m.vertices, float), np.asarray(m.vertex_normals, float),
             np.asarray(m.faces, np.int64))
+
+
+# the name tests/test_mocap_metrics.py imports
+_part_mesh = part_mesh
 
 
 class _Buffer:
@@ -183,7 +208,7 @@ def glb_bytes(motion: dict[str, Any], body) -> bytes:
         node: dict[str, Any] = {"name": part.name,
                                 "translation": [float(v) for v in pos[0, i]],
                                 "rotation": [float(v) for v in quat[0, i, [1, 2, 3, 0]]]}
-        v, n, f = _part_mesh(part)
+        v, n, f = part_mesh(part)
         if len(f):
             prim = {"attributes": {
                 "POSITION": buf.add(v, "VEC3", _ARRAY_BUFFER, minmax=True),
@@ -227,7 +252,7 @@ def export_glb(motion: dict[str, Any], path: str | os.PathLike, source: str = "<
     """Writes the motion as an animated GLB (atomically)."""
     from physcap_jax.io.atomic import atomic_write_bytes
 
-    body = motion_body(motion, source)
+    body = assembled_body(motion, source)
     return atomic_write_bytes(path, glb_bytes(motion, body))
 
 
@@ -276,7 +301,7 @@ def export_mp4(motion: dict[str, Any], path: str | os.PathLike, source: str = "<
     from physcap_jax.app.preview import geoms_from_model, render_preview
     from physcap_jax.io.scene import Environment
 
-    body = motion_body(motion, source)
+    body = assembled_body(motion, source)
     fps = float(motion["fps"])
     stride = max(1, int(math.ceil(fps / MAX_VIDEO_FPS - 1e-6)))
     sl = slice(None, None, stride)

@@ -37,7 +37,7 @@ def register(sub, fmt) -> None:
             "rotation samplers per part (t = i / fps).",
             "MP4: the preview renderer (OpenCV, mp4v), at most 60 frames/s.",
             "Files are written atomically; bad input exits with status 2 and writes nothing."))
-    e.add_argument("motion", metavar="MOTION.npz", help="motion file (SPEC.md motion.npz)")
+    e.add_argument("motion", metavar="MOTION.npz", help="motion file (motion.npz)")
     e.add_argument("--bvh", metavar="OUT.bvh", default=None, help="write a BVH file")
     e.add_argument("--glb", metavar="OUT.glb", default=None, help="write an animated GLB file")
     e.add_argument("--mp4", metavar="OUT.mp4", default=None, help="render an mp4 video")
@@ -54,7 +54,7 @@ def register(sub, fmt) -> None:
         description=_p(
             "Compare a motion.npz with a reference: a capture truth.npz (joints (T, 15, 3), "
             "fps), another motion.npz, or a mocap clip (.bvh, .amc with <subject>.asf "
-            "beside it; its 15 SPEC markers). Prints one JSON object on stdout, the summary "
+            "beside it; its 15 evaluation markers). Prints one JSON object on stdout, the summary "
             "on stderr."),
         epilog=_p(
             "Keys: mpjpe_mm, mpjpe_rel_mm (pelvis subtracted), max_error_mm, per_marker_mm, "
@@ -74,7 +74,7 @@ def register(sub, fmt) -> None:
 
 
 def _export(args) -> str:
-    from physcap_jax.app.export import export_bvh, export_glb, export_mp4, motion_body
+    from physcap_jax.app.export import assembled_body, export_bvh, export_glb, export_mp4
     from physcap_jax.io.motion import load_motion
 
     targets = {"bvh": args.bvh, "glb": args.glb, "mp4": args.mp4}
@@ -91,7 +91,7 @@ def _export(args) -> str:
     if not Path(args.motion).is_file():
         raise FileNotFoundError(f"{args.motion}: motion file not found")
     motion = load_motion(args.motion)
-    body = motion_body(motion, args.motion)  # validate before writing anything
+    body = assembled_body(motion, args.motion)  # validate before writing anything
     done = []
     writers = {"bvh": export_bvh, "glb": export_glb, "mp4": export_mp4}
     for k, v in targets.items():
