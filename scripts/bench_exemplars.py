@@ -15,7 +15,8 @@ top_k) is timed after compilation, and in the same run:
   (1 - w) d_v) but the nearest tree-searchable one; build time excluded.
 
 The data are random walks in q (only sizes matter for the timing). Output: a table, or
-with --json the SPEC benchmark JSON list (unit "queries"; ratio = per_s / reference_per_s).
+with --json the benchmark JSON list of docs/formats.md (unit "queries"; ratio = per_s /
+reference_per_s).
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from physcap_jax.mocap.exemplars import build_database, dynamic_features, query  # noqa: E402
+
+__all__ = ["main"]
 
 NDOF = 43
 

@@ -7,7 +7,7 @@ and the per-pose energy sum_views A/(A+C) + B/(B+C) against a fixed observed mas
 (the hard silhouette of another pose). Also timed: the rasterizer alone, and the
 value-and-gradient of the summed energy with respect to the poses (``--grad``).
 
-Prints the SPEC benchmark JSON list (unit "poses"). Usage:
+Prints the benchmark JSON list (docs/formats.md) (unit "poses"). Usage:
 
     .venv/bin/python scripts/bench_likelihood.py [--batch 64 1024] [--views 1] [--repeat 3] [--grad]
 """
@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import psutil
+
+__all__ = ["main"]
 
 
 def _time(fn, *args, repeat: int):

@@ -20,6 +20,8 @@ from pathlib import Path
 from physcap_jax.bench import peers
 from physcap_jax.bench.sim import peak_rss_mb
 
+__all__ = ["main"]
+
 
 def _row(result: dict, batch: int, method: str) -> dict:
     """Format one peer measurement as a benchmark-output object."""

@@ -13,5 +13,7 @@ import sys
 
 from physcap_jax.cli.main import main
 
+__all__ = []
+
 if __name__ == "__main__":
     sys.exit(main(["bench", "render", *sys.argv[1:]]))

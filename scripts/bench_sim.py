@@ -12,5 +12,7 @@ import sys
 
 from physcap_jax.cli.main import main
 
+__all__ = []
+
 if __name__ == "__main__":
     sys.exit(main(["bench", "sim", *sys.argv[1:]]))

@@ -36,6 +36,8 @@ import jax.numpy as jnp  # noqa: E402
 
 from physcap_jax.sim.model import SolverOptions, replace  # noqa: E402
 
+__all__ = ["main"]
+
 TEST_MODULE = Path(__file__).resolve().parent.parent / "tests" / "test_vs_mujoco.py"
 
 

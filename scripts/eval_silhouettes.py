@@ -25,6 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+__all__ = ["main"]
+
 
 def synthetic(seeds, thresholds) -> list[dict]:
     from physcap_jax.app.synth import moving_ellipse_video

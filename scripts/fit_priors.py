@@ -23,9 +23,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import jax.numpy as jnp  # noqa: E402
 
 from physcap_jax.mocap.exemplars import build_database, predict, save_database  # noqa: E402
+from physcap_jax.mocap.load import load_clip  # noqa: E402
 from physcap_jax.mocap.pca import fit_pca, identity_space, pose_angles, save_space  # noqa: E402
 from physcap_jax.mocap.retarget import resample, retarget_clip  # noqa: E402
-from physcap_jax.mocap.skeleton import load_clip  # noqa: E402
+
+__all__ = ["main"]
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "mocap")
 DEFAULT = {

@@ -1,4 +1,4 @@
-"""Per-clip retargeting error table: our 15 markers vs the clip's 15 SPEC markers.
+"""Per-clip retargeting error table: our 15 markers vs the clip's 15 evaluation markers.
 
     .venv/bin/python scripts/retarget_report.py [--body vondrak18] [--frames N] [CLIP ...]
 
@@ -20,8 +20,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+from physcap_jax.mocap.load import load_clip  # noqa: E402
 from physcap_jax.mocap.retarget import retarget_clip  # noqa: E402
-from physcap_jax.mocap.skeleton import load_clip  # noqa: E402
+
+__all__ = ["main"]
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "mocap")
 

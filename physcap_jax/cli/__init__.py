@@ -3,3 +3,5 @@
 Each module is one command group; none computes anything itself, they call
 :mod:`physcap_jax.app` and the library packages.
 """
+
+__all__ = []

@@ -81,7 +81,7 @@ def sim_table(rows: list[dict]) -> str:
 def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `physcap bench sim` (shared with scripts/bench_sim.py)."""
     parser.add_argument("--json", action="store_true",
-                        help="print the SPEC JSON list of rows on stdout (name, batch, per_s, "
+                        help="print the JSON list of rows on stdout (name, batch, per_s, "
                              "unit, compile_s, peak_rss_mb, reference, reference_per_s, ratio)"
                              "; default: a readable table")
     parser.add_argument("--batches", type=_batches_arg, default=list(bsim.DEFAULT_BATCHES),
@@ -141,7 +141,7 @@ def render_table(rows: list[dict]) -> str:
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of `physcap bench render` (shared with scripts/bench_render.py)."""
     parser.add_argument("--json", action="store_true",
-                        help="print the SPEC JSON list of rows on stdout; default: a table")
+                        help="print the JSON list of rows on stdout; default: a table")
     parser.add_argument("--batches", type=_batches_arg, default=list(brender.DEFAULT_BATCHES),
                         metavar="B1,B2,...", help="comma-separated batch sizes (default: "
                         f"{','.join(str(b) for b in brender.DEFAULT_BATCHES)})")

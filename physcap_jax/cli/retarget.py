@@ -1,4 +1,4 @@
-"""``physcap retarget CLIP --body vondrak18 --out DIR`` (SPEC.md command table).
+"""``physcap retarget CLIP --body vondrak18 --out DIR`` (docs/formats.md, "Command line").
 
 Registered by :mod:`physcap_jax.cli.main`.
 Heavy modules (JAX) are imported inside the handler so ``physcap --help`` stays fast.
@@ -43,7 +43,7 @@ def register(sub, fmt) -> None:
             "height-scaled model), marker_offsets (15,3: calibrated marker offsets in their "
             "parts' frames), source.",
             "The summary line gives the mean and max marker error (our markers vs the "
-            "clip's 15 SPEC markers). Bad input exits with status 2 and writes nothing."))
+            "clip's 15 evaluation markers). Bad input exits with status 2 and writes nothing."))
     r.add_argument("clip", metavar="CLIP", help="mocap clip: .bvh, or .amc (with --asf)")
     r.add_argument("--body", default="vondrak18", choices=("vondrak18", "vondrak13"),
                    help="body model (default: %(default)s)")

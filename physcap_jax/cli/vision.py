@@ -20,7 +20,7 @@ def register(sub, fmt) -> None:
         "calibrate", formatter_class=fmt,
         help="camera from >= 6 2-D/3-D correspondences -> camera.json",
         description=_paragraphs(
-            "Estimate a camera (OpenCV convention of SPEC.md) from at least 6 "
+            "Estimate a camera (OpenCV convention, docs/formats.md) from at least 6 "
             "correspondences between world points (metres) and pixels, and write it as "
             "camera.json. With known intrinsics (--K, --fx, or 'K' in the points file) "
             "cv2.solvePnP finds R, t; otherwise the direct linear transform (non-coplanar "

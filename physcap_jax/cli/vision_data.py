@@ -45,7 +45,7 @@ def register(sub, fmt) -> None:
         help="background subtraction of videos -> capture directory",
         description=_paragraphs(
             "Background subtraction of one video per camera (synchronised, same frame "
-            "rate) into a capture directory (SPEC.md): masks.npz (uint8 (V, T, H, W) in "
+            "rate) into a capture directory (docs/formats.md): masks.npz (uint8 (V, T, H, W) in "
             "{0, 1}, fps), camera.json or cameras.json (K cropped to --roi and scaled to "
             "the working resolution), init.json only with --init, preview.mp4 (the masks "
             "over the video) and, with --frames, frames/view<v>/<i:06d>.png at the working "
@@ -59,7 +59,7 @@ def register(sub, fmt) -> None:
             "Without --camera a level pinhole camera is assumed (--hfov, --camera-height; "
             "its name in camera.json says so): fine for 2-D inspection, not a calibration. "
             "Without --init no init.json is written: `track` and `capture` need one, so "
-            "give the first-frame pose (15 markers, SPEC order) when it is known.",
+            "give the first-frame pose (the 15 evaluation markers, in order) when it is known.",
             "Exit status 2 (nothing written) on an unreadable or empty video, a camera "
             "count that differs from the number of videos, or a bad option."))
     s.add_argument("videos", nargs="+", metavar="VIDEO", help="video files, one per camera")
@@ -128,7 +128,8 @@ def register(sub, fmt) -> None:
             "retargeted to vondrak18 (as `physcap retarget`) before rendering; truth.npz "
             "then holds the retargeted body's markers (consistent with the masks), and "
             "the summary reports their mean distance to the clip's own markers."))
-    r.add_argument("motion", metavar="MOTION.npz|CLIP.bvh", help="motion file (SPEC.md)")
+    r.add_argument("motion", metavar="MOTION.npz|CLIP.bvh",
+                   help="motion file (motion.npz, .bvh or .amc)")
     r.add_argument("--camera", required=True, metavar="CAM.json",
                    help="camera.json or cameras.json (one view per camera; masks at each "
                         "camera's width x height)")
