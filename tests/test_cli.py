@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from physcap_jax.app.simulate import demo_scene_path
 from physcap_jax.cli.main import main
@@ -157,8 +156,8 @@ def test_demo_scene_is_bundled_and_valid():
     assert scene.controller.passive_after is not None
     assert scene.pushes and scene.pushes[0].body == "thorax"
     assert len(scene.environment.boxes) >= 2
-    top = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
-    assert yaml.safe_load(top.read_text()) == yaml.safe_load(path.read_text())
+    # one copy of the demo scene: the packaged one (configs/ holds other examples)
+    assert not (Path(__file__).resolve().parents[1] / "configs" / "demo.yaml").exists()
 
 
 def test_passive_after_parsed_and_round_trips(tmp_path):

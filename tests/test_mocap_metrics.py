@@ -134,7 +134,7 @@ def test_penetration_from_geoms(sliding):
 
 def test_lowest_geom_z_matches_meshes():
     """Analytic lowest points of boxes/capsules vs the vertices of trimesh meshes."""
-    from physcap_jax.app.export import _part_mesh
+    from physcap_jax.app.export import part_mesh
     from physcap_jax.math.rotations import quat_to_mat_np
 
     for name in ("vondrak18", "vondrak13"):
@@ -150,7 +150,7 @@ def test_lowest_geom_z_matches_meshes():
         low = lowest_geom_z(body, pos, quat)
         R = quat_to_mat_np(quat)
         for i, part in enumerate(body.parts):
-            v, _, _ = _part_mesh(part, count=(64, 32), subdivisions=4)
+            v, _, _ = part_mesh(part, count=(64, 32), subdivisions=4)
             mesh_low = (pos[:, i, None, :] + np.einsum("tij,vj->tvi", R[:, i], v))[..., 2]
             mesh_low = mesh_low.min(1)
             # a mesh lies inside its shape; the fine tessellation is within 0.5 mm

@@ -157,10 +157,6 @@ def part_mesh(part, count: tuple[int, int] = (16, 8), subdivisions: int = 2
             np.asarray(m.faces, np.int64))
 
 
-# the name tests/test_mocap_metrics.py imports
-_part_mesh = part_mesh
-
-
 class _Buffer:
     def __init__(self):
         self.data = bytearray()
