@@ -8,8 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physcap_jax.io.scene import Environment, FreeObject, Ground, StaticBox, rpy_to_matrix
-from physcap_jax.math.rotations import quat_to_mat, quat_to_mat_np
+from physcap_jax.io.scene import Environment, FreeObject, Ground, StaticBox
+from physcap_jax.math.rotations import quat_to_mat, quat_to_mat_np, rpy_to_mat_np
 from physcap_jax.sim.collision import collide_bodies
 from physcap_jax.sim.model import build_model, initial_state, passive_control
 from physcap_jax.sim.step import rollout
@@ -17,7 +17,7 @@ from physcap_jax.sim.step import rollout
 
 def _box_sdf_np(p, box):
     """Exact signed distance of points p (..., 3) to a StaticBox (float64)."""
-    loc = (p - np.asarray(box.center)) @ rpy_to_matrix(box.rpy)  # R^T (p - c)
+    loc = (p - np.asarray(box.center)) @ rpy_to_mat_np(box.rpy)  # R^T (p - c)
     q = np.abs(loc) - 0.5 * np.asarray(box.size)
     return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
 

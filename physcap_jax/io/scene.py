@@ -291,10 +291,6 @@ class Scene:
 # --------------------------------------------------------------------------- helpers
 
 
-# scene-API name of math.rotations.rpy_to_mat_np (tests/test_sim_capsule_box.py uses it)
-rpy_to_matrix = rpy_to_mat_np
-
-
 def resolve_part(body_model: str, name: str) -> int:
     """Index of a part name (or alias) in the SPEC part order of a body model.
 
