@@ -3,6 +3,18 @@
 Semi-implicit (symplectic) Euler: external forces update the velocities, the constraint
 solver applies impulses so that the velocity-level rows hold after the step, then the
 positions and orientations advance with the new velocities.
+
+Rollouts run either open loop (a fixed `Control`, or one per step) or closed loop under a
+policy: a pure function
+
+    policy(params, policy_state, obs, t) -> (Control, policy_state)
+
+called before every step. `params` is any pytree of (traced) parameters, `policy_state` a
+pytree carried from step to step, `obs` an `Observation` (the `State` before the step and
+the `StepInfo` of the step that produced it) and `t` the int32 step index. The policy
+function itself is static: a different function is a different program, different
+`params` values are not (see docs/design.md). The simulator knows nothing about what the
+policy does with its state (a state machine, a filter, a schedule).
 """
 
 from __future__ import annotations
@@ -40,6 +52,38 @@ class StepInfo(eqx.Module):
     residual_rms: jax.Array
     limit_correction: jax.Array
     nonfinite: jax.Array
+
+
+class Observation(eqx.Module):
+    """What a policy sees before a step.
+
+    state: the `State` before the step (one world). info: the `StepInfo` of the step that
+    produced `state`; before the first step of a rollout it is the `info` passed to the
+    rollout, by default `zero_info(model)` (no contacts, nothing supported).
+    """
+
+    state: State
+    info: StepInfo
+
+
+def zero_info(model: Model) -> StepInfo:
+    """The `StepInfo` a policy sees before the first step: the shapes and dtypes `step`
+    reports for one world, all zero / False (no contact, no body supported, no impact,
+    residuals 0, finite)."""
+    topo = model.topo
+    dtype = model.dt.dtype
+    z = jnp.zeros((), dtype)
+    return StepInfo(jnp.zeros((topo.ncp, 3), dtype), jnp.zeros((topo.ncp,), dtype),
+                    jnp.zeros((topo.ncp, 3), dtype), jnp.zeros((topo.nbody,), bool), z, z, z,
+                    z, jnp.zeros((), bool))
+
+
+def constant_policy(params: Control, policy_state, obs: Observation, t):
+    """The open-loop policy: `params` is the `Control` applied at every step. A rollout
+    with `policy=constant_policy, params=ctrl` gives the fixed-`ctrl` rollout's states;
+    the fixed-`ctrl` call itself does not go through the policy hook."""
+    del obs, t
+    return params, policy_state
 
 
 def external_wrench(model: Model, state: State, ctrl: Control, mats):
@@ -161,27 +205,75 @@ def batch_axes(model: Model, batched=()):
     return axes
 
 
-def rollout_batch(model: Model, states: State, ctrl: Control, nsteps: int, model_axes=None,
-                  ctrl_axes=None, chunk: int | None = None, collect: bool = False,
-                  devices="auto"):
+def rollout_batch(model: Model, states: State, ctrl: Control | None, nsteps: int,
+                  model_axes=None, ctrl_axes=None, chunk: int | None = None,
+                  collect: bool = False, devices="auto", *, policy=None, params=None,
+                  policy_state=None, info: StepInfo | None = None, params_axes=0, t0=0):
     """`nsteps` steps of a batch of worlds, optionally in chunks of `chunk` worlds (each
     chunk runs its whole rollout while its working set stays in cache), split over
     devices.
 
-    devices: "auto" (every local device when there are several and the batch divides
-        evenly into chunks on each; see `physcap_jax.sim.parallel.use_cpu_cores` for
-        several CPU devices), None (one device), or a sequence of devices. The worlds are
-        split with `jax.shard_map`; each device runs its share in chunks.
+    Args:
+        model: the model (shared, or with per-world fields: `model_axes`).
+        states: the initial states, leading axis B.
+        ctrl: the fixed control of the open-loop rollout; None with a `policy`.
+        nsteps: number of steps (static).
+        model_axes / ctrl_axes: `jax.vmap` in_axes for the model and the controls (None:
+            shared by all worlds; see `batch_axes` for a model with some per-world fields).
+        chunk: worlds per chunk (B a multiple of it), None for all at once.
+        collect: return the full `StepInfo` of every step instead of the non-finite flags.
+        devices: "auto" (every local device when there are several and the batch divides
+            evenly into chunks on each; see `physcap_jax.sim.parallel.use_cpu_cores` for
+            several CPU devices), None (one device), or a sequence of devices. The worlds
+            are split with `jax.shard_map`; each device runs its share in chunks.
+        policy: closed loop: `policy(params, policy_state, obs, t) -> (Control,
+            policy_state)` written for ONE world (`obs` an `Observation` of one world,
+            `t` the int32 step index); rollout_batch vmaps it over the worlds. Static.
+        params: the policy's parameters, a pytree (traced: new values do not recompile).
+        policy_state: the policy's initial state, a pytree whose leaves have leading axis
+            B (one per world); None for a stateless policy (the empty tuple).
+        info: the `StepInfo` (leading axis B) the policy sees before the first step, e.g.
+            the last one of a previous rollout being continued; None: `zero_info` for
+            every world.
+        params_axes: vmap in_axes of `params`: 0 (default: every leaf has leading axis B,
+            one per world), None (shared by all worlds) or a pytree of 0/None.
+        t0: step index of the first step (the policy sees t = t0, t0 + 1, ...).
 
-    Returns (final states, infos (T, B, ...)) if collect else (final states, nonfinite
-    flags (T, B)).
+    Returns:
+        Without a policy: (final states, infos (T, B, ...)) if collect else (final states,
+        nonfinite flags (T, B)). With a policy: (final states, infos or flags as above,
+        final policy states (leading axis B), last StepInfo (leading axis B)).
     """
     nb = jax.tree_util.tree_leaves(states)[0].shape[0]
     devs = _pick_devices(devices, nb, chunk)
+    if policy is None:
+        if len(devs) > 1:
+            return _rollout_sharded(model, states, ctrl, nsteps, model_axes, ctrl_axes,
+                                    chunk, collect, devs)
+        return _rollout_local(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk,
+                              collect)
+    _check_closed_loop(ctrl, ctrl_axes=ctrl_axes)
+    if info is None:
+        info = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape),
+                                      zero_info(model))
+    pol = (policy, _full_axes(params, params_axes))
+    pdata = (params, () if policy_state is None else policy_state, info,
+             jnp.asarray(t0, jnp.int32))
     if len(devs) > 1:
-        return _rollout_sharded(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk,
-                                collect, devs)
-    return _rollout_local(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, collect)
+        (final, ps, last), out = _rollout_sharded(model, states, (), nsteps, model_axes,
+                                                  None, chunk, collect, devs, pol, pdata)
+    else:
+        (final, ps, last), out = _rollout_local(model, states, (), nsteps, model_axes, None,
+                                                chunk, collect, pol, pdata)
+    return final, out, ps, last
+
+
+def _check_closed_loop(ctrl, controls=None, ctrl_axes=None):
+    """A policy supplies the controls: reject open-loop ones passed with it."""
+    if ctrl is not None or controls is not None or ctrl_axes is not None:
+        raise ValueError("with a policy, pass ctrl=None (and no controls / ctrl_axes): the "
+                         "policy returns the control of every step (for a fixed control "
+                         "use constant_policy with params=ctrl)")
 
 
 def _pick_devices(devices, nb, chunk):
@@ -216,35 +308,59 @@ def _specs(tree, axes, spec_batched):
 
 
 def _rollout_sharded(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, collect,
-                     devs):
+                     devs, pol=None, pdata=None):
     from jax.sharding import Mesh
     from jax.sharding import PartitionSpec as P
 
     mesh = Mesh(np.asarray(devs), ("worlds",))
     w = P("worlds")
     in_specs = (_specs(model, model_axes, w), _specs(states, 0, w), _specs(ctrl, ctrl_axes, w))
+    args = (model, states, ctrl)
+    if pdata is not None:
+        params, ps, info, t0 = pdata
+        in_specs += ((_specs(params, pol[1], w), _specs(ps, 0, w), _specs(info, 0, w), P()),)
+        args += (pdata,)
 
-    def local(m, s, c):
-        return _rollout_local(m, s, c, nsteps, model_axes, ctrl_axes, chunk, collect)
+    def local(m, s, c, *p):
+        return _rollout_local(m, s, c, nsteps, model_axes, ctrl_axes, chunk, collect, pol,
+                              *p)
 
-    out_shape = jax.eval_shape(local, model, states, ctrl)
+    out_shape = jax.eval_shape(local, *args)
     out_specs = (_specs(out_shape[0], 0, w), jax.tree_util.tree_map(
         lambda _: P(None, "worlds"), out_shape[1]))
     f = jax.shard_map(local, mesh=mesh, in_specs=in_specs, out_specs=out_specs,
                       check_vma=False)
-    return f(model, states, ctrl)
+    return f(*args)
 
 
-def _rollout_local(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, collect):
-    def run(m, s, c):
-        def body(st, _):
-            st2, info = step_batch(m, st, c, model_axes, ctrl_axes)
-            return st2, (info if collect else info.nonfinite)
-        return jax.lax.scan(body, s, None, length=nsteps)
+def _rollout_local(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, collect,
+                   pol=None, pdata=None):
+    """The rollout on one device. Without a policy returns (final states, outputs); with
+    one, `pol` = (policy, params_axes), `pdata` = (params, policy_state, info, t0) and
+    returns ((final states, final policy states, last infos), outputs)."""
+    if pol is None:
+        def run(m, s, c, p):
+            def body(st, _):
+                st2, info = step_batch(m, st, c, model_axes, ctrl_axes)
+                return st2, (info if collect else info.nonfinite)
+            return jax.lax.scan(body, s, None, length=nsteps)
+    else:
+        policy, params_axes = pol
+        vpolicy = jax.vmap(policy, in_axes=(params_axes, 0, 0, None))
+
+        def run(m, s, c, p):
+            params, ps, info, t0 = p
+
+            def body(carry, t):
+                st, ps, info = carry
+                c, ps = vpolicy(params, ps, Observation(st, info), t)
+                st2, info2 = step_batch(m, st, c, model_axes, 0)
+                return (st2, ps, info2), (info2 if collect else info2.nonfinite)
+            return jax.lax.scan(body, (s, ps, info), t0 + jnp.arange(nsteps, dtype=jnp.int32))
 
     nb = jax.tree_util.tree_leaves(states)[0].shape[0]
     if chunk is None or chunk >= nb:
-        return run(model, states, ctrl)
+        return run(model, states, ctrl, pdata)
     if nb % chunk:
         raise ValueError(f"batch {nb} is not a multiple of chunk {chunk}")
     k = nb // chunk
@@ -253,18 +369,39 @@ def _rollout_local(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, co
     s_chunks = jax.tree_util.tree_map(sp, states)
     m_chunks = _split_axes(model, model_axes, k, chunk)
     c_chunks = _split_axes(ctrl, ctrl_axes, k, chunk)
+    if pdata is None:
+        p_chunks = None
+    else:
+        params, ps, info, t0 = pdata
+        p_chunks = (_split_axes(params, pol[1], k, chunk), jax.tree_util.tree_map(sp, ps),
+                    jax.tree_util.tree_map(sp, info))
 
     def one(args):
-        mc, sc, cc = args
-        return run(_merge(model, mc, model_axes), sc, _merge(ctrl, cc, ctrl_axes))
+        mc, sc, cc, pc = args
+        p = None if pdata is None else (_merge(params, pc[0], pol[1]), pc[1], pc[2], t0)
+        return run(_merge(model, mc, model_axes), sc, _merge(ctrl, cc, ctrl_axes), p)
 
-    final, out = jax.lax.map(one, (m_chunks, s_chunks, c_chunks))
+    final, out = jax.lax.map(one, (m_chunks, s_chunks, c_chunks, p_chunks))
     join = lambda x: x.reshape((nb,) + x.shape[2:])
     final = jax.tree_util.tree_map(join, final)
     # (k, T, chunk, ...) -> (T, B, ...)
     out = jax.tree_util.tree_map(
         lambda x: jnp.moveaxis(x, 0, 1).reshape((x.shape[1], nb) + x.shape[3:]), out)
     return final, out
+
+
+def _full_axes(tree, axes):
+    """A vmap in_axes prefix (0 / None / a pytree of them, e.g. {"gain": 0, "base": None})
+    expanded to the structure of `tree` (as `batch_axes` gives for the model)."""
+    if axes is None or (isinstance(axes, int) and axes == 0):
+        return axes
+    full = jax.tree_util.tree_map(
+        lambda a, sub: jax.tree_util.tree_map(lambda _: a, sub), axes, tree,
+        is_leaf=lambda a: a is None)
+    bad = [a for a in jax.tree_util.tree_leaves(full) if a != 0]
+    if bad:
+        raise ValueError(f"params_axes: every entry must be 0 or None, got {bad[0]!r}")
+    return full
 
 
 def _split_axes(tree, axes, k, chunk):
@@ -290,20 +427,53 @@ def _merge(tree, chunked, axes):
         treedef, [x if c is None else c for x, c in zip(leaves, chunked)])
 
 
-def rollout(model: Model, state: State, ctrl: Control, nsteps: int, controls=None,
-            checkpoint: bool = False):
-    """`nsteps` steps with a fixed control (or `controls` with a leading time axis).
+def rollout(model: Model, state: State, ctrl: Control | None, nsteps: int, controls=None,
+            checkpoint: bool = False, *, policy=None, params=None, policy_state=None,
+            info: StepInfo | None = None, t0=0):
+    """`nsteps` steps of one world with a fixed control, `controls` with a leading time
+    axis, or a policy (closed loop).
 
-    Returns (final state, (states stacked over time, infos stacked over time)).
-    `checkpoint=True` rematerialises each step in reverse mode (memory O(1) per step).
+    Args:
+        model, state: the model and the initial state of one world.
+        ctrl: the fixed control; None with `controls` or a `policy`.
+        nsteps: number of steps (static).
+        controls: per-step controls (leading axis nsteps) instead of `ctrl`.
+        checkpoint: rematerialise each step in reverse mode (memory O(1) per step).
+        policy: `policy(params, policy_state, obs, t) -> (Control, policy_state)`, called
+            before every step with the `Observation` of the state it acts on and the
+            int32 step index t. Static (a new function recompiles).
+        params: pytree of policy parameters (traced: new values do not recompile).
+        policy_state: the policy's initial state (pytree; None: the empty tuple).
+        info: the `StepInfo` the policy sees before the first step (None: `zero_info`);
+            pass the last one of a previous rollout to continue it.
+        t0: step index of the first step (the policy sees t = t0, t0 + 1, ...).
+
+    Returns:
+        (final state, (states stacked over time, infos stacked over time)); with a policy
+        also the final policy state and the last StepInfo: (final state, (states, infos),
+        policy state, info).
     """
     f = jax.checkpoint(step) if checkpoint else step
+    if policy is None:
+        def body(s, c):
+            s2, info = f(model, s, ctrl if controls is None else c)
+            return s2, (s2, info)
 
-    def body(s, c):
-        s2, info = f(model, s, ctrl if controls is None else c)
-        return s2, (s2, info)
+        return jax.lax.scan(body, state, controls, length=nsteps)
 
-    return jax.lax.scan(body, state, controls, length=nsteps)
+    _check_closed_loop(ctrl, controls)
+
+    def closed(carry, t):
+        s, ps, inf = carry
+        c, ps = policy(params, ps, Observation(s, inf), t)
+        s2, inf2 = f(model, s, c)
+        return (s2, ps, inf2), (s2, inf2)
+
+    carry = (state, () if policy_state is None else policy_state,
+             zero_info(model) if info is None else info)
+    ts = jnp.asarray(t0, jnp.int32) + jnp.arange(nsteps, dtype=jnp.int32)
+    (final, ps, last), out = jax.lax.scan(closed, carry, ts)
+    return final, out, ps, last
 
 
 def first_nonfinite(nonfinite) -> tuple[int, int] | None:
