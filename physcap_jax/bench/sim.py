@@ -221,9 +221,9 @@ def _devices_used(method: str, batch: int) -> int:
     """Devices a method's rollout runs on (step_batch splits worlds over local devices)."""
     if not method.startswith("step_batch"):
         return 1
-    from physcap_jax.sim.step import _pick_devices
+    from physcap_jax.sim.step import pick_devices
 
-    return max(1, len(_pick_devices("auto", batch, _method_size(method))))
+    return max(1, len(pick_devices("auto", batch, _method_size(method))))
 
 
 def _method_size(method: str) -> int | None:

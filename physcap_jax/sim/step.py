@@ -30,6 +30,10 @@ from physcap_jax.sim.projection import project_limits
 from physcap_jax.sim.rows import build_rows
 from physcap_jax.sim.solver import solve
 
+__all__ = ["Observation", "StepInfo", "batch_axes", "check_finite", "constant_policy",
+           "external_wrench", "first_nonfinite", "pick_devices", "rollout", "rollout_batch",
+           "step", "step_batch", "zero_info"]
+
 
 class StepInfo(eqx.Module):
     """Per-step contact and solver report.
@@ -245,7 +249,7 @@ def rollout_batch(model: Model, states: State, ctrl: Control | None, nsteps: int
         final policy states (leading axis B), last StepInfo (leading axis B)).
     """
     nb = jax.tree_util.tree_leaves(states)[0].shape[0]
-    devs = _pick_devices(devices, nb, chunk)
+    devs = pick_devices(devices, nb, chunk)
     if policy is None:
         if len(devs) > 1:
             return _rollout_sharded(model, states, ctrl, nsteps, model_axes, ctrl_axes,
@@ -276,7 +280,9 @@ def _check_closed_loop(ctrl, controls=None, ctrl_axes=None):
                          "use constant_policy with params=ctrl)")
 
 
-def _pick_devices(devices, nb, chunk):
+def pick_devices(devices, nb: int, chunk: int | None) -> list:
+    """The devices `rollout_batch` splits `nb` worlds over (chunks of `chunk` on each);
+    [] means one device. See `rollout_batch` for the meaning of `devices`."""
     if devices is None:
         return []
     if isinstance(devices, str):
