@@ -1,4 +1,4 @@
-"""Capture directory (SPEC.md): round trip, one-line errors naming file and field, atomic
+"""Capture directory (docs/formats.md): round trip, one-line errors naming file and field, atomic
 writing."""
 
 import json

@@ -46,7 +46,7 @@ def tiny_run(tmp_path_factory):
 def test_simulate_writes_spec_motion(tiny_run, capsys):
     rc, out = tiny_run
     assert rc == 0
-    m = load_motion(out / "motion.npz")  # validates the SPEC keys and shapes
+    m = load_motion(out / "motion.npz")  # validates the required keys and shapes
     T = 13  # 12 steps of 1/120 s plus the initial state
     B = len(PART_NAMES["vondrak13"])
     assert m["fps"] == pytest.approx(120.0)
@@ -143,7 +143,7 @@ def test_help_names_formats_and_defaults(capsys):
     for word in ("simulate", "demo", "bench", "motion.npz", "preview.mp4", "runs/demo",
                  "1,64,1024,4096", "--json", "passive_after"):
         assert word in text
-    # commands of SPEC that are not implemented yet are not offered
+    # commands of the format that are not implemented yet are not offered
     for cmd in ("track", "capture", "replay"):
         assert f"    {cmd} " not in text
 

@@ -26,7 +26,7 @@ pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared mocap data not
 
 BVH_FILES = sorted(DATA.glob("*/*.bvh"))
 AMC_FILES = sorted(DATA.glob("cmu/*.amc"))
-# README "Units and frame rates" table
+# ../shared/data/README.md "Units and frame rates" table
 README_UNIT = {"cmu": CMU_UNIT, "sfu": 0.0254, "mass": 0.01, "snu": 0.01}
 README_FPS = {"cmu": 120.0, "sfu": 120.0, "mass": 120.0, "snu": 30.0}
 

@@ -1,4 +1,4 @@
-"""motion.npz save/load (SPEC.md, "Motion file") and atomic writing."""
+"""motion.npz save/load (docs/formats.md, "Motion file") and atomic writing."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Scene file parsing and validation (SPEC.md, "Scene file")."""
+"""Scene file parsing and validation (docs/formats.md, "Scene file")."""
 
 from __future__ import annotations
 
@@ -69,7 +69,7 @@ def test_spec_example_parses(tmp_path):
     assert s.initial.pose == "stand" and s.initial.velocity == "zero"
     assert s.controller.type == "hold" and s.controller.softness == pytest.approx(1e-4)
     (push,) = s.pushes
-    # `torso` is vondrak18's thorax (SPEC.md) and is stored canonically.
+    # `torso` is vondrak18's thorax (docs/formats.md) and is stored canonically.
     assert push.body == "thorax" and push.force == (0.0, 200.0, 0.0)
     assert push.start == 1.0 and push.duration == 0.4 and push.point == (0.0, 0.0, 0.0)
     assert s.source.endswith("scene.yaml")

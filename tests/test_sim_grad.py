@@ -88,7 +88,8 @@ def test_gradient_through_the_batch_last_solver():
     """jax.grad through rollout_batch (chunks of 16 worlds, batch-last solver) is finite,
     bounded, and agrees with the per-world gradients (vmap of grad of rollout) to rounding
     in the median. Measured: median relative difference 0.003; the largest batch-last
-    gradient 0.36, while one per-world entry blew up to 7.7 (README, "Gradients")."""
+    gradient 0.36, while one per-world entry blew up to 7.7 (docs/design.md, "Gradients
+    through rollouts")."""
     import jax.numpy as jnp
 
     from physcap_jax.sim.step import rollout_batch

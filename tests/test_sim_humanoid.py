@@ -40,7 +40,7 @@ def test_passive_drop_joints_hold(humanoid, drop):
     gaps = jax.vmap(lambda x, q: joint_gaps(model, x, q))(traj.xpos, traj.xquat)
     rms = float(jnp.sqrt(jnp.mean(gaps**2)))
     assert rms < 2e-3, rms  # issue target: anchors within 2 mm RMS
-    assert float(gaps.max()) < 0.05  # worst gap during impacts (reported in the README)
+    assert float(gaps.max()) < 0.05  # worst gap during impacts (docs/accuracy.md)
     ax = jax.vmap(lambda q: axis_errors(model, q))(traj.xquat)
     hinge_saddle = [j for j, t in enumerate(model.topo.jnt_type) if t != "ball"]
     assert float(jnp.sqrt(jnp.mean(ax[:, hinge_saddle] ** 2))) < np.deg2rad(1.0)
@@ -68,7 +68,7 @@ def test_standing_with_motors_rests_on_ground(humanoid):
     pressed = infos.contact_force[-120:] > 0
     # issue target: a resting body penetrates < 2 mm. 75 kg on two light feet: plain PGS
     # left the deepest pressed corner ~6 mm down; with momentum (16 sweeps) 1.1-1.2 mm at
-    # contact_erp 0.2 (1.8-2.0 mm at 0.3, depending on float rounding; README)
+    # contact_erp 0.2 (1.8-2.0 mm at 0.3, depending on float rounding; docs/accuracy.md)
     assert float(jnp.min(jnp.where(pressed, cp[..., 2], 1.0))) > -2.0e-3
     assert bool(infos.supported[-1, 12]) and bool(infos.supported[-1, 16])  # both feet
     assert float(jnp.abs(traj.xpos[-1, 3, 2] - traj.xpos[0, 3, 2])) < 0.02  # head height kept

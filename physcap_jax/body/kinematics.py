@@ -178,7 +178,7 @@ class Kinematics:
 
     # -- markers --------------------------------------------------------------------------
     def markers(self, xpos, xquat):
-        """The 15 evaluation markers of SPEC.md (15, 3) from body states."""
+        """The 15 evaluation markers of docs/formats.md (15, 3) from body states."""
         mats = quat_to_mat(xquat[self.markers_part])
         return xpos[self.markers_part] + jnp.einsum("mij,mj->mi", mats, self.markers_local)
 

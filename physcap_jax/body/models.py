@@ -34,7 +34,7 @@ D = np.pi / 180.0
 SPHERE, CAPSULE, BOX = 0, 1, 2
 GEOM_NAMES = {"sphere": SPHERE, "capsule": CAPSULE, "box": BOX}
 
-# SPEC.md evaluation markers
+# the 15 evaluation markers (docs/formats.md)
 MARKER_NAMES = (
     "pelvis", "thorax", "head", "l_shoulder", "l_elbow", "l_wrist", "r_shoulder", "r_elbow",
     "r_wrist", "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle",

@@ -1,4 +1,4 @@
-"""Atomic file writing: no half-written outputs (SPEC.md, "Errors").
+"""Atomic file writing: no half-written outputs (docs/formats.md, "Conventions").
 
 Writers produce a temporary file in the destination directory and rename it
 over the destination only after the content is complete; ``os.replace`` is

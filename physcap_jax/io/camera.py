@@ -129,7 +129,7 @@ class Camera:
         return Camera(int(width), int(height), K, self.R, self.t, self.dist, self.name)
 
     def to_dict(self) -> dict:
-        """The SPEC.md camera.json object (plain lists)."""
+        """The camera.json object (docs/formats.md) (plain lists)."""
         d = {"width": self.width, "height": self.height, "K": self.K.tolist(),
              "R": self.R.tolist(), "t": self.t.tolist(), "dist": self.dist.tolist()}
         if self.name:

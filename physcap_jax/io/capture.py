@@ -1,4 +1,4 @@
-"""The capture directory of SPEC.md: validated loading and atomic writing.
+"""The capture directory of docs/formats.md: validated loading and atomic writing.
 
 ```
 capture/
@@ -16,7 +16,7 @@ bool) of rank 4 with values in {0, 1}; its V equals the number of cameras and it
 15 finite 3-vectors; ``truth.npz`` (if present) has finite ``joints`` (T', 15, 3) and a
 finite ``fps`` > 0 (T' may differ from T: frames are matched by time).
 
-``init.json`` is required by SPEC for ``track``/``capture``; ``load_capture(...,
+``init.json`` is required for ``track``/``capture``; ``load_capture(...,
 require_init=False)`` reads a directory without it (``physcap silhouettes`` writes one
 only when it is given a pose: see docs/vision_data.md).
 
@@ -196,7 +196,7 @@ def load_capture(path: str | os.PathLike, require_init: bool = True) -> Capture:
 
     Args:
         path: The directory.
-        require_init: Reject a directory without init.json (SPEC requires it).
+        require_init: Reject a directory without init.json (tracking and capture need it).
 
     Returns:
         The :class:`Capture`.
@@ -229,7 +229,7 @@ def load_capture(path: str | os.PathLike, require_init: bool = True) -> Capture:
     if ipath.exists():
         init = load_init(ipath)
     elif require_init:
-        raise FileNotFoundError(f"{ipath}: file not found (SPEC: the rough first-frame "
+        raise FileNotFoundError(f"{ipath}: file not found (init.json holds the rough first-frame "
                                 f"pose of the capture)")
 
     tj = tf = None

@@ -1,4 +1,4 @@
-"""The ``motion.npz`` file of SPEC.md: validated, atomic save and load.
+"""The ``motion.npz`` file of docs/formats.md: validated, atomic save and load.
 
 | key        | shape / type           |
 |------------|------------------------|
@@ -15,7 +15,7 @@
 
 ``simulate`` adds ``objects_pos`` (T, N, 3) and ``objects_quat`` (T, N, 4),
 checked when present. Other extra keys are allowed; float arrays must be finite
-everywhere. For a known body model B is its number of parts (SPEC.md order).
+everywhere. For a known body model B is its number of parts (docs/formats.md order).
 A ``body_model`` of "none" (objects-only scenes) may have B = 0, no joints
 (``joints`` (T, 0, 3)) and ndof = 0.
 """
@@ -41,7 +41,7 @@ REQUIRED_KEYS: tuple[str, ...] = (
 )
 OPTIONAL_KEYS: tuple[str, ...] = ("grf", "torque", "objects_pos", "objects_quat")
 
-N_JOINTS = len(MARKER_NAMES)  # the SPEC evaluation markers
+N_JOINTS = len(MARKER_NAMES)  # the evaluation markers
 
 # Loose on purpose: a float32 simulation drifts a little; this catches xyzw/zero mistakes.
 _QUAT_NORM_TOL = 1e-2
@@ -88,7 +88,7 @@ def _scalar(value: Any) -> Any:
 
 
 def validate_motion(arrays: Mapping[str, Any], source: str = "<motion>") -> dict[str, Any]:
-    """Checks a motion mapping against SPEC.md and returns a normalised copy.
+    """Checks a motion mapping against docs/formats.md and returns a normalised copy.
 
     Normalisation: ``fps`` becomes a Python float, ``body_model`` a str,
     integer arrays of float keys become float64, ``contact`` becomes bool
@@ -206,7 +206,7 @@ def save_motion(path: str | os.PathLike, **arrays: Any) -> Path:
 
     Args:
         path: Destination (written exactly there; no ".npz" is appended).
-        **arrays: The SPEC keys (see module docstring) plus any extra keys.
+        **arrays: The required keys (see module docstring) plus any extra keys.
 
     Returns:
         ``path`` as a Path.

@@ -1,4 +1,4 @@
-"""Scene files: parsing and validation of the YAML format of SPEC.md.
+"""Scene files: parsing and validation of the YAML format of docs/formats.md.
 
 A scene describes one simulation run: the body model and its scale, the static
 environment (ground plane, static boxes), free rigid objects, the initial pose,
@@ -10,7 +10,7 @@ types); unknown keys are an error. All errors are ``ValueError`` with a message
 ``"<file>: <field path>: <problem>"``, e.g.
 ``"scene.yaml: environment.boxes[1].size: must be 3 positive numbers"``.
 
-Conventions (SPEC.md): world z up, metres, seconds, kilograms; quaternions are
+Conventions (docs/formats.md): world z up, metres, seconds, kilograms; quaternions are
 (w, x, y, z); ``rpy`` angles are radians applied roll, pitch, yaw about the
 fixed x, y, z axes, i.e. ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
 
@@ -254,7 +254,8 @@ class Scene:
         """Number of simulation steps covering ``duration`` (at least 1).
 
         A duration within 1 % of a step of a whole number of steps gets that number, so a
-        rounded dt such as SPEC's 0.0083333 s gives 600 steps for 5 s (not 601)."""
+        rounded dt such as 0.0083333 s (the format's example) gives 600 steps for 5 s, not
+        601."""
         n = self.duration / self.dt
         if abs(n - round(n)) < 0.01:
             return max(1, int(round(n)))
@@ -292,7 +293,7 @@ class Scene:
 
 
 def resolve_part(body_model: str, name: str) -> int:
-    """Index of a part name (or alias) in the SPEC part order of a body model.
+    """Index of a part name (or alias) in the part order of a body model (docs/formats.md).
 
     Raises:
         ValueError: If the body model or part name is unknown.

@@ -1,11 +1,11 @@
-"""Canonical joints of every mocap skeleton family, the 15 SPEC.md evaluation markers, and
+"""Canonical joints of every mocap skeleton family, the 15 evaluation markers (docs/formats.md), and
 the three markers per body part of thesis eq. (5.18).
 
 Canonical names: pelvis, spine, chest, neck, head, head_end, and per side (l_/r_)
 clavicle, shoulder, elbow, wrist, hand_end, hip, knee, ankle, toe, toe_end. ``*_end`` are
 end sites (BVH ``End Site`` / ASF leaf-bone ends); the others are joints.
 
-SPEC markers of a clip: pelvis = pelvis joint (Hips / ASF root); thorax = neck joint (the
+Evaluation markers of a clip: pelvis = pelvis joint (Hips / ASF root); thorax = neck joint (the
 base of the neck); head = midpoint of the head joint and its end site (the head joint
 where a skeleton's head end site is degenerate, MASS); shoulder, elbow, wrist, hip, knee,
 ankle = the joints of those names. Notes per family:
@@ -43,7 +43,7 @@ _SIDED = ("clavicle", "shoulder", "elbow", "wrist", "hand_end", "hip", "knee", "
 CANONICAL = ("pelvis", "spine", "chest", "neck", "head", "head_end") + tuple(
     f"{s}_{n}" for s in ("l", "r") for n in _SIDED)
 CANONICAL_ENDS = ("head_end", "l_hand_end", "r_hand_end", "l_toe_end", "r_toe_end")
-# SPEC marker -> canonical joint (head is special: see clip_markers)
+# evaluation marker -> canonical joint (head is special: see clip_markers)
 _MARKER_JOINT = {"pelvis": "pelvis", "thorax": "neck", "head": "head"}
 
 
@@ -155,7 +155,7 @@ def canonical_positions(clip: Clip) -> dict[str, np.ndarray]:
 
 
 def clip_markers(clip: Clip) -> np.ndarray:
-    """The 15 SPEC.md evaluation markers of a clip, (T, 15, 3) world metres.
+    """The 15 evaluation markers (docs/formats.md) of a clip, (T, 15, 3) world metres.
 
     Raises:
         ValueError: naming the clip, the marker and the joint names tried, if the
@@ -183,7 +183,7 @@ def clip_markers(clip: Clip) -> np.ndarray:
 
 
 def body_markers(body, xpos, xquat):
-    """The 15 SPEC markers of a body model from part states, any leading batch shape.
+    """The 15 evaluation markers of a body model from part states, any leading batch shape.
 
     Args:
         body: A BodyModel.

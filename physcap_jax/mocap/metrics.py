@@ -1,6 +1,6 @@
 """Pose-error and physical-plausibility metrics (``physcap evaluate``).
 
-Pose error (SPEC.md): ``mpjpe_mm`` is the mean Euclidean distance over the 15 evaluation
+Pose error (docs/formats.md): ``mpjpe_mm`` is the mean Euclidean distance over the 15 evaluation
 markers and all matched frames; ``mpjpe_rel_mm`` the same after subtracting each pose's
 pelvis marker. Frames are matched by time: frame i of a file is at t = i / fps (or its
 ``time`` key when present). With equal rates (within 1e-6) frames are paired by index over
@@ -190,7 +190,7 @@ def evaluate(motion: dict, truth: dict) -> dict[str, Any]:
 
 def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     """The reference of ``physcap evaluate``: a capture ``truth.npz`` (joints, fps), a
-    ``motion.npz``, or a mocap clip (.bvh, .amc with its ASF; its SPEC markers)."""
+    ``motion.npz``, or a mocap clip (.bvh, .amc with its ASF; its evaluation markers)."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: truth file not found")

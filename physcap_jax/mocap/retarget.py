@@ -4,7 +4,7 @@ Pipeline (see docs/mocap_retarget.md for the measured accuracy):
 
 1. Correspondence. Every source skeleton is read through the canonical joint names of
    `physcap_jax.mocap.markers.canonical_joints` (pelvis, neck, l_shoulder, ..., l_toe_end).
-   Targets are the 15 SPEC evaluation markers of the clip (`clip_markers`) matched to our
+   Targets are the 15 evaluation markers of the clip (`clip_markers`) matched to our
    15 markers, plus the extra points toe (ball of the foot), toe end and hand end where the
    body model has the part and the clip has the joint (end points only when the clip's bone
    to them is longer than 2 cm; CMU's zero-length end sites carry no information).
@@ -372,7 +372,7 @@ class RetargetResult:
         return np.linalg.norm(self.joints - self.target, axis=-1)
 
     def motion_arrays(self) -> dict:
-        """The motion.npz keys of SPEC.md plus extras (qdot, target_joints, errors, scale)."""
+        """The motion.npz keys (docs/formats.md) plus qdot, target_joints, errors, scale."""
         err = self.marker_error
         return {
             "fps": float(self.fps), "body_model": self.body.name, "joints": self.joints,
@@ -427,7 +427,7 @@ def retarget_points(body_name: str, points: dict, markers: np.ndarray, fps: floa
         body_name: "vondrak13" | "vondrak18".
         points: canonical joint name -> (T, 3) world positions (m, z up). Used for bone
             lengths and the extra points (l_toe, l_toe_end, l_hand_end, ...).
-        markers: (T, 15, 3) the clip's 15 SPEC markers (targets of our markers).
+        markers: (T, 15, 3) the clip's 15 evaluation markers (targets of our markers).
         fps: frame rate.
         scale: "none" | "height" | "segments" (module docstring).
         height: subject height in m; None estimates it from the skeleton (unless "none",
@@ -575,7 +575,7 @@ def _orientation_targets(body: BodyModel, mats: np.ndarray, frames: dict, weight
 def retarget_clip(clip, body_name: str = "vondrak18", **kwargs) -> RetargetResult:
     """Retargets a `physcap_jax.mocap.skeleton.Clip` (any importer) onto a body model.
 
-    Keyword arguments go to `retarget_points`. The clip's 15 SPEC markers
+    Keyword arguments go to `retarget_points`. The clip's 15 evaluation markers
     (`clip_markers`) are the targets of ours; other canonical joints give the extra points.
     """
 

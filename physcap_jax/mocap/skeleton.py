@@ -1,7 +1,7 @@
 """Mocap clips: a skeleton (joint tree with rest offsets) and its per-frame world poses.
 
 Every importer (BVH, ASF/AMC) returns a :class:`Clip` in the project's world convention
-(SPEC.md): right-handed, z up, metres. BVH and ASF files are y up; they are turned into the
+(docs/formats.md): right-handed, z up, metres. BVH and ASF files are y up; they are turned into the
 z-up world by the proper rotation (a cyclic permutation of the axes, det = +1)
 
     world = Y_UP_TO_Z_UP @ file:  x_world = z_file, y_world = x_file, z_world = y_file,

@@ -1,7 +1,7 @@
 """Camera calibration from 2-D/3-D point correspondences (`physcap calibrate`), with OpenCV.
 
 Input file (JSON or CSV, at least 6 correspondences, world metres, pixels in the
-OpenCV convention of SPEC.md "Cameras"):
+OpenCV convention of docs/formats.md "Cameras"):
 
 - JSON: ``{"points": [{"world": [x, y, z], "image": [u, v]}, ...]}`` or
   ``{"world": [[x, y, z], ...], "image": [[u, v], ...]}``; optional keys ``width``,
