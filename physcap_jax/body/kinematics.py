@@ -28,11 +28,11 @@ from physcap_jax.math.rotations import (
     quat_to_mat,
 )
 
-__all__ = ["ROOT_ORDER", "Kinematics"]
+__all__ = ["MIN_COS", "ROOT_ORDER", "Kinematics"]
 
 ROOT_ORDER = "zyx"
 # the middle Euler angle's cosine is clamped away from 0 when inverting rate matrices
-_MIN_COS = 0.05
+MIN_COS = 0.05
 
 
 class Kinematics:
@@ -199,7 +199,7 @@ def _dual_rows(e):
     else:
         full = e
     det = jnp.linalg.det(full)
-    det = jnp.where(jnp.abs(det) < _MIN_COS, jnp.where(det < 0, -_MIN_COS, _MIN_COS), det)
+    det = jnp.where(jnp.abs(det) < MIN_COS, jnp.where(det < 0, -MIN_COS, MIN_COS), det)
     # inverse via adjugate with the clamped determinant (finite at gimbal lock)
     c0, c1, c2 = full[:, 0], full[:, 1], full[:, 2]
     inv = jnp.stack([jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)]) / det

@@ -56,8 +56,9 @@ def rest_points(body: BodyModel, bone_len: dict | None = None) -> dict:
     """Named points of `body` in the rest pose: name -> (part index, world position (3,)).
 
     Markers use their evaluation-marker names; extra points are `l_toe`, `l_toe_end`,
-    `l_hand_end` (and `r_*`) where the model has the part. End points lie along the part's rest direction at
-    the clip's bone length `bone_len[side_bone]` when given, else at the model's own.
+    `l_hand_end` (and `r_*`) where the model has the part. End points lie along the part's
+    rest direction at the clip's bone length `bone_len[side_bone]` when given, else at the
+    model's own.
     """
     com = np.array([p.com for p in body.parts])
     out = {}

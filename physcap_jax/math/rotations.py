@@ -41,6 +41,7 @@ jnp = _Lazy("jax.numpy")
 
 __all__ = [
     "AXES",
+    "axis_parity",
     "axis_rot",
     "axis_rot_np",
     "euler_rate_matrix",
@@ -157,7 +158,8 @@ def euler_to_mat(angles, order: str):
     return r
 
 
-def _parity(i: int, j: int, k: int) -> float:
+def axis_parity(i: int, j: int, k: int) -> float:
+    """+1 for a cyclic axis order (i, j, k), -1 for an anticyclic one."""
     return 1.0 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
 
 
@@ -169,7 +171,7 @@ def mat_to_euler(m, order: str):
     """
     if len(order) == 3:
         i, j, k = (AXES[a] for a in order)
-        s = _parity(i, j, k)
+        s = axis_parity(i, j, k)
         sb = jnp.clip(s * m[..., i, k], -1.0, 1.0)
         a = jnp.arctan2(-s * m[..., j, k], m[..., k, k])
         b = jnp.arcsin(sb)
@@ -178,7 +180,7 @@ def mat_to_euler(m, order: str):
     if len(order) == 2:
         i, j = AXES[order[0]], AXES[order[1]]
         k = 3 - i - j
-        s = _parity(i, j, k)
+        s = axis_parity(i, j, k)
         # R = R_i(a) R_j(b): column j is R_i(a) e_j, row i is e_i^T R_j(b)
         a = jnp.arctan2(s * m[..., k, j], m[..., j, j])
         b = jnp.arctan2(s * m[..., i, k], m[..., i, i])
@@ -300,7 +302,7 @@ def mat_to_euler_np(m, order: str) -> np.ndarray:
     m = np.asarray(m, float)
     if len(order) == 3:
         i, j, k = (AXES[a] for a in order)
-        s = _parity(i, j, k)
+        s = axis_parity(i, j, k)
         sb = np.clip(s * m[..., i, k], -1.0, 1.0)
         a = np.arctan2(-s * m[..., j, k], m[..., k, k])
         b = np.arcsin(sb)
@@ -309,7 +311,7 @@ def mat_to_euler_np(m, order: str) -> np.ndarray:
     if len(order) == 2:
         i, j = AXES[order[0]], AXES[order[1]]
         k = 3 - i - j
-        s = _parity(i, j, k)
+        s = axis_parity(i, j, k)
         a = np.arctan2(s * m[..., k, j], m[..., j, j])
         b = np.arctan2(s * m[..., i, k], m[..., i, i])
         return np.stack([a, b], -1)

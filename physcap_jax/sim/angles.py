@@ -19,8 +19,8 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
-from physcap_jax.body.kinematics import _MIN_COS
-from physcap_jax.math.rotations import AXES, quat_mul, rotate
+from physcap_jax.body.kinematics import MIN_COS
+from physcap_jax.math.rotations import AXES, axis_parity, quat_mul, rotate
 
 __all__ = [
     "JointPlan",
@@ -31,11 +31,6 @@ __all__ = [
     "padded",
     "relative_rotations",
 ]
-
-
-def _parity(i, j, k):
-    """+1 for a cyclic axis order (i, j, k), -1 for an anticyclic one."""
-    return 1.0 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
 
 
 class JointPlan:
@@ -64,12 +59,12 @@ class JointPlan:
                 order = topo.jnt_order[dj[q]]
                 if n == 3:
                     i, j, k = (AXES[a] for a in order)
-                    s = _parity(i, j, k)
+                    s = axis_parity(i, j, k)
                     ent.append([3 * i + k, 3 * j + k, 3 * k + k, 3 * i + j, 3 * i + i])
                 elif n == 2:
                     i, j = AXES[order[0]], AXES[order[1]]
                     k = 3 - i - j
-                    s = _parity(i, j, k)
+                    s = axis_parity(i, j, k)
                     ent.append([3 * k + j, 3 * j + j, 3 * i + k, 3 * i + i])
                 else:
                     i = AXES[order[0]]
@@ -189,7 +184,7 @@ def dof_axes_world(topo, mats, angles):
     c2 = jnp.where(jnp.asarray(plan.ndof < 3)[:, None], jnp.cross(c0, c1), c2)
     r0, r1, r2 = jnp.cross(c1, c2), jnp.cross(c2, c0), jnp.cross(c0, c1)
     det = jnp.sum(c0 * r0, -1, keepdims=True)
-    det = jnp.where(jnp.abs(det) < _MIN_COS, jnp.where(det < 0, -_MIN_COS, _MIN_COS), det)
+    det = jnp.where(jnp.abs(det) < MIN_COS, jnp.where(det < 0, -MIN_COS, MIN_COS), det)
     dual = jnp.stack([r0, r1, r2], 1) / det[:, None]  # (nj, 3 rows, 3) parent frame
     eye = jnp.eye(3, dtype=dtype)
     rp = jnp.concatenate([mats, eye[None]], 0)[plan.par]  # (nj, 3, 3)
