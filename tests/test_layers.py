@@ -168,3 +168,56 @@ def test_lower_layers_import_no_heavy_front_ends(package):
     for f in (PKG / package).rglob("*.py"):
         for line, mod in _imports(f):
             assert _layer(mod) not in {"cli", "app", "bench"}, f"{f}:{line}: {mod}"
+
+
+def _all_names(tree: ast.Module) -> list[str] | None:
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(
+                isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets):
+            return [ast.literal_eval(e) for e in node.value.elts]
+    return None
+
+
+def _top_level_names(tree: ast.Module) -> set[str]:
+    names = set()
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.AsyncFunctionDef)):
+            names.add(node.name)
+        elif isinstance(node, ast.Assign):
+            for target in node.targets:
+                elts = target.elts if isinstance(target, ast.Tuple) else [target]
+                names |= {e.id for e in elts if isinstance(e, ast.Name)}
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            names.add(node.target.id)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names |= {(a.asname or a.name).split(".")[0] for a in node.names}
+    return names
+
+
+def test_every_module_declares_its_public_api():
+    """Each module lists its public names in ``__all__``, and each listed name exists."""
+    missing, unknown = [], []
+    for f in _files():
+        if f.name in ("__init__.py", "__main__.py"):
+            continue
+        tree = ast.parse(f.read_text())
+        names = _all_names(tree)
+        if names is None:
+            missing.append(str(f.relative_to(PKG.parent)))
+            continue
+        unknown += [f"{_module_name(f)}.{n}" for n in names if n not in _top_level_names(tree)]
+    assert not missing, f"modules without __all__: {missing}"
+    assert not unknown, f"__all__ names that are not defined: {unknown}"
+
+
+def test_no_private_name_is_imported_from_another_module():
+    """A `_name` used by another module belongs in its owner's public API."""
+    bad = []
+    for f in _files():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith(
+                    "physcap_jax"):
+                bad += [f"{_module_name(f)}:{node.lineno}: {node.module}.{a.name}"
+                        for a in node.names
+                        if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not bad, "private names imported across modules:\n" + "\n".join(bad)

@@ -27,6 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from physcap_jax.body.models import BOX, CAPSULE, SPHERE
 from physcap_jax.io.atomic import atomic_path
 from physcap_jax.io.camera import Camera
 from physcap_jax.io.scene import Environment, FreeObject
@@ -44,7 +45,6 @@ __all__ = [
     "render_preview",
 ]
 
-SPHERE, CAPSULE, BOX = 0, 1, 2
 
 NEAR = 0.05  # m; geometry closer than this to the camera plane is clipped
 
