@@ -235,3 +235,12 @@ def test_python_dash_m_is_the_physcap_command():
     bad = subprocess.run([sys.executable, "-m", "physcap_jax", "simulate", "missing.yaml"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "missing.yaml" in bad.stderr
+
+
+def test_version(capsys):
+    from physcap_jax import __version__
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"physcap {__version__}"
