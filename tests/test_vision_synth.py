@@ -55,6 +55,19 @@ def test_height_is_recovered_from_the_motion(motion):
     assert mo["body"].height == pytest.approx(HEIGHT, abs=1e-3)
 
 
+def test_parts_that_do_not_meet_at_their_joints_are_rejected(motion, tmp_path):
+    """A motion whose hand drifted 8 cm off the forearm is not a vondrak18 motion."""
+    d, body, pos, quat, joints, com = motion
+    q = np.load(d / "motion.npz")["q"]
+    bad = pos.copy()
+    bad[:, body.part_names.index("l_hand")] += [0.0, 0.08, 0.0]
+    save_motion(tmp_path / "m.npz", fps=30.0, body_model="vondrak18", joints=joints, q=q,
+                body_pos=bad, body_quat=quat, contact=np.zeros(pos.shape[:2], bool), com=com)
+    with pytest.raises(ValueError, match=r"m\.npz: body_pos/body_quat: joints of the "
+                                         r"vondrak18 model are 8 cm apart"):
+        synth.load_render_motion(tmp_path / "m.npz")
+
+
 def test_masks_agree_with_markers_com_and_rasterizer(motion):
     d, body, pos, quat, joints, com = motion
     cams = _cams()

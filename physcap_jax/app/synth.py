@@ -44,7 +44,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from physcap_jax.math.rotations import quat_to_mat_np
+from physcap_jax.app.export import MAX_JOINT_GAP, joint_gaps
 
 __all__ = [
     "corrupt_mask",
@@ -156,16 +156,8 @@ def load_render_motion(path: str | os.PathLike) -> dict:
 
 def _check_joint_fit(src: str, body, pos: np.ndarray, quat: np.ndarray) -> None:
     """Rejects body states whose joint anchors do not meet (wrong model or scale)."""
-    parents = np.array([p.parent for p in body.parts])
-    anchor = np.array([p.anchor for p in body.parts], float)
-    com = np.array([p.com for p in body.parts], float)
-    R = quat_to_mat_np(quat)
-    c = np.arange(1, len(parents))
-    p = parents[1:]
-    from_p = pos[:, p] + np.einsum("tbij,bj->tbi", R[:, p], anchor[c] - com[p])
-    from_c = pos[:, c] + np.einsum("tbij,bj->tbi", R[:, c], anchor[c] - com[c])
-    gap = float(np.max(np.linalg.norm(from_p - from_c, axis=-1)))
-    if gap > 0.05:
+    gap = float(np.max(joint_gaps(body, pos, quat)))
+    if gap > MAX_JOINT_GAP:
         raise ValueError(f"{src}: body_pos/body_quat: joints of the {body.name} model are "
                          f"{100 * gap:.0f} cm apart (not a {body.name} motion?)")
 
