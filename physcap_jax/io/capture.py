@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from physcap_jax.io.motion import N_JOINTS
 from physcap_jax.io.npz import read_npz
 
 __all__ = [
@@ -54,7 +55,6 @@ __all__ = [
     "write_capture",
 ]
 
-N_JOINTS = 15
 CAPTURE_FILES = ("camera.json", "cameras.json", "masks.npz", "init.json", "truth.npz",
                  "frames")
 

@@ -33,7 +33,7 @@ from physcap_jax.body.models import BODY_MODELS, MARKER_NAMES
 from physcap_jax.io.atomic import atomic_open
 from physcap_jax.io.npz import read_npz
 
-__all__ = ["OPTIONAL_KEYS", "REQUIRED_KEYS", "load_motion", "read_npz", "save_motion",
+__all__ = ["N_JOINTS", "OPTIONAL_KEYS", "REQUIRED_KEYS", "load_motion", "read_npz", "save_motion",
            "validate_motion"]
 
 REQUIRED_KEYS: tuple[str, ...] = (

@@ -242,8 +242,9 @@ def evaluate_files(motion_path: str | os.PathLike, truth_path: str | os.PathLike
         raise FileNotFoundError(f"{motion_path}: motion file not found")
     motion = load_motion(motion_path)
     truth = load_truth(truth_path)
-    if motion["joints"].shape[1] != 15:
-        raise ValueError(f"{motion_path}: joints: expected (T, 15, 3) markers, got "
+    if motion["joints"].shape[1] != len(MARKER_NAMES):
+        raise ValueError(f"{motion_path}: joints: expected (T, {len(MARKER_NAMES)}, 3) "
+                         f"markers, got "
                          f"{motion['joints'].shape}")
     try:
         return evaluate(motion, truth)
