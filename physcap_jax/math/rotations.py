@@ -53,6 +53,7 @@ __all__ = [
     "mat_to_quat_np",
     "quat_conj",
     "quat_mul",
+    "quat_to_rotvec",
     "quat_to_mat",
     "quat_to_mat_np",
     "rotate",
@@ -209,6 +210,20 @@ def rpy_to_mat(rpy):
     """Roll-pitch-yaw (about x, then y, then z, extrinsic) -> matrix Rz Ry Rx."""
     rpy = jnp.asarray(rpy)
     return axis_rot(2, rpy[..., 2]) @ axis_rot(1, rpy[..., 1]) @ axis_rot(0, rpy[..., 0])
+
+
+def quat_to_rotvec(q):
+    """Rotation vector (..., 3) (axis times angle in [0, pi]) of unit wxyz quaternions
+    (..., 4); the shorter way round (q and -q give the same vector), gradient-safe at the
+    identity."""
+    q = q * jnp.where(q[..., :1] < 0, -1.0, 1.0)
+    u = q[..., 1:]
+    s = safe_norm(u, keepdims=True)
+    angle = 2.0 * jnp.arctan2(s, q[..., :1])
+    # angle / sin(angle / 2) -> 2 at the identity
+    ok = s > 1e-6
+    scale = jnp.where(ok, angle / jnp.where(ok, s, 1.0), 2.0)
+    return u * scale
 
 
 def safe_norm(x, axis=-1, keepdims=False, eps=1e-12):

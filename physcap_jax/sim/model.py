@@ -88,6 +88,7 @@ class Topology:
     project_limits: bool = True  # position projection onto the joint limits (sim.projection)
     sweep_unroll: int = 1  # PGS sweeps per iteration of the compiled sweep loop
     warmstart_grad: bool = False  # differentiate through the warm-start impulses
+    root_motor: bool = False  # three root-orientation rows at the end of the flat layout
 
     @property
     def njnt(self) -> int:
@@ -133,6 +134,12 @@ class Topology:
     def contact_row_start(self) -> int:
         """First contact row (after one motor row per DOF)."""
         return self.njrows + 2 * self.nang
+
+    @property
+    def root_row_start(self) -> int:
+        """First of the three root-orientation rows (the last rows of the flat layout), or
+        -1 without them (`SolverOptions.root_motor`)."""
+        return self.nrows - 3 if self.root_motor else -1
 
 
 class Model(eqx.Module):
@@ -203,6 +210,13 @@ class Control(eqx.Module):
     strength, bounds +-gamma (m_X + m_Y)/2 (eq. 3.186-3.187, N m per kg); active: 1 for
     driven DOFs, 0 for passive ones. force/torque: extra world force/torque on each body's
     CoM for this step (nb, 3).
+
+    root_target (4,) wxyz, root_alpha (), root_softness (), root_active (): the
+    root-orientation stabilisation of thesis eq. (5.7), three rows between the root part
+    and the world that drive its world orientation towards `root_target`, bounds +-gamma
+    m_root (eq. 3.188 with the world's side taken as the root's mass). Used only by a
+    model built with `SolverOptions(root_motor=True)`; the controllers of `control/`
+    solve with them on to measure the root torque and then off (thesis Algorithm 3).
     """
 
     target: jax.Array
@@ -212,6 +226,16 @@ class Control(eqx.Module):
     active: jax.Array
     force: jax.Array
     torque: jax.Array
+    root_target: jax.Array
+    root_alpha: jax.Array
+    root_softness: jax.Array
+    root_active: jax.Array
+
+
+def _root_off(dtype):
+    """Root-orientation fields of a `Control` with those rows off."""
+    z = jnp.zeros((), dtype)
+    return jnp.array([1.0, 0.0, 0.0, 0.0], dtype), z, z, z
 
 
 def passive_control(model: Model) -> Control:
@@ -219,7 +243,7 @@ def passive_control(model: Model) -> Control:
     t = model.topo
     z = jnp.zeros(t.nang, model.dt.dtype)
     zb = jnp.zeros((t.nbody, 3), model.dt.dtype)
-    return Control(z, z + 0.1, z, jnp.zeros((), z.dtype), z, zb, zb)
+    return Control(z, z + 0.1, z, jnp.zeros((), z.dtype), z, zb, zb, *_root_off(z.dtype))
 
 
 def hold_control(model: Model, target, alpha=0.1, softness=1e-4, gamma=120.0) -> Control:
@@ -229,7 +253,8 @@ def hold_control(model: Model, target, alpha=0.1, softness=1e-4, gamma=120.0) ->
     target = jnp.asarray(target, dtype)
     one = jnp.ones(t.nang, dtype)
     zb = jnp.zeros((t.nbody, 3), dtype)
-    return Control(target, one * alpha, one * softness, jnp.asarray(gamma, dtype), one, zb, zb)
+    return Control(target, one * alpha, one * softness, jnp.asarray(gamma, dtype), one, zb, zb,
+                   *_root_off(dtype))
 
 
 # ----------------------------------------------------------------------------------------
@@ -238,7 +263,7 @@ def hold_control(model: Model, target, alpha=0.1, softness=1e-4, gamma=120.0) ->
 @dataclass(frozen=True)
 class SolverOptions:
     """Solver settings. Static: nsweeps, warmstart, gyroscopic, split_impulse, sweep_unroll,
-    warmstart_grad and whether limit_projection > 0. Traced: the
+    warmstart_grad, root_motor and whether limit_projection > 0. Traced: the
     rest (erp: fraction of a position error corrected per step; cfm: softness).
 
     split_impulse: position errors of joints, limits and contacts are corrected by pseudo
@@ -281,6 +306,7 @@ class SolverOptions:
     limit_projection: float = 0.2
     sweep_unroll: int = 1  # sweeps per iteration of the compiled loop (static; speed only)
     warmstart_grad: bool = False  # static; AD through the warm-start impulses (see above)
+    root_motor: bool = False  # static; root-orientation rows (`Control.root_*`, eq. 5.7)
 
 
 @dataclass(frozen=True)
@@ -624,12 +650,13 @@ def _environment(environment):
     return planes, boxes
 
 
-def _row_layout(jnt: _Joints, slot_body, pairs, world):
+def _row_layout(jnt: _Joints, slot_body, pairs, world, root_motor=False):
     """The flat row order and the blocks of rows that act on the same two bodies.
 
     Flat order: the articulation rows of every joint, then one limit row per angular DOF,
     one motor row per angular DOF, three rows per contact slot (normal, two friction rows
-    bounded by it: thesis 3.4.4), three per self-collision pair. Returns (nrows,
+    bounded by it: thesis 3.4.4), three per self-collision pair, then (`root_motor`) three
+    root-orientation rows (thesis eq. 5.7) between body 0 and the world. Returns (nrows,
     friction_of (flat index of the normal row bounding each friction row, or -1), warm
     (1 where warm starting applies: not friction rows), blocks (bx, by, rows, kind)).
     """
@@ -664,6 +691,8 @@ def _row_layout(jnt: _Joints, slot_body, pairs, world):
         per_body.setdefault(b, []).extend(contact_rows())
     blocks += [(b, world, rows, "contact") for b, rows in sorted(per_body.items())]
     blocks += [(a, b, contact_rows(), "self") for a, b in pairs]  # two dynamic bodies
+    if root_motor:
+        blocks.append((0, world, joint_row_ranges([3])[0], "joint"))
     return len(friction_of), friction_of, warm, blocks
 
 
@@ -770,7 +799,10 @@ def build_model(
     planes, boxes = _environment(environment)
     pairs, pair_seg, pair_rad = (_self_pairs(body, kin) if options.self_collision
                                  and body is not None else ((), [], []))
-    nrows, friction_of, warm, blocks = _row_layout(jnt, cand.slot_body(), pairs, nbody)
+    if options.root_motor and bodies.nchar == 0:
+        raise ValueError("root_motor needs a body model (the root part is body 0)")
+    nrows, friction_of, warm, blocks = _row_layout(jnt, cand.slot_body(), pairs, nbody,
+                                                   bool(options.root_motor))
     topo = Topology(
         nbody=nbody, nchar=bodies.nchar, jnt_parent=tuple(jnt.parent),
         jnt_child=tuple(jnt.child), jnt_type=tuple(jnt.type), jnt_order=tuple(jnt.order),
@@ -781,7 +813,8 @@ def build_model(
         nsweeps=int(options.nsweeps), warmstart=bool(options.warmstart),
         gyroscopic=bool(options.gyroscopic), split_impulse=bool(options.split_impulse),
         project_limits=bool(options.limit_projection > 0),
-        sweep_unroll=int(options.sweep_unroll), warmstart_grad=bool(options.warmstart_grad))
+        sweep_unroll=int(options.sweep_unroll), warmstart_grad=bool(options.warmstart_grad),
+        root_motor=bool(options.root_motor))
     nj, npair, npush, ncand = len(jnt.child), len(pairs), len(pushes), len(cand.body)
     arr = functools.partial(_array, dtype=dtype)
     model = Model(

@@ -11,7 +11,8 @@ row type").
 
 Flat order (`sim.model.Topology`): articulation rows (thesis 3.3.2), one limit row per
 angular DOF (3.5.2), one motor row per angular DOF (3.6.1), three rows per contact slot
-(3.4.2-3.4.4), three per self-collision pair.
+(3.4.2-3.4.4), three per self-collision pair, and, in a model built with
+`SolverOptions(root_motor=True)`, three root-orientation rows (thesis eq. 5.7).
 """
 
 from __future__ import annotations
@@ -23,7 +24,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from physcap_jax.math.rotations import quat_to_mat, safe_normalize
+from physcap_jax.math.rotations import (
+    quat_conj,
+    quat_mul,
+    quat_to_mat,
+    quat_to_rotvec,
+    safe_normalize,
+)
 from physcap_jax.sim.collision import collide_bodies
 from physcap_jax.sim.model import dof_axes, joint_angles
 from physcap_jax.sim.projection import limit_correction
@@ -38,6 +45,7 @@ __all__ = [
     "joint_rows",
     "limit_rows",
     "motor_rows",
+    "root_rows",
     "select_contacts",
     "self_rows",
 ]
@@ -215,6 +223,27 @@ def motor_rows(model, angles, axes, ctrl, par, chi):
     rhs = -ctrl.alpha / dt * c
     bound = ctrl.active * ctrl.gamma * 0.5 * (model.body_mass[chi] + model.body_mass[par]) * dt
     return jx, jy, rhs, ctrl.softness / dt, bound
+
+
+def root_rows(model, state, ctrl):
+    """Root-orientation stabilisation rows (thesis eq. 5.7): the root's world angular
+    velocity about each world axis removes the fraction `root_alpha` of the orientation
+    error q_root (x) q_d^-1 (a rotation vector) per step, with softness `root_softness`
+    and impulse bounds +-gamma m_root dt (eq. 3.188 with the world's side counted as the
+    root's mass), zero where `root_active` is 0. The rows act on body 0 and the world.
+
+    Returns jx, jy (3, 6), rhs, cfm, bound (3,)."""
+    dt = model.dt
+    dtype = state.xpos.dtype
+    err = quat_to_rotvec(quat_mul(state.xquat[0], quat_conj(ctrl.root_target)))
+    eye = jnp.eye(3, dtype=dtype)
+    jx = jnp.concatenate([jnp.zeros((3, 3), dtype), eye], -1)
+    jy = jnp.zeros((3, 6), dtype)
+    rhs = -ctrl.root_alpha / dt * err
+    cfm = jnp.full((3,), 1.0, dtype) * ctrl.root_softness / dt
+    bound = jnp.full((3,), 1.0, dtype) * (ctrl.root_active * ctrl.gamma * model.body_mass[0]
+                                          * dt)
+    return jx, jy, rhs, cfm, bound
 
 
 def contact_slots(topo, dist):
@@ -405,6 +434,19 @@ def build_rows(model, state, vel, angvel, ctrl):
                                    * jnp.array([0.0, 1.0, 1.0], dtype)).reshape(-1)])
         plo = jnp.concatenate([plo, jnp.zeros(3 * ns, dtype)])
         phi = jnp.concatenate([phi, tri(INF, 0.0, 0.0)])
+    if t.root_motor:  # root-orientation rows last (Topology.root_row_start)
+        rjx, rjy, rrhs, rcfm, rb = root_rows(model, state, ctrl)
+        z3 = jnp.zeros((3,), dtype)
+        jx = jnp.concatenate([jx, rjx], 0)
+        jy = jnp.concatenate([jy, rjy], 0)
+        rhs = jnp.concatenate([rhs, rrhs])
+        prhs = jnp.concatenate([prhs, z3])
+        cfm = jnp.concatenate([cfm, rcfm])
+        lo = jnp.concatenate([lo, -rb])
+        hi = jnp.concatenate([hi, rb])
+        mu = jnp.concatenate([mu, z3])
+        plo = jnp.concatenate([plo, z3])
+        phi = jnp.concatenate([phi, z3])
     if not t.split_impulse:  # Baumgarte: the correction goes into the real velocities
         rhs = rhs + prhs
         prhs = jnp.zeros_like(prhs)

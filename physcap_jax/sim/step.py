@@ -32,7 +32,7 @@ from physcap_jax.sim.solver import solve
 
 __all__ = ["Observation", "StepInfo", "batch_axes", "check_finite", "constant_policy",
            "external_wrench", "first_nonfinite", "pick_devices", "rollout", "rollout_batch",
-           "step", "step_batch", "zero_info"]
+           "solve_impulses", "step", "step_batch", "zero_info"]
 
 
 class StepInfo(eqx.Module):
@@ -63,11 +63,14 @@ class Observation(eqx.Module):
 
     state: the `State` before the step (one world). info: the `StepInfo` of the step that
     produced `state`; before the first step of a rollout it is the `info` passed to the
-    rollout, by default `zero_info(model)` (no contacts, nothing supported).
+    rollout, by default `zero_info(model)` (no contacts, nothing supported). model: the
+    `Model` of that world (in a batch, the world's own slice of the batched fields), so a
+    policy can query the simulator (`solve_impulses`) in the world it acts in.
     """
 
     state: State
     info: StepInfo
+    model: Model
 
 
 def zero_info(model: Model) -> StepInfo:
@@ -172,6 +175,15 @@ def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
     v, iinv, rows, lam0, contact, (minv, omega, beta) = _pre_solve(model, state, ctrl)
     v, vp, lam, rmax, rrms = solve(model.topo, rows, v, minv, iinv, lam0, omega, beta)
     return _post_solve(model, state, v, vp, lam, rmax, rrms, contact)
+
+
+def solve_impulses(model: Model, state: State, ctrl: Control):
+    """The row impulses (nrows,) (N s, flat layout of `model.topo`) that `step` would
+    apply to one world, without integrating: an inverse-dynamics query. The controllers
+    use it to measure the torques their motor and root rows ask for (thesis Algorithm 3);
+    `Topology.motor_row_start` and `root_row_start` index the rows."""
+    v, iinv, rows, lam0, _, (minv, omega, beta) = _pre_solve(model, state, ctrl)
+    return solve(model.topo, rows, v, minv, iinv, lam0, omega, beta)[2]
 
 
 def _last(x):
@@ -352,14 +364,15 @@ def _rollout_local(model, states, ctrl, nsteps, model_axes, ctrl_axes, chunk, co
             return jax.lax.scan(body, s, None, length=nsteps)
     else:
         policy, params_axes = pol
-        vpolicy = jax.vmap(policy, in_axes=(params_axes, 0, 0, None))
+        obs_axes = Observation(0, 0, model_axes)
+        vpolicy = jax.vmap(policy, in_axes=(params_axes, 0, obs_axes, None))
 
         def run(m, s, c, p):
             params, ps, info, t0 = p
 
             def body(carry, t):
                 st, ps, info = carry
-                c, ps = vpolicy(params, ps, Observation(st, info), t)
+                c, ps = vpolicy(params, ps, Observation(st, info, m), t)
                 st2, info2 = step_batch(m, st, c, model_axes, 0)
                 return (st2, ps, info2), (info2 if collect else info2.nonfinite)
             return jax.lax.scan(body, (s, ps, info), t0 + jnp.arange(nsteps, dtype=jnp.int32))
@@ -471,7 +484,7 @@ def rollout(model: Model, state: State, ctrl: Control | None, nsteps: int, contr
 
     def closed(carry, t):
         s, ps, inf = carry
-        c, ps = policy(params, ps, Observation(s, inf), t)
+        c, ps = policy(params, ps, Observation(s, inf, model), t)
         s2, inf2 = f(model, s, c)
         return (s2, ps, inf2), (s2, inf2)
 
