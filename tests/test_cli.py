@@ -13,7 +13,7 @@ from physcap_jax.io.motion import load_motion
 from physcap_jax.io.scene import PART_NAMES, load_scene
 
 SPEC_BENCH_KEYS = {"name", "batch", "per_s", "unit", "compile_s", "peak_rss_mb", "reference",
-                   "reference_per_s", "ratio"}
+                   "reference_per_s", "ratio", "cpu", "isa"}
 
 # vondrak13 standing with hold motors, pushed at the torso, with a free sphere falling
 TINY = """

@@ -51,6 +51,7 @@ def bench_render(batches=DEFAULT_BATCHES, views: int = 1, seed: int = 0,
     import jax.numpy as jnp
     import numpy as np
 
+    from physcap_jax.bench.machine import machine_fields
     from physcap_jax.bench.sim import peak_rss_mb
     from physcap_jax.body.models import get_body_model
     from physcap_jax.io.camera import Camera
@@ -83,14 +84,16 @@ def bench_render(batches=DEFAULT_BATCHES, views: int = 1, seed: int = 0,
             rows.append({"name": f"naive ray-capsule vondrak18 {WIDTH}x{HEIGHT} {views} view",
                          "batch": batch, "per_s": ref_per_s, "unit": "poses",
                          "compile_s": ref_compile, "peak_rss_mb": peak_rss_mb(),
-                         "reference": None, "reference_per_s": None, "ratio": None})
+                         "reference": None, "reference_per_s": None, "ratio": None,
+                         **machine_fields()})
         per_s = batch / dt
         rows.append({"name": f"raster vondrak18 {WIDTH}x{HEIGHT} {views} view", "batch": batch,
                      "per_s": per_s, "unit": "poses", "compile_s": compile_s,
                      "peak_rss_mb": peak_rss_mb(),
                      "reference": REFERENCE if ref_per_s else None,
                      "reference_per_s": ref_per_s,
-                     "ratio": per_s / ref_per_s if ref_per_s else None})
+                     "ratio": per_s / ref_per_s if ref_per_s else None,
+                     **machine_fields()})
         if progress:
             ratio = f" ({per_s / ref_per_s:.2f}x reference)" if ref_per_s else ""
             print(f"bench render: batch {batch}: {per_s:.0f} poses/s{ratio}", file=progress,

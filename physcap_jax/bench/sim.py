@@ -63,6 +63,8 @@ import sys
 import time
 from functools import partial
 
+from physcap_jax.bench.machine import machine_fields
+
 __all__ = ["DEFAULT_BATCHES", "SCENARIOS", "bench_sim", "peak_rss_mb", "typed_overrides"]
 
 SCENARIOS = ("passive_fall", "motor_stand")
@@ -339,7 +341,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
 
     Returns:
         A list of dicts with the benchmark keys (name, batch, per_s, unit, compile_s,
-        peak_rss_mb, reference, reference_per_s, ratio) plus method, steps,
+        peak_rss_mb, reference, reference_per_s, ratio, cpu, isa) plus method, steps,
         nonfinite_worlds, devices, solver and compiler.
 
     Raises:
@@ -350,7 +352,7 @@ def bench_sim(batches=DEFAULT_BATCHES, steps: int = DEFAULT_STEPS, with_peers: b
     batches, solvers, compilers = _checked_args(batches, steps, solvers, compilers)
     rows = _measure_batches(batches, steps, seed, min_time, log, solvers, compilers)
     peer = _peers(steps, log, compilers) if with_peers else {}
-    return _with_references(rows, peer) + _peer_rows(peer)
+    return [dict(r, **machine_fields()) for r in _with_references(rows, peer) + _peer_rows(peer)]
 
 
 def _checked_args(batches, steps: int, solvers, compilers):
