@@ -1,15 +1,18 @@
-"""Shared helpers of the `physcap` command modules: argparse value types, help-text
-paragraphs and plain-text tables. No heavy imports (``--help`` stays fast)."""
+"""Shared helpers of the `physcap` command modules: argparse value types, output path
+checks, help-text paragraphs and plain-text tables. No heavy imports (``--help`` stays
+fast)."""
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import textwrap
 from collections.abc import Sequence
+from pathlib import Path
 
-__all__ = ["int_list", "nonneg_int", "paragraphs", "positive_float", "positive_int",
-           "text_table", "unit_interval"]
+__all__ = ["int_list", "nonneg_int", "output_dir", "output_file", "paragraphs",
+           "positive_float", "positive_int", "text_table", "unit_interval"]
 
 
 def paragraphs(*texts: str) -> str:
@@ -76,3 +79,71 @@ def text_table(head: Sequence[str], lines: Sequence[Sequence[str]], left=(0,)) -
                          for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
 
     return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(x) for x in lines])
+
+
+# ------------------------------------------------------------------------ output paths
+#
+# Every command checks where it will write before it loads or compiles anything, so a
+# bad --out costs milliseconds and one line (ValueError: exit status 2), not a traceback
+# after the work. Nothing is created here.
+
+
+def _usable_dir(d: Path, option: str, given, target: bool = True) -> None:
+    """``d`` is, or can be created as, a directory this process may write into (``target``:
+    ``d`` is the path the user gave, not the directory of a file or of a directory)."""
+    p = d
+    while not p.exists():
+        if p.is_symlink():
+            raise ValueError(f"{option} {given}: {p} is a broken symbolic link")
+        if p.parent == p:
+            break
+        p = p.parent
+    if not p.is_dir():
+        kind = "a file" if p.is_file() else "not a directory"
+        where = "exists and is" if (target and p == d) else f"{p} is"
+        raise ValueError(f"{option} {given}: {where} {kind}, not a directory")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {given}: {p} is not writable (permission denied)")
+
+
+def output_dir(path: str | os.PathLike, option: str = "--out", files: Sequence[str] = (),
+               replaced: bool = False) -> Path:
+    """Checks an output directory before any work.
+
+    Args:
+        path: The directory a command writes into (created if needed).
+        option: The option that named it, for the message.
+        files: Names the command writes inside it (none may be a directory).
+        replaced: The directory is written whole and renamed into place (a capture
+            directory): its parent must be writable too.
+
+    Returns:
+        ``path`` as a Path.
+
+    Raises:
+        ValueError: One line naming the path and why: it, or a directory above it, is a
+            file; it cannot be written; one of ``files`` is a directory.
+    """
+    d = Path(path)
+    _usable_dir(d, option, path)
+    if replaced and d.exists():
+        _usable_dir(d.parent, option, path, target=False)
+    for name in files:
+        if (d / name).is_dir():
+            raise ValueError(f"{option} {path}: {d / name} is a directory, not a file")
+    return d
+
+
+def output_file(path: str | os.PathLike, option: str) -> Path:
+    """Checks an output file before any work: not a directory, and its directory is (or
+    can be created as) a writable directory. Files are written atomically (a temporary
+    file renamed over the old one), so an existing file is replaced.
+
+    Raises:
+        ValueError: One line naming the path and why.
+    """
+    p = Path(path)
+    if p.is_dir() or str(path).endswith(("/", os.sep)):
+        raise ValueError(f"{option} {path}: is a directory, not a file")
+    _usable_dir(p.parent, option, path, target=False)
+    return p

@@ -9,6 +9,7 @@ import json
 import sys
 from pathlib import Path
 
+from physcap_jax.cli.args import output_dir, output_file
 from physcap_jax.cli.args import paragraphs as _p
 
 __all__ = ["register"]
@@ -47,7 +48,7 @@ def register(sub, fmt) -> None:
     e.add_argument("--no-progress", action="store_true", help="no progress bar (mp4)")
     e.add_argument("--out", metavar="DIR", default=None,
                    help="directory for all three formats (names from MOTION; default: none)")
-    e.set_defaults(handler=_export)
+    e.set_defaults(handler=_export, check=_export_targets)
 
     v = sub.add_parser(
         "evaluate", formatter_class=fmt, help="pose errors and plausibility -> JSON on stdout",
@@ -73,21 +74,32 @@ def register(sub, fmt) -> None:
     v.set_defaults(handler=_evaluate)
 
 
-def _export(args) -> str:
-    from physcap_jax.app.export import assembled_body, export_bvh, export_glb, export_mp4
-    from physcap_jax.io.motion import load_motion
-
+def _export_targets(args) -> dict[str, str | None]:
+    """{format: output file or None}, checked (suffixes, writable paths)."""
     targets = {"bvh": args.bvh, "glb": args.glb, "mp4": args.mp4}
+    option = {k: f"--{k}" for k in targets}
     if args.out is not None:
+        output_dir(args.out)
         stem = Path(args.motion).stem
         for k in targets:
             if targets[k] is None:
                 targets[k] = str(Path(args.out) / f"{stem}.{k}")
+                option[k] = "--out"
     if all(v is None for v in targets.values()):
-        raise ValueError("export: nothing to write: give --bvh, --glb, --mp4 or --out DIR")
+        raise ValueError("nothing to write: give --bvh, --glb, --mp4 or --out DIR")
     for k, v in targets.items():
         if v is not None and Path(v).suffix.lower() != "." + k:
-            raise ValueError(f"{v}: --{k} file must end in .{k}")
+            raise ValueError(f"--{k} {v}: the file name must end in .{k}")
+        if v is not None:
+            output_file(v, option[k])
+    return targets
+
+
+def _export(args) -> str:
+    from physcap_jax.app.export import assembled_body, export_bvh, export_glb, export_mp4
+    from physcap_jax.io.motion import load_motion
+
+    targets = _export_targets(args)
     if not Path(args.motion).is_file():
         raise FileNotFoundError(f"{args.motion}: motion file not found")
     motion = load_motion(args.motion)

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+from physcap_jax.cli.args import output_dir
 from physcap_jax.cli.args import paragraphs as _p
 from physcap_jax.cli.args import positive_float as _positive_float
 
@@ -71,7 +72,11 @@ def register(sub, fmt) -> None:
     r.add_argument("--frames", metavar="N", type=int, default=None,
                    help="only the first N frames (default: all)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
-    r.set_defaults(handler=retarget_command)
+    r.set_defaults(handler=retarget_command, check=_check)
+
+
+def _check(args) -> None:
+    output_dir(args.out, files=("motion.npz",))
 
 
 def retarget_command(args) -> str:
@@ -79,7 +84,7 @@ def retarget_command(args) -> str:
     import numpy as np
 
     from physcap_jax.io.motion import save_motion
-    from physcap_jax.mocap.load import load_clip
+    from physcap_jax.mocap.load import default_asf_path, load_clip
     from physcap_jax.mocap.retarget import resample, retarget_clip
 
     clip_path = Path(args.clip)
@@ -87,6 +92,10 @@ def retarget_command(args) -> str:
         raise FileNotFoundError(f"{clip_path}: mocap clip not found")
     if args.asf is not None and not Path(args.asf).is_file():
         raise FileNotFoundError(f"{args.asf}: --asf skeleton not found")
+    if args.asf is None and clip_path.suffix.lower() == ".amc" and \
+            not default_asf_path(clip_path).is_file():
+        raise FileNotFoundError(f"{clip_path}: AMC needs its ASF skeleton; "
+                                f"{default_asf_path(clip_path)} not found (give it with --asf)")
     if args.frames is not None and args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
     clip = load_clip(clip_path, asf=args.asf, unit=args.unit)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from physcap_jax.cli.args import output_dir
 from physcap_jax.cli.args import paragraphs as _paragraphs
 from physcap_jax.cli.args import positive_float as _positive_float
 
@@ -31,7 +32,7 @@ def register(sub, fmt) -> None:
                    help="frame rate of motion.npz, at most 1/dt (default: 1/dt, every step)")
     s.add_argument("--no-preview", action="store_true", help="do not render preview.mp4")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")
-    s.set_defaults(handler=_simulate)
+    s.set_defaults(handler=_simulate, check=_check_simulate)
 
     d = sub.add_parser(
         "demo", formatter_class=fmt, help="the bundled demo: push, passive fall onto stairs",
@@ -46,7 +47,7 @@ def register(sub, fmt) -> None:
                    help="only the push and the fall, without the settling (default: the "
                         "whole 3 s scene)")
     d.add_argument("--no-progress", action="store_true", help="no progress bars")
-    d.set_defaults(handler=_demo)
+    d.set_defaults(handler=_demo, check=_check_demo)
 
 
 def _summary(r: dict, what: str) -> str:
@@ -57,6 +58,21 @@ def _summary(r: dict, what: str) -> str:
             f"penetration {1000 * r['max_penetration_m']:.1f} mm")
 
 
+_OUTPUTS = ("motion.npz", "preview.mp4")
+
+
+def _out(args) -> str:
+    return args.out if args.out is not None else str(Path("runs") / Path(args.scene).stem)
+
+
+def _check_simulate(args) -> None:
+    output_dir(_out(args), files=_OUTPUTS)
+
+
+def _check_demo(args) -> None:
+    output_dir(args.out, files=_OUTPUTS + ("scene.yaml",))
+
+
 def _simulate(args) -> str:
     from physcap_jax.app.simulate import simulate_scene
     from physcap_jax.io.scene import load_scene
@@ -64,8 +80,7 @@ def _simulate(args) -> str:
     if not Path(args.scene).is_file():
         raise FileNotFoundError(f"{args.scene}: scene file not found")
     scene = load_scene(args.scene)
-    out = args.out if args.out is not None else str(Path("runs") / Path(args.scene).stem)
-    r = simulate_scene(scene, out, fps=args.fps, progress=not args.no_progress,
+    r = simulate_scene(scene, _out(args), fps=args.fps, progress=not args.no_progress,
                        preview=not args.no_preview)
     return _summary(r, "simulate")
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from physcap_jax.cli.args import output_file
 from physcap_jax.cli.args import paragraphs as _paragraphs
 from physcap_jax.cli.args import positive_float as _positive_float
 from physcap_jax.cli.args import positive_int as _positive_int
@@ -53,7 +54,11 @@ def register(sub, fmt) -> None:
     c.add_argument("--out", metavar="CAMERA.json", default="camera.json",
                    help="output file (default: %(default)s; cameras.json form unless the name "
                         "is camera.json and there is one camera)")
-    c.set_defaults(handler=_calibrate)
+    c.set_defaults(handler=_calibrate, check=_check)
+
+
+def _check(args) -> None:
+    output_file(args.out, "--out")
 
 
 def _calibrate(args) -> str:
@@ -64,15 +69,15 @@ def _calibrate(args) -> str:
     out = Path(args.out)
     if args.qualisys is not None:
         if args.points is not None:
-            raise ValueError("calibrate: give POINTS or --qualisys, not both")
+            raise ValueError("give POINTS or --qualisys, not both")
         cams = import_qualisys(args.qualisys)
         if out.name == "camera.json" and len(cams) > 1:
-            out = out.with_name("cameras.json")
+            out = output_file(out.with_name("cameras.json"), "--out")
         save_cameras(out, cams)
         return (f"calibrate: {len(cams)} Qualisys cameras "
                 f"({', '.join(c.name for c in cams)}) from {args.qualisys} -> {out}")
     if args.points is None:
-        raise ValueError("calibrate: POINTS (a .json or .csv correspondence file) is required")
+        raise ValueError("POINTS (a .json or .csv correspondence file) is required")
     from physcap_jax.vision.calibrate import calibrate, load_correspondences
 
     world, image, extras = load_correspondences(args.points)
@@ -87,7 +92,7 @@ def _calibrate(args) -> str:
     K = None
     if args.K_file is not None:
         if args.fx is not None:
-            raise ValueError("calibrate: give --K or --fx, not both")
+            raise ValueError("give --K or --fx, not both")
         cam0 = load_cameras(args.K_file)[0]
         if (cam0.width, cam0.height) != (width, height):
             cam0 = cam0.resized(width, height)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 from physcap_jax.cli.args import nonneg_int as _nonneg_int
+from physcap_jax.cli.args import output_dir
 from physcap_jax.cli.args import paragraphs as _paragraphs
 from physcap_jax.cli.args import positive_float as _positive_float
 from physcap_jax.cli.args import positive_int as _positive_int
@@ -111,7 +112,7 @@ def register(sub, fmt) -> None:
                    help="also write frames/ at the working resolution")
     s.add_argument("--no-preview", action="store_true", help="do not write preview.mp4")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")
-    s.set_defaults(handler=run_silhouettes)
+    s.set_defaults(handler=run_silhouettes, check=_check_silhouettes)
 
     r = sub.add_parser(
         "render", formatter_class=fmt,
@@ -144,7 +145,17 @@ def register(sub, fmt) -> None:
                    help="also write frames/ (the clean silhouettes as images)")
     r.add_argument("--no-preview", action="store_true", help="do not write preview.mp4")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
-    r.set_defaults(handler=run_render)
+    r.set_defaults(handler=run_render, check=_check_capture)
+
+
+def _check_capture(args) -> None:
+    output_dir(args.out, replaced=True)
+
+
+def _check_silhouettes(args) -> None:
+    _check_capture(args)
+    if args.proc_width < 8:
+        raise ValueError(f"--proc-width: must be >= 8, got {args.proc_width}")
 
 
 def run_silhouettes(args) -> str:

@@ -42,8 +42,9 @@ def load_clip(path: str | os.PathLike, asf: str | os.PathLike | None = None,
 
         asf_path = Path(asf) if asf is not None else default_asf_path(p)
         if not asf_path.is_file():
+            hint = " (put it beside the clip)" if asf is None else ""
             raise FileNotFoundError(
-                f"{p}: AMC needs its ASF skeleton; {asf_path} not found (pass asf=/--asf)")
+                f"{p}: AMC needs its ASF skeleton; {asf_path} not found{hint}")
         return read_amc(p, read_asf(asf_path, unit=unit))
     if ext == ".asf":
         raise ValueError(f"{p}: an ASF holds only a skeleton; load the .amc motion with it")

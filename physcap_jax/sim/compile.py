@@ -25,17 +25,28 @@ soft rasterizer, three to four times faster, so they are not switched off proces
 Use `jit` (or pass `compiler_options()` to your own `jax.jit`) for code whose time goes
 to the simulator. On other backends, or a jaxlib that rejects the options, the options
 are empty and `jit` is `jax.jit`.
+
+`enable_cache` turns on JAX's persistent compilation cache (the `physcap` command does it
+for every run; library users call it once): compiled programs are kept on disk, so the
+next process with the same configuration loads them instead of compiling again.
 """
 
 from __future__ import annotations
 
 import functools
+import os
+import sys
 import warnings
+from pathlib import Path
 
 import jax
 import numpy as np
 
-__all__ = ["CPU_OPTIONS", "compiler_options", "jit"]
+__all__ = ["CACHE_ENV", "CACHE_OFF", "CPU_OPTIONS", "cache_dir", "compiler_options",
+           "default_cache_dir", "disable_cache", "enable_cache", "jit"]
+
+CACHE_ENV = "PHYSCAP_CACHE_DIR"  # the cache directory, or one of CACHE_OFF
+CACHE_OFF = ("off", "none", "no", "0", "false")  # values of CACHE_ENV that disable the cache
 
 CPU_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": "",
@@ -72,3 +83,92 @@ def jit(fun, **kwargs):
     kwargs win over them)."""
     opts = {**compiler_options(), **(kwargs.pop("compiler_options", None) or {})}
     return jax.jit(fun, compiler_options=opts or None, **kwargs)
+
+
+# ------------------------------------------------------------------ compilation cache
+
+
+def default_cache_dir() -> Path:
+    """The per-user cache directory of physcap's compiled programs:
+    ``$XDG_CACHE_HOME/physcap_jax/xla`` (default ``~/.cache/physcap_jax/xla``) on Linux,
+    ``~/Library/Caches/physcap_jax/xla`` on macOS, ``%LOCALAPPDATA%\\physcap_jax\\xla``
+    on Windows."""
+    if sys.platform == "darwin":
+        base = Path.home() / "Library" / "Caches"
+    elif os.name == "nt":
+        base = Path(os.environ.get("LOCALAPPDATA") or Path.home() / "AppData" / "Local")
+    else:
+        base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "physcap_jax" / "xla"
+
+
+def cache_dir(path: str | os.PathLike | None = None) -> Path | None:
+    """The cache directory `enable_cache` uses: ``path`` if given, else the environment
+    variable ``PHYSCAP_CACHE_DIR`` (`CACHE_ENV`; one of `CACHE_OFF`, e.g. ``off``, means no
+    cache: None), else the directory JAX already uses (``JAX_COMPILATION_CACHE_DIR`` or an
+    earlier ``jax.config.update("jax_compilation_cache_dir", ...)``), else
+    `default_cache_dir`. Nothing is created."""
+    if path is None:
+        env = os.environ.get(CACHE_ENV, "").strip()
+        if env.lower() in CACHE_OFF:
+            return None
+        path = env or jax.config.jax_compilation_cache_dir or default_cache_dir()
+    return Path(path).expanduser()
+
+
+def enable_cache(path: str | os.PathLike | None = None, min_compile_time_s: float = 0.0
+                 ) -> Path | None:
+    """Turns on JAX's persistent compilation cache in this process.
+
+    Compiled programs (keyed by the program, the compiler options, the devices and the
+    JAX version) are written to the directory, and a later process compiling the same
+    program loads it instead: a repeated ``physcap simulate`` of a scene skips most of its
+    compilation (docs/performance.md). Call it before the first compilation; a later call
+    applies to later compilations. The directory is created (mode 0700: JAX trusts its
+    cache, so nobody else may write there); deleting it is always safe.
+
+    Args:
+        path: Cache directory; None: `cache_dir` (``PHYSCAP_CACHE_DIR``, ``off`` to
+            disable, else the platform's per-user cache directory, `default_cache_dir`).
+        min_compile_time_s: Only programs that took at least this long to compile are
+            written (JAX's ``jax_persistent_cache_min_compile_time_secs``; its default, 1 s,
+            leaves out the many small programs around a rollout, which add up to seconds).
+
+    Returns:
+        The directory in use, or None when the cache is off (``PHYSCAP_CACHE_DIR=off``) or
+        the directory cannot be created or written (a warning says so; compilation then
+        works as without a cache).
+    """
+    d = cache_dir(path)
+    if d is None:
+        disable_cache()
+        return None
+    try:
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if not os.access(d, os.W_OK | os.X_OK):
+            raise PermissionError(f"{d}: not writable")
+    except OSError as e:
+        warnings.warn(f"sim.compile: no compilation cache ({e}); compiling without one",
+                      stacklevel=2)
+        disable_cache()
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # no size limit
+    _reset_cache()
+    return d
+
+
+def disable_cache() -> None:
+    """Turns the persistent compilation cache off for later compilations in this process
+    (programs already loaded stay loaded; nothing is deleted)."""
+    jax.config.update("jax_compilation_cache_dir", None)
+    _reset_cache()
+
+
+def _reset_cache() -> None:
+    # JAX decides once, at its first compilation, whether the cache is used; a reset makes
+    # the next compilation look at the configuration again
+    from jax.experimental.compilation_cache import compilation_cache
+
+    compilation_cache.reset_cache()
