@@ -32,6 +32,7 @@ origin, then scaled with ``Camera.resized``).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from collections.abc import Sequence
@@ -50,6 +51,7 @@ __all__ = [
     "extract_masks",
     "feature_image",
     "match_camera_to_video",
+    "open_video",
     "read_video",
     "resample_masks",
     "robust_covariance",
@@ -108,6 +110,49 @@ class SilhouetteOptions:
 
 # ------------------------------------------------------------------------------ video
 
+# FFmpeg's log level inside OpenCV (AV_LOG_FATAL): OpenCV reads OPENCV_FFMPEG_LOGLEVEL once,
+# when its FFmpeg backend starts, and by default prints FFmpeg's errors ("moov atom not
+# found" for a file that is not a video) on stderr before our own one-line message
+_FFMPEG_LOGLEVEL = "8"
+
+
+@contextlib.contextmanager
+def _native_stderr_silenced():
+    """Discards what native code writes to file descriptor 2 meanwhile (FFmpeg logs of a
+    process whose FFmpeg backend started before `_FFMPEG_LOGLEVEL` could take effect)."""
+    import sys
+
+    try:
+        sys.stderr.flush()
+    except (AttributeError, OSError, ValueError):
+        pass
+    try:
+        saved = os.dup(2)
+    except OSError:  # no fd 2 (a detached process): nothing to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def open_video(path: str | os.PathLike):
+    """``cv2.VideoCapture`` of a file without FFmpeg's own messages on stderr.
+
+    The caller checks ``isOpened()`` and the first ``read()`` and reports problems in its
+    own words. Sets ``OPENCV_FFMPEG_LOGLEVEL`` (unless already set) to FFmpeg's fatal
+    level before OpenCV's FFmpeg backend first starts, so decoding messages stay quiet too;
+    the open itself runs with native stderr silenced, for a process whose backend had
+    started earlier.
+    """
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", _FFMPEG_LOGLEVEL)
+    with _native_stderr_silenced():
+        return cv2.VideoCapture(os.fspath(path))
+
 
 def read_video(path: str | os.PathLike, roi: Sequence[int] | None = None,
                proc_width: int | None = None, start: int = 0, max_frames: int | None = None,
@@ -144,9 +189,9 @@ def read_video(path: str | os.PathLike, roi: Sequence[int] | None = None,
             img = cv2.resize(img, (int(proc_width), max(1, round(h * proc_width / w))),
                              interpolation=cv2.INTER_AREA)
         return img[None], 0.0, full
-    cap = cv2.VideoCapture(src)
+    cap = open_video(src)
     if not cap.isOpened():
-        raise ValueError(f"{src}: cannot read video (OpenCV could not open it)")
+        raise ValueError(f"{src}: cannot read video (not a video file OpenCV can open)")
     fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
     n_total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
     frames = []
@@ -549,11 +594,16 @@ def silhouettes_to_capture(videos: Sequence[str | os.PathLike], out: str | os.Pa
     init_joints = load_init(init) if init is not None else None
 
     for path in videos:  # cheap checks first: nothing is decoded yet
-        cap = cv2.VideoCapture(str(path))
-        ok = cap.isOpened() and cap.read()[0]
+        if path.suffix.lower() in _IMAGE_EXT:
+            continue
+        cap = open_video(path)
+        with _native_stderr_silenced():
+            opened = cap.isOpened()
+            ok = opened and cap.read()[0]
         cap.release()
-        if not ok and path.suffix.lower() not in _IMAGE_EXT:
-            raise ValueError(f"{path}: cannot read video (no frames)")
+        if not ok:
+            why = "no frames" if opened else "not a video file OpenCV can open"
+            raise ValueError(f"{path}: cannot read video ({why})")
     frames_v, masks_v, cams_out, fps_v, tiles_v = [], [], [], [], []
     out_sz = None
     for v, path in enumerate(videos):
