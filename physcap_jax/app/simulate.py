@@ -22,6 +22,13 @@ Output conventions (beyond the table of docs/formats.md):
   penetration (m) of a character contact point into the environment.
 - objects-only scenes (``body: none``): B = 0, ``joints`` (T, 0, 3), ``q`` (T, 0), ``com``
   is the free objects' centre of mass and ``grf``/``torque`` are left out.
+- free objects collide with the character and with each other
+  (``SolverOptions(object_contacts=True)``); ``grf`` is then the force of everything
+  outside the character on it, objects included.
+- attachments are merged into their parts (``sim.model.attach``): ``body_pos``, ``joints``
+  and ``q`` are those of the body model itself (each part's own centre of mass), ``com``
+  and ``grf`` those of the body with its loads; the preview draws the loads with their
+  parts.
 
 Nothing is written when validation fails: every check runs before DIR is created, and
 ``motion.npz`` only appears (atomically) once the preview is rendered as well.
@@ -231,13 +238,14 @@ def _scene_world(scene: Scene, body):
     """The scene's world (:class:`physcap_jax.sim.setup.World`): its initial pose (the
     rest pose standing on the ground unless ``initial.q``) and its controller (hold
     motors on the initial joint angles, or passive)."""
-    from physcap_jax.sim.model import build_model
+    from physcap_jax.sim.model import SolverOptions, build_model
     from physcap_jax.sim.setup import start_world
 
     src = scene.source
     try:
         model, info = build_model(body, scene.environment, scene.objects, scene.pushes,
-                                  dt=scene.dt)
+                                  dt=scene.dt, options=SolverOptions(object_contacts=True),
+                                  attachments=scene.attachments)
     except ValueError as e:
         raise ValueError(f"{src}: {e}") from None
     ctl = scene.controller
@@ -303,12 +311,15 @@ def _per_state(a: np.ndarray) -> np.ndarray:
 
 def _motion_arrays(scene: Scene, world, steps: dict, fps: float) -> dict:
     """The motion.npz arrays (module docstring) at the output rate ``fps``."""
+    from physcap_jax.sim.model import part_positions
+
     s0, nchar = world.state, world.model.topo.nchar
     xpos = np.concatenate([np.asarray(s0.xpos)[None], steps["xpos"]]).astype(np.float64)
     xquat = np.concatenate([np.asarray(s0.xquat)[None], steps["xquat"]]).astype(np.float64)
     idx = _frame_steps(scene.n_steps, scene.dt, fps)
-    pos, quat = xpos[idx], xquat[idx]
+    sim_pos, quat = xpos[idx], xquat[idx]
     quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    pos = part_positions(world.info, sim_pos, quat)  # the parts' own centres of mass
     arrays = {"fps": fps, "body_model": scene.body, "time": idx * scene.dt,
               "body_pos": pos[:, :nchar], "body_quat": quat[:, :nchar],
               "objects_pos": pos[:, nchar:], "objects_quat": quat[:, nchar:],
@@ -322,13 +333,15 @@ def _motion_arrays(scene: Scene, world, steps: dict, fps: float) -> dict:
         m = masses[nchar:]
         arrays["com"] = np.einsum("b,tbi->ti", m, arrays["objects_pos"]) / m.sum()
         return arrays
-    kin = world.info.kin
+    from physcap_jax.body.kinematics import Kinematics
+
+    kin = world.info.kin if not world.info.attachments else Kinematics(world.info.base_body)
     fx = jnp.asarray(arrays["body_pos"], jnp.float32)
     fq = jnp.asarray(arrays["body_quat"], jnp.float32)
     arrays["joints"] = np.asarray(jax.jit(jax.vmap(kin.markers))(fx, fq), np.float64)
     arrays["q"] = np.asarray(jax.jit(jax.vmap(kin.inverse))(fx, fq), np.float64)
-    m = masses[:nchar]
-    arrays["com"] = np.einsum("b,tbi->ti", m, arrays["body_pos"]) / m.sum()
+    m = masses[:nchar]  # with the attachments merged into their parts
+    arrays["com"] = np.einsum("b,tbi->ti", m, sim_pos[:, :nchar]) / m.sum()
     for key in ("grf", "grf_normal", "torque"):
         arrays[key] = _per_state(steps[key])[idx].astype(np.float64)
     return arrays
@@ -368,8 +381,10 @@ def _render(path, scene, info, arrays, fps, size, progress):
     nchar = arrays["body_pos"].shape[1]
     stride = max(1, int(math.ceil(fps / MAX_PREVIEW_FPS - 1e-6)))
     sl = slice(None, None, stride)
-    g = info.geoms
+    g = dict(info.geoms)
     char = g["body"] < nchar
+    if info.com_offset is not None:  # relative to the parts' own centres of mass (body_pos)
+        g["pos"] = g["pos"] - info.com_offset[g["body"]]
     geoms = {k: v[char] for k, v in g.items()}
     objects = None
     if arrays["objects_pos"].shape[1]:

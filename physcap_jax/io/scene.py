@@ -2,8 +2,9 @@
 
 A scene describes one simulation run: the body model and its scale, the static
 environment (ground plane, static boxes), free rigid objects, the initial pose,
-the controller and external pushes. Everything here is plain Python/numpy so
-that a bad file is reported before any JAX compilation starts.
+the controller, external pushes and attachments (rigid objects fixed to a body
+part). Everything here is plain Python/numpy so that a bad file is reported
+before any JAX compilation starts.
 
 Every key has a default (see ``DEFAULTS`` and the docstrings of the record
 types); unknown keys are an error. All errors are ``ValueError`` with a message
@@ -30,12 +31,13 @@ import numpy as np
 import yaml
 
 from physcap_jax.body.models import BODY_MODELS as _BODIES
-from physcap_jax.math.rotations import rpy_to_mat_np
+from physcap_jax.math.rotations import mat_to_quat_np, rpy_to_mat_np
 
 __all__ = [
     "BODY_MODELS",
     "PART_ALIASES",
     "PART_NAMES",
+    "Attachment",
     "ControllerSpec",
     "Environment",
     "FreeObject",
@@ -44,6 +46,7 @@ __all__ = [
     "Push",
     "Scene",
     "StaticBox",
+    "attachments_from_list",
     "environment_from_dict",
     "load_environment",
     "load_scene",
@@ -188,6 +191,40 @@ class Push:
 
 
 @dataclass(frozen=True)
+class Attachment:
+    """Rigid object fixed to a body part (a carried load, skis under the feet).
+
+    It moves rigidly with the part: the simulator merges it into the part (its mass
+    counts in the part's mass, centre of mass and inertia, and its shape collides like the
+    part's own geoms; docs/design.md, "Attachments").
+
+    Attributes:
+        body: Canonical part name of the scene's body model (aliases resolved); not the
+            root part (the pelvis), whose centre of mass is the pose's root position.
+        shape: "box", "sphere" or "capsule".
+        size: As :class:`FreeObject` (box: full extents; sphere: (radius,); capsule:
+            (radius, segment length), axis along the attachment's local z).
+        mass: Mass in kg (> 0).
+        offset: Centre of the attachment from the part's centre of mass, in the part's
+            frame (m).
+        quat: Orientation of the attachment's axes in the part's frame (w, x, y, z),
+            normalised; the file gives ``quat`` or ``rpy`` (radians, roll-pitch-yaw about
+            the part's x, y, z axes), default the part's axes.
+        friction: Coulomb friction coefficient of its surface (>= 0).
+        restitution: Coefficient of restitution of its surface in [0, 1].
+    """
+
+    body: str
+    shape: str
+    size: tuple[float, ...]
+    mass: float = 1.0
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    friction: float = 1.0
+    restitution: float = 0.0
+
+
+@dataclass(frozen=True)
 class ControllerSpec:
     """Which controller drives the character.
 
@@ -247,6 +284,7 @@ class Scene:
     initial: InitialSpec = field(default_factory=InitialSpec)
     controller: ControllerSpec = field(default_factory=ControllerSpec)
     pushes: tuple[Push, ...] = ()
+    attachments: tuple[Attachment, ...] = ()
     source: str = "<scene>"
 
     @property
@@ -286,6 +324,7 @@ class Scene:
             "initial": init,
             "controller": ctrl,
             "pushes": [_plain(asdict(p)) for p in self.pushes],
+            "attachments": [_plain(asdict(a)) for a in self.attachments],
         }
 
 
@@ -511,16 +550,7 @@ def _parse_object(value: Any, ctx: _Ctx) -> FreeObject:
                               "friction", "restitution"))
     if not isinstance(value, Mapping):
         raise ctx.error("must be a mapping")
-    _require(d, "shape", ctx)
-    shape = _get_choice(d, "shape", "box", tuple(SHAPE_SIZE_LEN), ctx)
-    n = SHAPE_SIZE_LEN[shape]
-    if "size" in d:
-        size = _vector(d["size"], ctx.key("size"), n, "positive numbers")
-        if min(size) <= 0:
-            what = "1 positive number" if n == 1 else f"{n} positive numbers"
-            raise ctx.key("size").error(f"must be {what}, got {list(size)}")
-    else:
-        size = _DEFAULT_OBJECT_SIZE[shape]
+    shape, size = _shape_size(d, ctx)
     quat = (1.0, 0.0, 0.0, 0.0)
     if "quat" in d:
         quat = _vector(d["quat"], ctx.key("quat"), 4)
@@ -543,6 +573,77 @@ def _parse_object(value: Any, ctx: _Ctx) -> FreeObject:
         friction=_friction(d, ctx),
         restitution=_restitution(d, ctx),
     )
+
+
+def _shape_size(d: Mapping, ctx: _Ctx) -> tuple[str, tuple[float, ...]]:
+    """The required ``shape`` and its ``size`` (default per shape) of an object or an
+    attachment."""
+    _require(d, "shape", ctx)
+    shape = _get_choice(d, "shape", "box", tuple(SHAPE_SIZE_LEN), ctx)
+    n = SHAPE_SIZE_LEN[shape]
+    if "size" not in d:
+        return shape, _DEFAULT_OBJECT_SIZE[shape]
+    size = _vector(d["size"], ctx.key("size"), n, "positive numbers")
+    if min(size) <= 0:
+        what = "1 positive number" if n == 1 else f"{n} positive numbers"
+        raise ctx.key("size").error(f"must be {what}, got {list(size)}")
+    return shape, size
+
+
+def _part_name(d: Mapping, ctx: _Ctx, body_model: str, what: str) -> str:
+    """The canonical part name of ``d["body"]`` (required) for a push or an attachment."""
+    _require(d, "body", ctx)
+    bctx = ctx.key("body")
+    name = d["body"]
+    if not isinstance(name, str):
+        raise bctx.error(f"must be a body part name, got {_describe(name)}")
+    if body_model not in PART_NAMES:
+        raise bctx.error(f"{what} need a body model (body is {body_model!r})")
+    canon = PART_ALIASES.get(body_model, {}).get(name, name)
+    if canon not in PART_NAMES[body_model]:
+        raise bctx.error(f"unknown part {name!r} of {body_model} "
+                         f"(one of: {', '.join(PART_NAMES[body_model])})")
+    return canon
+
+
+def _parse_attachment(value: Any, ctx: _Ctx, body_model: str) -> Attachment:
+    d = _mapping(value, ctx, ("body", "shape", "size", "mass", "offset", "quat", "rpy",
+                              "friction", "restitution"))
+    if not isinstance(value, Mapping):
+        raise ctx.error("must be a mapping")
+    body = _part_name(d, ctx, body_model, "attachments")
+    if body == PART_NAMES[body_model][0]:
+        raise ctx.key("body").error(f"the root part {body} cannot carry an attachment (its "
+                                    "centre of mass is the pose's root position); attach "
+                                    "to a part above or below it")
+    shape, size = _shape_size(d, ctx)
+    if "quat" in d and "rpy" in d:
+        raise ctx.error("give only one of quat, rpy")
+    quat = (1.0, 0.0, 0.0, 0.0)
+    if "quat" in d:
+        quat = _vector(d["quat"], ctx.key("quat"), 4)
+        qn = math.sqrt(sum(x * x for x in quat))
+        if qn < 1e-12:
+            raise ctx.key("quat").error("must be a non-zero quaternion (w, x, y, z)")
+        quat = tuple(x / qn for x in quat)
+    elif "rpy" in d:
+        rpy = _vector(d["rpy"], ctx.key("rpy"), 3)
+        quat = tuple(float(x) for x in mat_to_quat_np(rpy_to_mat_np(rpy)))
+    return Attachment(
+        body=body,
+        shape=shape,
+        size=size,
+        mass=_get_number(d, "mass", 1.0, ctx, lo=0.0, lo_open=True),
+        offset=_vector(d["offset"], ctx.key("offset"), 3) if "offset" in d else (0.0, 0.0, 0.0),
+        quat=quat,
+        friction=_friction(d, ctx),
+        restitution=_restitution(d, ctx),
+    )
+
+
+def _parse_attachments(value: Any, ctx: _Ctx, body_model: str) -> tuple[Attachment, ...]:
+    return tuple(_parse_attachment(a, ctx.index(i), body_model)
+                 for i, a in enumerate(_list(value, ctx)))
 
 
 def _parse_initial(value: Any, ctx: _Ctx, base_dir: str | None) -> InitialSpec:
@@ -617,16 +718,7 @@ def _parse_push(value: Any, ctx: _Ctx, body_model: str) -> Push:
         raise ctx.error("must be a mapping")
     for k in ("body", "force", "duration"):
         _require(d, k, ctx)
-    bctx = ctx.key("body")
-    name = d["body"]
-    if not isinstance(name, str):
-        raise bctx.error(f"must be a body part name, got {_describe(name)}")
-    if body_model not in PART_NAMES:
-        raise bctx.error(f"pushes need a body model (body is {body_model!r})")
-    name = PART_ALIASES.get(body_model, {}).get(name, name)
-    if name not in PART_NAMES[body_model]:
-        raise bctx.error(f"unknown part {d['body']!r} of {body_model} "
-                         f"(one of: {', '.join(PART_NAMES[body_model])})")
+    name = _part_name(d, ctx, body_model, "pushes")
     return Push(
         body=name,
         force=_vector(d["force"], ctx.key("force"), 3),
@@ -639,7 +731,7 @@ def _parse_push(value: Any, ctx: _Ctx, body_model: str) -> Push:
 # --------------------------------------------------------------------------- public API
 
 _SCENE_KEYS = ("body", "height", "mass", "dt", "duration", "seed", "environment", "objects",
-               "initial", "controller", "pushes")
+               "initial", "controller", "pushes", "attachments")
 
 
 def environment_from_dict(d: Any, source: str, field: str = "environment") -> Environment:
@@ -658,6 +750,27 @@ def environment_from_dict(d: Any, source: str, field: str = "environment") -> En
         ValueError: ``"<source>: <field>.<key>: <problem>"`` on invalid input.
     """
     return _parse_environment(d, _Ctx(source, field))
+
+
+def attachments_from_list(value: Any, source: str, body_model: str,
+                          field: str = "attachments") -> tuple[Attachment, ...]:
+    """Validates a list of attachments ``[{body, shape, size, mass, offset, quat | rpy,
+    friction, restitution}, ...]`` of a body model (e.g. from an environment file).
+
+    Args:
+        value: The list (None: no attachments).
+        source: File name used in error messages.
+        body_model: Name of the body model whose parts they attach to.
+        field: Field path of the list inside the file, used in error messages.
+
+    Returns:
+        The attachments (part names canonical).
+
+    Raises:
+        ValueError: ``"<source>: <field>[i].<key>: <problem>"`` on invalid input (an
+            unknown or root part, a bad shape, size, mass, offset, quat or rpy).
+    """
+    return _parse_attachments(value, _Ctx(source, field), body_model)
 
 
 def parse_scene(d: Any, source: str = "<scene>", base_dir: str | None = None) -> Scene:
@@ -701,10 +814,11 @@ def parse_scene(d: Any, source: str = "<scene>", base_dir: str | None = None) ->
     pctx = ctx.key("pushes")
     pushes = tuple(_parse_push(p, pctx.index(i), body)
                    for i, p in enumerate(_list(d.get("pushes"), pctx)))
+    attachments = _parse_attachments(d.get("attachments"), ctx.key("attachments"), body)
 
     return Scene(body=body, height=height, mass=mass, dt=dt, duration=duration, seed=int(seed),
                  environment=env, objects=objects, initial=initial, controller=controller,
-                 pushes=pushes, source=source)
+                 pushes=pushes, attachments=attachments, source=source)
 
 
 class _StrictLoader(yaml.SafeLoader):

@@ -11,6 +11,14 @@ it sits at the point of the capsule's segment closest to that box (a golden-sect
 search of the convex signed distance along the segment), so a box edge between the caps
 is seen; against half-spaces it stays at the midpoint (a segment's distance to a plane is
 linear, so the two cap centres already hold its minimum).
+
+Contacts between two dynamic bodies (free objects against character parts and against
+each other, `SolverOptions.object_contacts`) use pairwise geometry, one pair of geoms per
+entry (`segment_points`, `segment_box_points`, `box_corners`, `point_box_distance`):
+sphere/capsule against sphere/capsule at the closest points of their segments,
+sphere/capsule against a box at the point of the segment of least signed distance to the
+box, box against box at the corners of each box against the other
+(docs/physics_collision.md, "Contacts between dynamic bodies").
 """
 
 from __future__ import annotations
@@ -23,13 +31,18 @@ import numpy as np
 from physcap_jax.math.rotations import safe_norm, safe_normalize
 
 __all__ = [
+    "BOX_SIGNS",
     "SLIDE_ITERS",
     "SLIDE_TIE",
     "Contacts",
+    "box_corners",
     "candidate_geometry",
     "collide",
     "collide_bodies",
+    "point_box_distance",
     "segment_box_closest",
+    "segment_box_points",
+    "segment_points",
 ]
 
 
@@ -186,3 +199,67 @@ def collide(model, centres, seg=None):
         centres = jnp.take_along_axis(surf_centre, k[:, None, None], 1)[:, 0]
     point = centres - r[:, None] * normal
     return Contacts(dist, normal, point, friction, restitution)
+
+
+# ----------------------------------------------------------------------------------------
+# pairwise geometry of two dynamic bodies (object contacts)
+
+# the 8 corner sign patterns of a box, in the order of the box candidates of sim.model
+BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0)
+                      for sz in (-1.0, 1.0)])
+
+
+def segment_points(p1, q1, p2, q2, eps=1e-12):
+    """Closest points of segments [p1, q1] and [p2, q2] (m, 3), either of which may have
+    zero length (a sphere's centre): returns (c1, c2) (m, 3).
+
+    The clamped two-parameter minimisation of Ericson (Real-Time Collision Detection
+    5.1.9) with its degenerate cases (a point against a segment, two points), branch-free
+    and with guarded divisions so that it vmaps and differentiates."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = jnp.sum(d1 * d1, -1)
+    e = jnp.sum(d2 * d2, -1)
+    f = jnp.sum(d2 * r, -1)
+    c = jnp.sum(d1 * r, -1)
+    b = jnp.sum(d1 * d2, -1)
+    a_ok, e_ok = a > eps, e > eps
+    a_s = jnp.where(a_ok, a, 1.0)
+    e_s = jnp.where(e_ok, e, 1.0)
+    den = a * e - b * b
+    par = den > 1e-9 * a_s * e_s  # not parallel (and both proper segments)
+    s = jnp.where(par, jnp.clip((b * f - c * e) / jnp.where(par, den, 1.0), 0.0, 1.0), 0.0)
+    t = (b * s + f) / e_s
+    s = jnp.where(t < 0, jnp.clip(-c / a_s, 0.0, 1.0),
+                  jnp.where(t > 1, jnp.clip((b - c) / a_s, 0.0, 1.0), s))
+    t = jnp.clip(t, 0.0, 1.0)
+    # segment 2 a point: t = 0, s its projection; segment 1 a point: s = 0
+    s = jnp.where(e_ok, s, jnp.clip(-c / a_s, 0.0, 1.0))
+    t = jnp.where(e_ok, t, 0.0)
+    t = jnp.where(a_ok, t, jnp.clip(f / e_s, 0.0, 1.0))
+    s = jnp.where(a_ok, s, 0.0)
+    return p1 + s[..., None] * d1, p2 + t[..., None] * d2
+
+
+def point_box_distance(pts, center, rot, half):
+    """Signed distance (m,) and outward unit normal (m, 3) of points pts (m, 3) to boxes
+    (centre (m, 3), rotation box -> world (m, 3, 3), half extents (m, 3)), point i against
+    box i (`_box_distance` pairwise)."""
+    d, n = _box_distance(pts[None], center, rot, half)
+    return d[0], n[0]
+
+
+def segment_box_points(a, b, center, rot, half, iters=SLIDE_ITERS):
+    """Point of segment [a, b] (m, 3) of least signed distance to box i (centre (m, 3),
+    rotation (m, 3, 3), half extents (m, 3)), segment i against box i: `segment_box_closest`
+    pairwise (its golden-section search; a zero-length segment gives its point).
+    Returns (m, 3)."""
+    one = lambda a_, b_, c_, r_, h_: segment_box_closest(
+        a_[None], b_[None], c_[None], r_[None], h_[None], iters)[0, 0]
+    return jax.vmap(one)(a, b, center, rot, half)
+
+
+def box_corners(center, rot, half):
+    """World corners (m, 8, 3) of boxes (centre (m, 3), rotation (m, 3, 3), half extents
+    (m, 3)), in the sign order of `BOX_SIGNS`."""
+    local = half[:, None, :] * jnp.asarray(BOX_SIGNS, half.dtype)[None]  # (m, 8, 3)
+    return center[:, None, :] + jnp.einsum("mij,mkj->mki", rot, local)

@@ -6,10 +6,16 @@ sweep count); every `jax.Array` field of `Model`, `State` and `Control` is trace
 masses, inertias, friction, restitution, limits, gains, targets, pushes, gravity and dt can
 differ between vmapped worlds without recompiling.
 
-`build_model` turns a body model, an environment, free objects, pushes and extra joints
-into a `Model`: bodies and geoms, contact candidates (thesis 3.4.1), joints (3.3.2) with
-their limit (3.5.2) and motor (3.6.1) DOFs, the flat row layout and its colouring for the
-solver (`sim.solver`, thesis 3.2.2.7).
+`build_model` turns a body model, an environment, free objects, pushes, extra joints and
+attachments into a `Model`: bodies and geoms, contact candidates (thesis 3.4.1), object
+contacts (free objects against the character's geoms and each other,
+`SolverOptions.object_contacts`), joints (3.3.2) with their limit (3.5.2) and motor
+(3.6.1) DOFs, the flat row layout and its colouring for the solver (`sim.solver`, thesis
+3.2.2.7).
+
+Attachments (rigid loads fixed to a part: a carried weight, skis) are merged into their
+part: its mass, centre of mass and inertia become those of the part plus its loads, and
+each load adds a collision geom to the part (`attach`; docs/design.md, "Attachments").
 """
 
 from __future__ import annotations
@@ -24,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.body.kinematics import Kinematics
-from physcap_jax.body.models import BOX, CAPSULE, JOINT_DOFS, SPHERE, BodyModel
-from physcap_jax.math.rotations import quat_to_mat, rpy_to_mat
+from physcap_jax.body.models import BOX, CAPSULE, JOINT_DOFS, SPHERE, BodyModel, Geom
+from physcap_jax.math.rotations import quat_to_mat, quat_to_mat_np, rpy_to_mat
 from physcap_jax.sim.angles import dof_axes_world, euler_angles, relative_rotations
 
 __all__ = [
@@ -38,11 +44,13 @@ __all__ = [
     "SolverOptions",
     "State",
     "Topology",
+    "attach",
     "build_model",
     "dof_axes",
     "hold_control",
     "initial_state",
     "joint_angles",
+    "part_positions",
     "passive_control",
     "replace",
     "stand_on_ground",
@@ -89,6 +97,11 @@ class Topology:
     sweep_unroll: int = 1  # PGS sweeps per iteration of the compiled sweep loop
     warmstart_grad: bool = False  # differentiate through the warm-start impulses
     root_motor: bool = False  # three root-orientation rows at the end of the flat layout
+    # object contacts (`SolverOptions.object_contacts`): per pair of geoms of two dynamic
+    # bodies (body X, body Y, kind, contact slots); kind "ss" sphere/capsule against
+    # sphere/capsule, "sb" sphere/capsule (X) against a box (Y), "bb" box against box (its
+    # `slots` deepest corners); 3 rows per slot after the self-collision rows
+    obj_pairs: tuple = ()
 
     @property
     def njnt(self) -> int:
@@ -114,6 +127,26 @@ class Topology:
     def nself(self) -> int:
         """Self-collision contacts (3 rows each, after the environment contacts)."""
         return len(self.self_pairs)
+
+    @property
+    def nobj(self) -> int:
+        """Object contact slots (3 rows each, after the self-collision contacts)."""
+        return sum(p[3] for p in self.obj_pairs)
+
+    @property
+    def obj_slot_bodies(self) -> tuple:
+        """(body X, body Y) of every object contact slot (the normal pushes X along +n)."""
+        return tuple((p[0], p[1]) for p in self.obj_pairs for _ in range(p[3]))
+
+    @property
+    def self_row_start(self) -> int:
+        """First self-collision row (after three rows per contact slot)."""
+        return self.contact_row_start + 3 * self.ncp
+
+    @property
+    def obj_row_start(self) -> int:
+        """First object contact row (after three rows per self-collision pair)."""
+        return self.self_row_start + 3 * self.nself
 
     @property
     def ncp(self) -> int:
@@ -189,6 +222,15 @@ class Model(eqx.Module):
     momentum: jax.Array  # () heavy-ball momentum between PGS sweeps (sim.solver)
     warm_factor: jax.Array  # () fraction of last step's impulses used as a warm start
     limit_projection: jax.Array  # () largest limit correction per DOF and step (rad)
+    # object contacts (`Topology.obj_pairs`): per pair, the two geoms (X, Y) in their body
+    # frames: centre (nop, 2, 3), rotation geom -> body (nop, 2, 3, 3), size (nop, 2, 3)
+    # (sphere (r, 0, 0), capsule (r, half segment, 0) along its z, box half extents), and
+    # the combined friction (smaller) and restitution (larger) (nop,)
+    obj_geom_pos: jax.Array
+    obj_geom_rot: jax.Array
+    obj_geom_size: jax.Array
+    obj_friction: jax.Array
+    obj_restitution: jax.Array
 
 
 class State(eqx.Module):
@@ -307,6 +349,11 @@ class SolverOptions:
     sweep_unroll: int = 1  # sweeps per iteration of the compiled loop (static; speed only)
     warmstart_grad: bool = False  # static; AD through the warm-start impulses (see above)
     root_motor: bool = False  # static; root-orientation rows (`Control.root_*`, eq. 5.7)
+    # static; contacts of free objects with the character's geoms and with each other (off:
+    # objects collide with the environment only). Off by default like self_collision: every
+    # pair is a block of its own that shares the object, so an object adds about one solver
+    # colour per character geom (docs/design.md, "Contacts between dynamic bodies")
+    object_contacts: bool = False
 
 
 @dataclass(frozen=True)
@@ -328,13 +375,22 @@ class JointSpec:
 
 @dataclass
 class HostInfo:
-    """Host-side description kept beside the Model (names, geoms for rendering)."""
+    """Host-side description kept beside the Model (names, geoms for rendering).
+
+    body: the simulated body model (with its attachments merged, `attach`), kin its
+    kinematics (pose q <-> the simulated body frames); base_body: the body model as given
+    (without attachments); com_offset (nb, 3): the part's own centre of mass (the origin of
+    `base_body`'s part frame) in the simulated body frame, zero for parts without
+    attachments and for objects (`part_positions`)."""
 
     body: BodyModel | None
     kin: Kinematics | None
     body_names: tuple
     geoms: dict  # type, size, body, pos, quat arrays (render/IO convention)
     objects: tuple
+    attachments: tuple = ()
+    base_body: BodyModel | None = None
+    com_offset: np.ndarray | None = None
 
 
 def _geom_points(gtype, size, pos, quat):
@@ -379,6 +435,128 @@ def _object_geom(obj):
         m = obj.mass
         inertia = (m * (y * y + z * z) / 12, m * (x * x + z * z) / 12, m * (x * x + y * y) / 12)
     return shape, size, inertia
+
+
+# ----------------------------------------------------------------------------------------
+# attachments: rigid loads merged into their part
+
+_SIZE_LEN = {"sphere": 1, "capsule": 2, "box": 3}
+
+
+def _steiner(d):
+    """Parallel-axis term |d|^2 E - d d^T (3, 3) of a unit mass at offset d (3,)."""
+    d = np.asarray(d, float)
+    return float(d @ d) * np.eye(3) - np.outer(d, d)
+
+
+def _attachment(k, a):
+    """Validated attachment k: (geom type, geom size, principal inertia (3,) in its own
+    frame, offset (3,), rotation attachment -> part (3, 3), unit quat (4,), mass)."""
+    shape = getattr(a, "shape", None)
+    if shape not in _SIZE_LEN:
+        raise ValueError(f"attachments[{k}].shape: must be box, sphere or capsule, got "
+                         f"{shape!r}")
+    size = np.asarray(getattr(a, "size", ()), float).reshape(-1)
+    if size.shape != (_SIZE_LEN[shape],) or not np.all(np.isfinite(size)) or size.min() <= 0:
+        raise ValueError(f"attachments[{k}].size: a {shape} needs {_SIZE_LEN[shape]} positive "
+                         f"numbers, got {getattr(a, 'size', None)!r}")
+    mass = float(getattr(a, "mass", 0.0))
+    if not (np.isfinite(mass) and mass > 0):
+        raise ValueError(f"attachments[{k}].mass: must be positive, got {mass}")
+    offset = np.asarray(getattr(a, "offset", (0.0, 0.0, 0.0)), float).reshape(-1)
+    if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+        raise ValueError(f"attachments[{k}].offset: must be 3 finite numbers")
+    quat = np.asarray(getattr(a, "quat", (1.0, 0.0, 0.0, 0.0)), float).reshape(-1)
+    if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-12:
+        raise ValueError(f"attachments[{k}].quat: must be a non-zero quaternion (w, x, y, z)")
+    quat = quat / np.linalg.norm(quat)
+    gtype, gsize, inertia = _object_geom(a)
+    return gtype, gsize, np.asarray(inertia, float), offset, quat_to_mat_np(quat), quat, mass
+
+
+def attach(body: BodyModel, attachments) -> tuple[BodyModel, np.ndarray]:
+    """The body model with rigid loads merged into their parts (host side).
+
+    Each attachment (`body` part name, `shape`, `size` (as a free object's), `mass`,
+    `offset` of its centre from the part's centre of mass in the part frame, `quat` wxyz
+    of its axes in the part frame; `friction`, `restitution` are not used here) becomes
+    part of its part's rigid body: the part's mass is the sum, its centre of mass the
+    combined one, its inertia the combined inertia tensor about that centre (parallel-axis
+    theorem) in the part's axes, and the load's shape is a collision geom of the part. The
+    part axes stay the principal axes: the products of inertia of the combined tensor are
+    dropped (zero when the loads are centred on the part's axes through its centre of
+    mass, e.g. offsets along one part axis). Exact rigidity and no extra rows, unlike a
+    separate body held by a weld joint (docs/design.md, "Attachments").
+
+    The part frames of the returned model have their origins at the combined centres of
+    mass; joint anchors (world rest positions) are unchanged, geoms and markers are moved
+    with the origin. The root part (the pose's root position is its centre of mass) takes
+    no attachments.
+
+    Args:
+        body: the body model.
+        attachments: records with the fields above.
+
+    Returns:
+        (merged BodyModel, com_offset (nbody, 3): each part's own centre of mass in its
+        merged frame; zero for parts without attachments).
+
+    Raises:
+        ValueError: "attachments[k].<field>: ..." for an unknown part, the root part, a
+            bad shape, size, mass, offset or quat.
+    """
+    nb = body.nbody
+    shift = np.zeros((nb, 3))
+    if not attachments:
+        return body, shift
+    loads: dict = {}
+    for k, a in enumerate(attachments):
+        name = getattr(a, "body", None)
+        try:
+            i = body.part_index(name)
+        except (ValueError, TypeError):
+            raise ValueError(f"attachments[{k}].body: unknown part {name!r} of {body.name} "
+                             f"(one of: {', '.join(body.part_names)})") from None
+        if i == 0:
+            raise ValueError(f"attachments[{k}].body: the root part {body.parts[0].name} "
+                             "cannot carry an attachment (the pose's root position is its "
+                             "centre of mass)")
+        loads.setdefault(i, []).append(_attachment(k, a))
+    parts = list(body.parts)
+    for i, items in loads.items():
+        p = parts[i]
+        cp = np.asarray(p.com, float)
+        total = p.mass + sum(it[6] for it in items)
+        com = (p.mass * cp + sum(it[6] * (cp + it[3]) for it in items)) / total
+        tensor = np.diag(np.asarray(p.inertia, float)) + p.mass * _steiner(cp - com)
+        geoms = []
+        d = cp - com  # the part's own centre of mass in the merged frame
+        for g in p.geoms:
+            geoms.append(dataclasses.replace(g, pos=tuple(float(v) for v in
+                                                          np.asarray(g.pos, float) + d)))
+        for gtype, gsize, inertia, off, rot, quat, m in items:
+            tensor += rot @ np.diag(inertia) @ rot.T + m * _steiner(cp + off - com)
+            geoms.append(Geom(gtype, tuple(float(v) for v in gsize),
+                              tuple(float(v) for v in off + d), tuple(float(v) for v in quat)))
+        parts[i] = dataclasses.replace(p, mass=float(total), com=tuple(float(v) for v in com),
+                                       inertia=tuple(float(v) for v in np.diag(tensor)),
+                                       geoms=tuple(geoms))
+        shift[i] = d
+    markers = tuple((i, tuple(float(v) for v in np.asarray(o, float) + shift[i]))
+                    for i, o in body.markers)
+    return dataclasses.replace(body, parts=tuple(parts), markers=markers), shift
+
+
+def part_positions(info: HostInfo, xpos, xquat) -> np.ndarray:
+    """Centres of mass of the parts of `info.base_body` (the body model without its
+    attachments) from simulated body positions (..., nb, 3) and orientations (..., nb, 4)
+    (host side, numpy): xpos + R com_offset. Equal to xpos without attachments."""
+    xpos = np.asarray(xpos, float)
+    off = info.com_offset
+    if off is None or not np.any(off):
+        return xpos
+    rot = quat_to_mat_np(np.asarray(xquat, float))
+    return xpos + np.einsum("...ij,...j->...i", rot, np.broadcast_to(off, xpos.shape))
 
 
 SELF_MIN_GAP = 0.01  # m: capsule pairs closer than this in the rest pose are not checked
@@ -523,22 +701,41 @@ class _Candidates:
         return [self.body[g[0][0]] for g in self.groups for _ in range(g[1])]
 
 
-def _contact_candidates(bodies: _Bodies, objects, body_friction, box_contacts) -> _Candidates:
-    """Candidate points of every geom with their friction and restitution; per geom the
-    group of its candidates and how many of them get contact slots (a box: its
-    `box_contacts` deepest corners; every other geom: all)."""
-    obj_fric = [getattr(o, "friction", 1.0) for o in objects]
-    obj_rest = [getattr(o, "restitution", 0.0) for o in objects]
+def _geom_surfaces(bodies: _Bodies, objects, body_friction, body, attachments):
+    """Friction and restitution of every geom's surface (two lists over the geoms): the
+    character's geoms `body_friction` and 0, an attachment's geom (the last geoms of its
+    part in the merged body model, `attach`) and a free object's geom their own values."""
+    nchar = bodies.nchar
+    fric, rest = [], []
+    for b in bodies.g_body:
+        o = objects[b - nchar] if b >= nchar else None
+        fric.append(body_friction if o is None else getattr(o, "friction", 1.0))
+        rest.append(0.0 if o is None else getattr(o, "restitution", 0.0))
+    if attachments:
+        first = np.cumsum([0] + [len(p.geoms) for p in body.parts])
+        loads: dict = {}
+        for a in attachments:
+            loads.setdefault(body.part_index(a.body), []).append(a)
+        for i, items in loads.items():
+            g0 = first[i + 1] - len(items)
+            for j, a in enumerate(items):
+                fric[g0 + j] = float(getattr(a, "friction", 1.0))
+                rest[g0 + j] = float(getattr(a, "restitution", 0.0))
+    return fric, rest
+
+
+def _contact_candidates(bodies: _Bodies, surfaces, box_contacts) -> _Candidates:
+    """Candidate points of every geom with their friction and restitution (`surfaces`,
+    `_geom_surfaces`); per geom the group of its candidates and how many of them get
+    contact slots (a box: its `box_contacts` deepest corners; every other geom: all)."""
     if not 1 <= int(box_contacts) <= 8:
         raise ValueError(f"options.box_contacts must be in 1..8, got {box_contacts}")
-    nchar = bodies.nchar
     out = _Candidates()
     for gi, gtype in enumerate(bodies.g_type):
         pts, radii, segs = _geom_points(gtype, bodies.g_size[gi], bodies.g_pos[gi],
                                         bodies.g_quat[gi])
         b = bodies.g_body[gi]
-        fr = body_friction if b < nchar else obj_fric[b - nchar]
-        re = 0.0 if b < nchar else obj_rest[b - nchar]
+        fr, re = surfaces[0][gi], surfaces[1][gi]
         keep = min(int(box_contacts), len(pts)) if gtype == BOX else len(pts)
         out.groups.append((tuple(range(len(out.body), len(out.body) + len(pts))), keep))
         for p, r, sg in zip(pts, radii, segs):
@@ -550,6 +747,61 @@ def _contact_candidates(bodies: _Bodies, objects, body_friction, box_contacts) -
             out.radius.append(r)
             out.friction.append(fr)
             out.restitution.append(re)
+    return out
+
+
+@dataclass
+class _ObjPairs:
+    """Host lists of the object contacts (`Topology.obj_pairs`, `Model.obj_*`)."""
+
+    pairs: list = dataclasses.field(default_factory=list)
+    pos: list = dataclasses.field(default_factory=list)
+    rot: list = dataclasses.field(default_factory=list)
+    size: list = dataclasses.field(default_factory=list)
+    friction: list = dataclasses.field(default_factory=list)
+    restitution: list = dataclasses.field(default_factory=list)
+
+
+def _object_pairs(bodies: _Bodies, surfaces, joints, box_contacts) -> _ObjPairs:
+    """Geom pairs of the object contacts: every free object's geom against every geom of
+    the character (attachments included) and against every other object's geom, except
+    bodies joined by an extra joint. Sphere/capsule pairs and sphere/capsule-box pairs get
+    one contact slot, box-box pairs the `box_contacts` deepest of their 16 corners (8 of
+    each box against the other); friction is the smaller of the two surfaces' values,
+    restitution the larger."""
+    nchar, nbody = bodies.nchar, bodies.nbody
+    jointed = {frozenset((js.child, js.parent)) for js in joints}
+    fric, rest = surfaces
+    geoms_of: dict = {}
+    for gi, b in enumerate(bodies.g_body):
+        geoms_of.setdefault(b, []).append(gi)
+    out = _ObjPairs()
+
+    def add(ga, gb):
+        if bodies.g_type[ga] == BOX and bodies.g_type[gb] != BOX:
+            ga, gb = gb, ga  # X is the sphere/capsule
+        boxes = (bodies.g_type[ga] == BOX) + (bodies.g_type[gb] == BOX)
+        kind, slots = (("ss", 1), ("sb", 1), ("bb", int(box_contacts)))[boxes]
+        bx, by = bodies.g_body[ga], bodies.g_body[gb]
+        out.pairs.append((bx, by, kind, slots))
+        out.pos.append([bodies.g_pos[ga], bodies.g_pos[gb]])
+        out.rot.append([quat_to_mat_np(np.asarray(bodies.g_quat[g], float)) for g in (ga, gb)])
+        out.size.append([bodies.g_size[ga], bodies.g_size[gb]])
+        out.friction.append(min(fric[ga], fric[gb]))
+        out.restitution.append(max(rest[ga], rest[gb]))
+
+    for o in range(nchar, nbody):
+        for go in geoms_of.get(o, []):
+            for b in range(nchar):
+                for gb in geoms_of.get(b, []):
+                    add(go, gb)
+    for o1 in range(nchar, nbody):
+        for o2 in range(o1 + 1, nbody):
+            if frozenset((o1, o2)) in jointed:
+                continue
+            for g1 in geoms_of.get(o1, []):
+                for g2 in geoms_of.get(o2, []):
+                    add(g1, g2)
     return out
 
 
@@ -650,15 +902,20 @@ def _environment(environment):
     return planes, boxes
 
 
-def _row_layout(jnt: _Joints, slot_body, pairs, world, root_motor=False):
+def _row_layout(jnt: _Joints, slot_body, pairs, world, root_motor=False, obj_pairs=()):
     """The flat row order and the blocks of rows that act on the same two bodies.
 
     Flat order: the articulation rows of every joint, then one limit row per angular DOF,
     one motor row per angular DOF, three rows per contact slot (normal, two friction rows
-    bounded by it: thesis 3.4.4), three per self-collision pair, then (`root_motor`) three
-    root-orientation rows (thesis eq. 5.7) between body 0 and the world. Returns (nrows,
-    friction_of (flat index of the normal row bounding each friction row, or -1), warm
-    (1 where warm starting applies: not friction rows), blocks (bx, by, rows, kind)).
+    bounded by it: thesis 3.4.4), three per self-collision pair, three per object contact
+    slot (`Topology.obj_pairs`, pair by pair), then (`root_motor`) three root-orientation
+    rows (thesis eq. 5.7) between body 0 and the world. Returns (nrows, friction_of (flat
+    index of the normal row bounding each friction row, or -1), warm (1 where warm
+    starting applies: not friction rows), blocks (bx, by, rows, kind)).
+
+    An object pair is a block of its own (two dynamic bodies, like a self-collision pair,
+    and coloured with them); its blocks enter the colouring longest first, so that the
+    box-box pairs (several slots) share colours and the one-slot pairs fill others.
     """
     friction_of, warm = [], []
 
@@ -691,6 +948,9 @@ def _row_layout(jnt: _Joints, slot_body, pairs, world, root_motor=False):
         per_body.setdefault(b, []).extend(contact_rows())
     blocks += [(b, world, rows, "contact") for b, rows in sorted(per_body.items())]
     blocks += [(a, b, contact_rows(), "self") for a, b in pairs]  # two dynamic bodies
+    obj_blocks = [(bx, by, [r for _ in range(slots) for r in contact_rows()], "self")
+                  for bx, by, _, slots in obj_pairs]
+    blocks += sorted(obj_blocks, key=lambda b: -len(b[2]))  # stable: pair order within
     if root_motor:
         blocks.append((0, world, joint_row_ranges([3])[0], "joint"))
     return len(friction_of), friction_of, warm, blocks
@@ -768,6 +1028,7 @@ def build_model(
     dtype=jnp.float32,
     body_friction: float = 1.0,
     joints=(),
+    attachments=(),
 ) -> tuple[Model, HostInfo]:
     """Build the static topology and traced parameters of a world.
 
@@ -784,16 +1045,29 @@ def build_model(
         dtype: floating-point type of the traced arrays.
         body_friction: friction coefficient of the character's geoms.
         joints: extra `JointSpec`s between free objects or an object and the world.
+        attachments: rigid loads fixed to parts (`body` part name, `shape`, `size`,
+            `mass`, `offset`, `quat`, `friction`, `restitution`), merged into their parts
+            (`attach`); they collide like the part's own geoms.
 
     Returns:
         (Model, HostInfo).
     """
     if not (dt > 0 and np.isfinite(dt)):
         raise ValueError(f"dt must be positive and finite, got {dt}")
+    base_body = body
+    attachments = tuple(attachments)
+    if attachments and body is None:
+        raise ValueError("attachments need a body model")
+    if body is not None:
+        body, com_offset = attach(body, attachments)
     kin = Kinematics(body) if body is not None else None
     bodies = _collect_bodies(body, objects)
+    if body is None:
+        com_offset = np.zeros((0, 3))
+    com_offset = np.concatenate([com_offset, np.zeros((bodies.nbody - bodies.nchar, 3))])
     nbody = bodies.nbody
-    cand = _contact_candidates(bodies, objects, body_friction, options.box_contacts)
+    surfaces = _geom_surfaces(bodies, objects, body_friction, body, attachments)
+    cand = _contact_candidates(bodies, surfaces, options.box_contacts)
     jnt = _character_joints(body, kin, bodies.nchar)
     _add_extra_joints(jnt, joints, objects, bodies.nchar, nbody)
     planes, boxes = _environment(environment)
@@ -801,8 +1075,10 @@ def build_model(
                                  and body is not None else ((), [], []))
     if options.root_motor and bodies.nchar == 0:
         raise ValueError("root_motor needs a body model (the root part is body 0)")
+    obj = (_object_pairs(bodies, surfaces, joints, options.box_contacts)
+           if options.object_contacts else _ObjPairs())
     nrows, friction_of, warm, blocks = _row_layout(jnt, cand.slot_body(), pairs, nbody,
-                                                   bool(options.root_motor))
+                                                   bool(options.root_motor), obj.pairs)
     topo = Topology(
         nbody=nbody, nchar=bodies.nchar, jnt_parent=tuple(jnt.parent),
         jnt_child=tuple(jnt.child), jnt_type=tuple(jnt.type), jnt_order=tuple(jnt.order),
@@ -814,8 +1090,9 @@ def build_model(
         gyroscopic=bool(options.gyroscopic), split_impulse=bool(options.split_impulse),
         project_limits=bool(options.limit_projection > 0),
         sweep_unroll=int(options.sweep_unroll), warmstart_grad=bool(options.warmstart_grad),
-        root_motor=bool(options.root_motor))
+        root_motor=bool(options.root_motor), obj_pairs=tuple(obj.pairs))
     nj, npair, npush, ncand = len(jnt.child), len(pairs), len(pushes), len(cand.body)
+    nop = len(obj.pairs)
     arr = functools.partial(_array, dtype=dtype)
     model = Model(
         topo=topo,
@@ -839,8 +1116,13 @@ def build_model(
         push_start=arr([p.start for p in pushes]),
         push_duration=arr([p.duration for p in pushes]),
         **_option_arrays(options, dtype),
+        obj_geom_pos=arr(obj.pos, shape=(nop, 2, 3)),
+        obj_geom_rot=arr(obj.rot, shape=(nop, 2, 3, 3)),
+        obj_geom_size=arr(obj.size, shape=(nop, 2, 3)),
+        obj_friction=arr(obj.friction), obj_restitution=arr(obj.restitution),
     )
-    info = HostInfo(body, kin, tuple(bodies.name), bodies.geom_arrays(), tuple(objects))
+    info = HostInfo(body, kin, tuple(bodies.name), bodies.geom_arrays(), tuple(objects),
+                    attachments, base_body, com_offset)
     return model, info
 
 

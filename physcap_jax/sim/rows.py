@@ -11,8 +11,10 @@ row type").
 
 Flat order (`sim.model.Topology`): articulation rows (thesis 3.3.2), one limit row per
 angular DOF (3.5.2), one motor row per angular DOF (3.6.1), three rows per contact slot
-(3.4.2-3.4.4), three per self-collision pair, and, in a model built with
-`SolverOptions(root_motor=True)`, three root-orientation rows (thesis eq. 5.7).
+(3.4.2-3.4.4), three per self-collision pair, three per object contact slot (free objects
+against the character and each other, `SolverOptions(object_contacts=True)`) and, in a
+model built with `SolverOptions(root_motor=True)`, three root-orientation rows (thesis
+eq. 5.7).
 """
 
 from __future__ import annotations
@@ -31,7 +33,13 @@ from physcap_jax.math.rotations import (
     quat_to_rotvec,
     safe_normalize,
 )
-from physcap_jax.sim.collision import collide_bodies
+from physcap_jax.sim.collision import (
+    box_corners,
+    collide_bodies,
+    point_box_distance,
+    segment_box_points,
+    segment_points,
+)
 from physcap_jax.sim.model import dof_axes, joint_angles
 from physcap_jax.sim.projection import limit_correction
 
@@ -45,6 +53,8 @@ __all__ = [
     "joint_rows",
     "limit_rows",
     "motor_rows",
+    "object_contacts",
+    "object_rows",
     "root_rows",
     "select_contacts",
     "self_rows",
@@ -376,6 +386,143 @@ def self_rows(model, state, vel, angvel, mats):
     return jx, jy, rhs, prhs, dist
 
 
+@functools.lru_cache(maxsize=64)
+def _obj_plan(topo):
+    """Static index plan of the object contacts: the pairs of each kind, and where each
+    computed slot (the "ss" slots, then "sb", then the kept corners of the "bb" pairs)
+    goes in the flat pair-by-pair slot order."""
+    kinds = {k: [i for i, p in enumerate(topo.obj_pairs) if p[2] == k] for k in
+             ("ss", "sb", "bb")}
+    keep = max([topo.obj_pairs[i][3] for i in kinds["bb"]], default=0)
+    pos = {}  # pair -> first index in the concatenated (ss, sb, bb) slot order
+    off = 0
+    for k in ("ss", "sb"):
+        for i in kinds[k]:
+            pos[i] = off
+            off += 1
+    for i in kinds["bb"]:
+        pos[i] = off
+        off += keep
+    src = [pos[i] + j for i, p in enumerate(topo.obj_pairs) for j in range(p[3])]
+    bx = np.asarray([p[0] for p in topo.obj_pairs], int)
+    by = np.asarray([p[1] for p in topo.obj_pairs], int)
+    return ({k: np.asarray(v, int) for k, v in kinds.items()}, keep, np.asarray(src, int),
+            bx, by)
+
+
+def object_contacts(model, xpos, mats):
+    """The object contact slots (`Topology.obj_pairs`) of bodies at xpos (nb, 3), mats
+    (nb, 3, 3): per slot the unit normal n (nobj, 3) from body Y towards body X, the
+    contact points on X and on Y (nobj, 3) and the signed distance (nobj,) between the
+    two surfaces (negative: penetration), in the flat slot order.
+
+    sphere/capsule pairs ("ss"): the closest points of the two segments (a sphere's is
+    its centre) offset by the radii; sphere/capsule against a box ("sb"): the point of
+    X's segment of least signed distance to the box (`segment_box_points`); box against
+    box ("bb"): the 8 corners of each box against the other, the `slots` deepest of the
+    16 kept (in corner order, X's corners first, so a resting pair keeps its slots and
+    their warm-start impulses; at equal depth X's corners win by a 1e-6 m tie-break, so
+    two boxes of one size resting face to face hold on one box's four corners)."""
+    t = model.topo
+    kinds, keep, src, bx, by = _obj_plan(t)
+    dtype = xpos.dtype
+    # world geom frames: centre (np, 2, 3), rotation (np, 2, 3, 3)
+    body = np.stack([bx, by], 1)
+    rb = mats[body]
+    centre = xpos[body] + jnp.einsum("psij,psj->psi", rb, model.obj_geom_pos)
+    rot = jnp.einsum("psij,psjk->psik", rb, model.obj_geom_rot)
+    size = model.obj_geom_size
+    out = []  # (n, px, py, dist) per kind
+
+    def segment(i, side):
+        """Segment ends (m, 3) of the sphere/capsule geoms on `side` of pairs i."""
+        c, ax = centre[i, side], rot[i, side][:, :, 2] * size[i, side, 1:2]
+        return c + ax, c - ax
+
+    i = kinds["ss"]
+    if i.size:
+        ca, cb = segment_points(*segment(i, 0), *segment(i, 1))
+        diff = ca - cb
+        up = jnp.zeros_like(diff).at[:, 2].set(1.0)
+        n = safe_normalize(diff, up, eps=1e-9)  # from Y towards X
+        ra, rb_ = size[i, 0, 0], size[i, 1, 0]
+        dist = jnp.sum(diff * n, -1) - ra - rb_
+        out.append((n, ca - ra[:, None] * n, cb + rb_[:, None] * n, dist))
+    i = kinds["sb"]
+    if i.size:
+        a, b = segment(i, 0)
+        c, r, h = centre[i, 1], rot[i, 1], size[i, 1]
+        pt = segment_box_points(a, b, c, r, h)
+        d, n = point_box_distance(pt, c, r, h)  # n: outward from the box, towards X
+        ra = size[i, 0, 0]
+        out.append((n, pt - ra[:, None] * n, pt - d[:, None] * n, d - ra))
+    i = kinds["bb"]
+    if i.size:
+        m = i.size
+        cx, rx, hx = centre[i, 0], rot[i, 0], size[i, 0]
+        cy, ry, hy = centre[i, 1], rot[i, 1], size[i, 1]
+        kx, ky = box_corners(cx, rx, hx), box_corners(cy, ry, hy)  # (m, 8, 3)
+        rep8 = lambda a: jnp.repeat(a, 8, 0)
+        dx, nx = point_box_distance(kx.reshape(-1, 3), rep8(cy), rep8(ry), rep8(hy))
+        dy, ny = point_box_distance(ky.reshape(-1, 3), rep8(cx), rep8(rx), rep8(hx))
+        kx, ky = kx.reshape(-1, 3), ky.reshape(-1, 3)
+        # X's corners against Y: n outward from Y; Y's corners against X: n = -outward of X
+        n = jnp.concatenate([nx.reshape(m, 8, 3), -ny.reshape(m, 8, 3)], 1)
+        px = jnp.concatenate([kx.reshape(m, 8, 3), (ky - dy[:, None] * ny).reshape(m, 8, 3)],
+                             1)
+        py = jnp.concatenate([(kx - dx[:, None] * nx).reshape(m, 8, 3), ky.reshape(m, 8, 3)],
+                             1)
+        dist = jnp.concatenate([dx.reshape(m, 8), dy.reshape(m, 8)], 1)
+        rank = dist + jnp.concatenate([jnp.zeros((m, 8), dtype),
+                                       jnp.full((m, 8), 1e-6, dtype)], 1)
+        _, top = jax.lax.top_k(-jax.lax.stop_gradient(rank), keep)
+        top = jnp.sort(top, -1)
+
+        def pick(a):  # (m, 16, ...) -> the kept slots (m * keep, ...)
+            idx = jnp.broadcast_to(top.reshape(top.shape + (1,) * (a.ndim - 2)),
+                                   top.shape + a.shape[2:])
+            return jnp.take_along_axis(a, idx, 1).reshape((m * keep,) + a.shape[2:])
+
+        out.append((pick(n), pick(px), pick(py), pick(dist)))
+    n, px, py, dist = (jnp.concatenate([o[k] for o in out], 0)[src] for k in range(4))
+    return n, px, py, dist
+
+
+def object_rows(model, state, vel, angvel, mats):
+    """Object contact rows (X = body X, Y = body Y of each slot, `Topology.obj_pairs`):
+    per slot a speculative normal row with restitution (thesis eq. 3.141, the relative
+    approach speed reversed on touching contacts) and two friction rows bounded by
+    mu lambda_n (3.4.2-3.4.4), as the environment's contact rows but with a second dynamic
+    body. Returns jx, jy (nobj, 3, 6), rhs, prhs (nobj, 3), dist (nobj,), the relative
+    normal speed vn (nobj,) and the contact points on X (nobj, 3)."""
+    t = model.topo
+    dt = model.dt
+    _, _, _, bx, by = _obj_plan(t)
+    slots = np.asarray(t.obj_slot_bodies, int)
+    sx, sy = slots[:, 0], slots[:, 1]
+    per_pair = np.asarray([p for p, q in enumerate(t.obj_pairs) for _ in range(q[3])], int)
+    n, px, py, dist = object_contacts(model, state.xpos, mats)
+    xa = px - state.xpos[sx]
+    xb = py - state.xpos[sy]
+    vrel = (vel[sx] + jnp.cross(angvel[sx], xa)) - (vel[sy] + jnp.cross(angvel[sy], xb))
+    vn = jnp.sum(vrel * n, -1)
+    vt = vrel - vn[:, None] * n
+    t1 = _friction_direction(vt, n)
+    t2 = jnp.cross(n, t1)
+    jx = jnp.stack([jnp.concatenate([d, jnp.cross(xa, d)], -1) for d in (n, t1, t2)], 1)
+    jy = jnp.stack([jnp.concatenate([-d, -jnp.cross(xb, d)], -1) for d in (n, t1, t2)], 1)
+    spec = jnp.where(dist > 0, -dist / dt, 0.0)
+    prhs_n = jnp.where(dist > 0, 0.0, -model.contact_erp / dt * dist)
+    # restitution (eq. 3.141): reverse the relative approach speed on touching contacts
+    touching = dist < jnp.maximum(-vn, 0.0) * dt + 1e-3
+    e = model.obj_restitution[per_pair]
+    bounce = jnp.where(touching & (vn < -0.1), -e * vn, -INF)
+    z = jnp.zeros_like(dist)
+    rhs = jnp.stack([jnp.maximum(spec, bounce), z, z], 1)
+    prhs = jnp.stack([prhs_n, z, z], 1)
+    return jx, jy, rhs, prhs, dist, vn, px
+
+
 def build_rows(model, state, vel, angvel, ctrl):
     """All rows of the current state in the flat layout of `model.topo`.
 
@@ -433,6 +580,24 @@ def build_rows(model, state, vel, angvel, ctrl):
         mu = jnp.concatenate([mu, (model.self_friction[:, None]
                                    * jnp.array([0.0, 1.0, 1.0], dtype)).reshape(-1)])
         plo = jnp.concatenate([plo, jnp.zeros(3 * ns, dtype)])
+        phi = jnp.concatenate([phi, tri(INF, 0.0, 0.0)])
+    if t.nobj:  # object contact rows after the self-collision rows (Topology.obj_row_start)
+        no = t.nobj
+        with jax.named_scope("object_rows"):
+            ojx, ojy, orhs, oprhs, _, _, _ = object_rows(model, state, vel, angvel, mats)
+        tri = lambda a, b, c: jnp.tile(jnp.array([a, b, c], dtype), no)
+        per_pair = np.asarray([p for p, q in enumerate(t.obj_pairs) for _ in range(q[3])], int)
+        jx = jnp.concatenate([jx, ojx.reshape(3 * no, 6)], 0)
+        jy = jnp.concatenate([jy, ojy.reshape(3 * no, 6)], 0)
+        rhs = jnp.concatenate([rhs, orhs.reshape(-1)])
+        prhs = jnp.concatenate([prhs, oprhs.reshape(-1)])
+        cfm = jnp.concatenate([cfm, jnp.full((3 * no,), 1.0, dtype) * model.contact_cfm
+                               / model.dt])
+        lo = jnp.concatenate([lo, jnp.zeros(3 * no, dtype)])
+        hi = jnp.concatenate([hi, tri(INF, 0.0, 0.0)])
+        mu = jnp.concatenate([mu, (model.obj_friction[per_pair][:, None]
+                                   * jnp.array([0.0, 1.0, 1.0], dtype)).reshape(-1)])
+        plo = jnp.concatenate([plo, jnp.zeros(3 * no, dtype)])
         phi = jnp.concatenate([phi, tri(INF, 0.0, 0.0)])
     if t.root_motor:  # root-orientation rows last (Topology.root_row_start)
         rjx, rjy, rrhs, rcfm, rb = root_rows(model, state, ctrl)

@@ -40,11 +40,20 @@ class StepInfo(eqx.Module):
 
     contact_point (ncp, 3): world contact points of the candidates; contact_force (ncp,):
     normal force (N), 0 where not in contact; contact_normal (ncp, 3); supported (nb,):
-    the body is pushed by the environment; impact_speed (): largest approach speed of a
-    contact that received an impulse this step (m/s); residual_max/residual_rms: LCP
-    residual after the last sweep; limit_correction (): largest position correction onto
-    a joint limit this step (rad, `sim.projection`; what the velocity-level limit rows left
-    over), 0 without projection; nonfinite (): the new state has a NaN/inf.
+    the body is pushed by the environment (the ground and static boxes; a contact with a
+    free object or another part does not count: a foot standing on a free box is
+    `pair_pushed`, not supported); impact_speed (): largest approach speed of an
+    environment contact that received an impulse this step (m/s);
+    residual_max/residual_rms: LCP residual after the last sweep; limit_correction ():
+    largest position correction onto a joint limit this step (rad, `sim.projection`; what
+    the velocity-level limit rows left over), 0 without projection; nonfinite (): the new
+    state has a NaN/inf.
+
+    Contacts between two dynamic bodies: pair_force (nself + nobj,): normal force (N) of
+    every self-collision pair (`Topology.self_pairs`), then of every object contact slot
+    (`Topology.obj_slot_bodies`, body X pushed along +n, body Y along -n), 0 where apart;
+    pair_pushed (nb,): the body received a normal impulse from such a contact this step
+    (a part hit by a free object, an object resting on a part or another object).
     """
 
     contact_point: jax.Array
@@ -56,6 +65,8 @@ class StepInfo(eqx.Module):
     residual_rms: jax.Array
     limit_correction: jax.Array
     nonfinite: jax.Array
+    pair_force: jax.Array
+    pair_pushed: jax.Array
 
 
 class Observation(eqx.Module):
@@ -82,7 +93,8 @@ def zero_info(model: Model) -> StepInfo:
     z = jnp.zeros((), dtype)
     return StepInfo(jnp.zeros((topo.ncp, 3), dtype), jnp.zeros((topo.ncp,), dtype),
                     jnp.zeros((topo.ncp, 3), dtype), jnp.zeros((topo.nbody,), bool), z, z, z,
-                    z, jnp.zeros((), bool))
+                    z, jnp.zeros((), bool), jnp.zeros((topo.nself + topo.nobj,), dtype),
+                    jnp.zeros((topo.nbody,), bool))
 
 
 def constant_policy(params: Control, policy_state, obs: Observation, t):
@@ -161,12 +173,32 @@ def _post_solve(model: Model, state: State, v, vp, lam, rmax, rrms, contact):
         pressed = lam_n > 1e-6 * model.body_mass[cpb] * 9.81 * dt
         supported = supported.at[cpb].max(pressed)
         impact = jnp.max(jnp.where(pressed, -vn, 0.0))
+    pair_lam, pair_pushed = _pair_report(model, lam)
     finite = jnp.array(True)
     for a in (xpos, xquat, vel, angvel):
         finite = finite & jnp.all(jnp.isfinite(a))
     info = StepInfo(con.point, lam_n / dt, con.normal, supported, impact, rmax, rrms, corr,
-                    ~finite)
+                    ~finite, pair_lam / dt, pair_pushed)
     return new, info
+
+
+def _pair_report(model: Model, lam):
+    """Normal impulses (nself + nobj,) of the contacts between two dynamic bodies
+    (self-collision pairs, then object contact slots) and which bodies (nb,) they pushed
+    (an impulse above 1e-6 of the lighter body's weight times dt)."""
+    topo = model.topo
+    dtype = model.dt.dtype
+    pushed = jnp.zeros(topo.nbody, bool)
+    n = topo.nself + topo.nobj
+    if not n:
+        return jnp.zeros((0,), dtype), pushed
+    # the self rows and the object rows are contiguous: 3 rows per contact, normal first
+    lam_n = lam[topo.self_row_start:topo.self_row_start + 3 * n:3]
+    pairs = np.asarray(list(topo.self_pairs) + list(topo.obj_slot_bodies), int)
+    m = jnp.minimum(model.body_mass[pairs[:, 0]], model.body_mass[pairs[:, 1]])
+    pressed = lam_n > 1e-6 * m * 9.81 * model.dt
+    pushed = pushed.at[pairs[:, 0]].max(pressed).at[pairs[:, 1]].max(pressed)
+    return lam_n, pushed
 
 
 def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
