@@ -1,7 +1,11 @@
-"""Tests of the `physcap` command line: simulate, demo, bench sim (run in-process)."""
+"""Tests of the `physcap` command line: simulate, demo, bench sim (run in-process), the
+messages of bad input, evaluate's frame counts, and the compilation cache."""
 
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -244,3 +248,207 @@ def test_version(capsys):
         main(["--version"])
     assert e.value.code == 0
     assert capsys.readouterr().out.strip() == f"physcap {__version__}"
+
+
+# ------------------------------------------------------------------ messages and wording
+
+
+def test_export_nothing_to_write_says_it_once(capsys):
+    assert main(["export", "m.npz"]) == 2
+    assert capsys.readouterr().err == (
+        "physcap export: error: nothing to write: give --bvh, --glb, --mp4 or --out DIR\n")
+
+
+def test_amc_without_its_asf_names_the_option_not_a_keyword(tmp_path, capsys):
+    amc = tmp_path / "07_01.amc"
+    amc.write_text(":FULLY-SPECIFIED\n:DEGREES\n1\nroot 0 0 0 0 0 0\n")
+    asf = tmp_path / "07.asf"
+    assert main(["retarget", str(amc), "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err == (
+        f"physcap retarget: error: {amc}: AMC needs its ASF skeleton; {asf} not found "
+        "(give it with --asf)\n")
+    # evaluate has no --asf: the clip's own directory is where the skeleton must be
+    motion = tmp_path / "m.npz"
+    np.savez(motion, joints=np.zeros((4, 15, 3)), fps=30.0)
+    assert main(["evaluate", str(motion), str(amc)]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and cap.err == (
+        f"physcap evaluate: error: {amc}: AMC needs its ASF skeleton; {asf} not found (put "
+        "it beside the clip)\n")
+    assert not (tmp_path / "o").exists()
+
+
+def test_library_messages_lose_the_repeated_command_name(tmp_path, capsys):
+    # vision.calibrate names itself ("calibrate: OpenCV failed (...)", six identical points
+    # with a known focal length); the line names it once
+    pts = tmp_path / "points.json"
+    pts.write_text(json.dumps({"world": [[0, 0, 0]] * 6, "image": [[1, 1]] * 6}))
+    assert main(["calibrate", str(pts), "--width", "64", "--height", "48", "--fx", "50",
+                 "--out", str(tmp_path / "camera.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("physcap calibrate: error: OpenCV failed (")
+    assert err.count("calibrate:") == 1 and err.count("\n") == 1
+    assert not (tmp_path / "camera.json").exists()
+    assert main(["calibrate", str(pts), "--qualisys", "x.qca.txt"]) == 2
+    assert capsys.readouterr().err == (
+        "physcap calibrate: error: give POINTS or --qualisys, not both\n")
+
+
+def test_silhouettes_of_a_file_that_is_not_a_video_one_line(tmp_path):
+    # at the file descriptor: FFmpeg inside OpenCV prints "moov atom not found" itself
+    # unless its log is silenced
+    bad = tmp_path / "clip.mp4"
+    bad.write_bytes(b"this is not a video\n" * 10)
+    out = tmp_path / "cap"
+    r = subprocess.run([sys.executable, "-m", "physcap_jax", "silhouettes", str(bad), "--out",
+                        str(out), "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr == (f"physcap silhouettes: error: {bad}: cannot read video (not a video "
+                        "file OpenCV can open)\n")
+    assert not out.exists()
+
+
+def test_open_video_silences_ffmpeg_after_it_started(tmp_path):
+    # in a process where FFmpeg already logs at its default level (the first open was a
+    # plain cv2.VideoCapture), open_video still keeps its line off stderr
+    bad = tmp_path / "x.mp4"
+    bad.write_bytes(b"\0" * 64)
+    code = ("import sys, cv2; cv2.VideoCapture(sys.argv[1]); print('--', file=sys.stderr, "
+            "flush=True); from physcap_jax.vision.silhouettes import open_video; "
+            "print(open_video(sys.argv[1]).isOpened())")
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+    r = subprocess.run([sys.executable, "-c", code, str(bad)], capture_output=True, text=True,
+                       timeout=120, env=env)
+    assert r.stdout == "False\n"
+    before, after = r.stderr.split("--\n")
+    assert "moov atom not found" in before  # the plain open prints it (the check's control)
+    assert after == ""
+
+
+# ------------------------------------------------------------------------------ evaluate
+
+
+def _joints(T, seed=0):
+    return np.random.default_rng(seed).normal(size=(T, 15, 3))
+
+
+def test_evaluate_reports_frames_and_warns_when_lengths_differ(tmp_path, capsys):
+    # another tool's motion: only joints and fps (no q, no body states)
+    m, t = tmp_path / "theirs.npz", tmp_path / "truth.npz"
+    jm, jt = _joints(40), _joints(50, seed=1)
+    np.savez(m, joints=jm, fps=30.0)
+    np.savez(t, joints=jt, fps=30.0)
+    assert main(["evaluate", str(m), str(t)]) == 0
+    cap = capsys.readouterr()
+    r = json.loads(cap.out)
+    assert (r["frames"], r["frames_compared"], r["frames_motion"], r["frames_truth"],
+            r["frames_truth_used"]) == (40, 40, 40, 50, 40)
+    naive = np.mean([np.linalg.norm(jm[i, j] - jt[i, j]) for i in range(40) for j in range(15)])
+    assert r["mpjpe_mm"] == pytest.approx(1000 * naive, rel=1e-9)
+    lines = cap.err.strip().splitlines()
+    assert lines[0] == ("physcap evaluate: warning: compared 40 of 40 motion frames with 40 of "
+                        "50 truth frames (the clips differ in length; the other frames are "
+                        "left out)")
+    assert lines[1].startswith("evaluate: 40 frames") and len(lines) == 2
+    # equal lengths: no warning
+    assert main(["evaluate", str(m), str(m)]) == 0
+    cap = capsys.readouterr()
+    assert json.loads(cap.out)["frames_compared"] == 40 and "warning" not in cap.err
+
+
+def test_evaluate_frames_at_different_rates(tmp_path, capsys):
+    # the same 1 s at 30 and 120 fps: every frame takes part, no warning; a motion that goes
+    # on 0.5 s longer than the truth: 15 motion frames are left out
+    m, t, longer = tmp_path / "m.npz", tmp_path / "t.npz", tmp_path / "l.npz"
+    np.savez(m, joints=_joints(31), fps=30.0)
+    np.savez(t, joints=_joints(121, 1), fps=120.0)
+    np.savez(longer, joints=_joints(46, 2), fps=30.0)
+    assert main(["evaluate", str(m), str(t)]) == 0
+    cap = capsys.readouterr()
+    r = json.loads(cap.out)
+    assert r["frame_matching"] == "interpolated"
+    assert (r["frames_compared"], r["frames_motion"], r["frames_truth"],
+            r["frames_truth_used"]) == (31, 31, 121, 121)
+    assert "warning" not in cap.err
+    assert main(["evaluate", str(longer), str(t)]) == 0
+    cap = capsys.readouterr()
+    r = json.loads(cap.out)
+    assert (r["frames_compared"], r["frames_motion"], r["frames_truth_used"]) == (31, 46, 121)
+    assert "warning: compared 31 of 46 motion frames with 121 of 121 truth frames (the clips " \
+           "differ in time span" in cap.err
+
+
+def test_evaluate_motion_without_joints_names_what_is_missing(tmp_path, capsys):
+    m = tmp_path / "m.npz"
+    np.savez(m, fps=30.0, q=np.zeros((3, 7)))
+    assert main(["evaluate", str(m), str(m)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"physcap evaluate: error: {m}: joints: missing (a motion file "
+                          "needs joints (T, 15, 3) and fps")
+    assert err.count("\n") == 1
+
+
+# ------------------------------------------------------------------- compilation cache
+
+
+def test_cache_dir_resolution(tmp_path, monkeypatch):
+    from physcap_jax.sim import compile as C
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.delenv("PHYSCAP_CACHE_DIR", raising=False)
+    if sys.platform.startswith("linux"):
+        assert C.default_cache_dir() == tmp_path / "xdg" / "physcap_jax" / "xla"
+    assert C.cache_dir(tmp_path / "given") == tmp_path / "given"
+    monkeypatch.setenv("PHYSCAP_CACHE_DIR", str(tmp_path / "env"))
+    assert C.cache_dir() == tmp_path / "env"
+    for off in ("off", "OFF", "none", "0"):
+        monkeypatch.setenv("PHYSCAP_CACHE_DIR", off)
+        assert C.cache_dir() is None
+    assert not (tmp_path / "xdg").exists() and not (tmp_path / "env").exists()
+
+
+_CACHE_PROBE = """
+import sys
+import jax, jax.numpy as jnp
+from physcap_jax.sim.compile import enable_cache
+hits = []
+jax.monitoring.register_event_listener(
+    lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
+print(enable_cache(sys.argv[1]))
+f = jax.jit(lambda x: jnp.cumsum(jnp.sin(x) * 3.0) @ x)
+print(float(f(jnp.arange(7.0))), len(hits))
+"""
+
+
+def test_enable_cache_reuses_programs_across_processes(tmp_path):
+    d = tmp_path / "xla"
+
+    def run():
+        r = subprocess.run([sys.executable, "-c", _CACHE_PROBE, str(d)], capture_output=True,
+                           text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return r.stdout.split()
+
+    first = run()
+    entries = sorted(p.name for p in d.iterdir())
+    second = run()
+    assert first[0] == str(d) and first[2] == "0"  # compiled, written
+    assert entries and (d.stat().st_mode & 0o777) == 0o700
+    assert second[1] == first[1] and int(second[2]) >= 1  # loaded: a cache hit
+    assert sorted(p.name for p in d.iterdir()) == entries  # nothing new to write
+
+
+def test_cli_cache_dir_and_no_cache(tmp_path):
+    scene = _write(tmp_path, "body: none\nduration: 0.02\nobjects:\n"
+                             "  - {shape: sphere, pos: [0, 0, 0.5]}\n")
+    env = {**os.environ, "PHYSCAP_CACHE_DIR": str(tmp_path / "cache")}
+    argv = [sys.executable, "-m", "physcap_jax", "simulate", str(scene), "--out",
+            str(tmp_path / "o"), "--no-preview", "--no-progress"]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    assert len(list((tmp_path / "cache").iterdir())) > 3  # the simulator's programs
+    env["PHYSCAP_CACHE_DIR"] = str(tmp_path / "unused")
+    r = subprocess.run(argv + ["--no-cache"], capture_output=True, text=True, timeout=300,
+                       env=env)
+    assert r.returncode == 0, r.stderr
+    assert not (tmp_path / "unused").exists()

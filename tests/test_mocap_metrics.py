@@ -216,4 +216,4 @@ def test_cli_evaluate_missing_files(tmp_path, capsys):
     mp = tmp_path / "m.npz"
     np.savez(mp, fps=30.0)
     assert main(["evaluate", str(mp), str(bad)]) == 2
-    assert "m.npz: body_model: missing required key" in capsys.readouterr().err
+    assert "m.npz: joints: missing" in capsys.readouterr().err

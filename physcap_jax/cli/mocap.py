@@ -53,14 +53,18 @@ def register(sub, fmt) -> None:
     v = sub.add_parser(
         "evaluate", formatter_class=fmt, help="pose errors and plausibility -> JSON on stdout",
         description=_p(
-            "Compare a motion.npz with a reference: a capture truth.npz (joints (T, 15, 3), "
+            "Compare a motion with a reference: a capture truth.npz (joints (T, 15, 3), "
             "fps), another motion.npz, or a mocap clip (.bvh, .amc with <subject>.asf "
-            "beside it; its 15 evaluation markers). Prints one JSON object on stdout, the summary "
-            "on stderr."),
+            "beside it; its 15 evaluation markers). MOTION may be any of these too, e.g. an "
+            ".npz of another tool with only joints and fps. Prints one JSON object on stdout, "
+            "the summary on stderr, and a warning on stderr when the two cover different "
+            "frames (only the common time span is compared)."),
         epilog=_p(
             "Keys: mpjpe_mm, mpjpe_rel_mm (pelvis subtracted), max_error_mm, per_marker_mm, "
-            "frames, frame_matching (index when the rates agree; else the truth is linearly "
-            "interpolated at the motion's times, frames outside its time span dropped), "
+            "frames (= frames_compared), frames_motion, frames_truth, frames_truth_used (truth "
+            "frames within the compared span), frame_matching (index when the rates agree; "
+            "else the truth is linearly interpolated at the motion's times, frames outside "
+            "its time span dropped), "
             "fps, truth_fps, jitter_m_s2 and truth_jitter_m_s2 (mean marker acceleration, "
             "each at its own rate) and jitter_ratio; when body states are present: "
             "foot_skate_mm_s (mean horizontal foot speed while in contact; contact from the "
@@ -69,7 +73,9 @@ def register(sub, fmt) -> None:
             "(lowest collision geometry below z = 0; markers when there is no body), "
             "penetration_source; the same figures of the reference prefixed truth_.",
             "See physcap_jax/mocap/metrics.py for the definitions."))
-    v.add_argument("motion", metavar="MOTION.npz", help="the motion to evaluate")
+    v.add_argument("motion", metavar="MOTION",
+                   help="the motion to evaluate: motion.npz, .npz with joints and fps, "
+                        ".bvh or .amc")
     v.add_argument("truth", metavar="TRUTH", help="truth.npz, motion.npz, .bvh or .amc")
     v.set_defaults(handler=_evaluate)
 
@@ -118,10 +124,13 @@ def _export(args) -> str:
 
 
 def _evaluate(args) -> str:
-    from physcap_jax.mocap.metrics import evaluate_files
+    from physcap_jax.mocap.metrics import evaluate_files, length_warning
 
     res = evaluate_files(args.motion, args.truth)
     args.json = True  # the summary goes to stderr, stdout carries only the JSON
     print(json.dumps(res, indent=1), flush=True, file=sys.stdout)
+    warning = length_warning(res)
+    if warning is not None:
+        print(f"physcap evaluate: warning: {warning}", file=sys.stderr, flush=True)
     return (f"evaluate: {res['frames']} frames ({res['frame_matching']}): MPJPE "
             f"{res['mpjpe_mm']:.1f} mm, pelvis-relative {res['mpjpe_rel_mm']:.1f} mm")

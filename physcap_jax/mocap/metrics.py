@@ -5,7 +5,14 @@ markers and all matched frames; ``mpjpe_rel_mm`` the same after subtracting each
 pelvis marker. Frames are matched by time: frame i of a file is at t = i / fps (or its
 ``time`` key when present). With equal rates (within 1e-6) frames are paired by index over
 the common length; otherwise the truth is linearly interpolated at the motion's times and
-motion frames outside the truth's time span are left out.
+motion frames outside the truth's time span are left out. ``frames_compared`` (= ``frames``)
+counts the compared frames, ``frames_motion`` and ``frames_truth`` the files' own frames,
+``frames_truth_used`` the truth frames within the compared time span (paired, or between
+the first and the last frame an interpolated time weighs in); :func:`length_warning` says
+when frames were left out.
+
+Either file may be a full motion.npz, any .npz with ``joints`` (T, 15, 3) and ``fps`` (the
+output of another tool: no ``q`` needed), or a mocap clip (:func:`load_poses`).
 
 Plausibility (when the motion has what they need; also reported for the truth):
 
@@ -41,7 +48,8 @@ from physcap_jax.mocap.load import load_clip
 from physcap_jax.mocap.markers import clip_markers
 
 __all__ = ["CONTACT_HEIGHT", "evaluate", "evaluate_files", "foot_skate", "jitter",
-           "load_truth", "lowest_geom_z", "match_frames", "mpjpe", "penetration"]
+           "length_warning", "load_poses", "load_truth", "lowest_geom_z", "match_frames",
+           "mpjpe", "penetration"]
 
 CONTACT_HEIGHT = 0.02  # m
 _ANKLE_MARGIN = 0.03  # m
@@ -63,19 +71,28 @@ def match_frames(motion: dict, truth: dict) -> tuple[np.ndarray, np.ndarray, str
     Returns:
         (pred (N, 15, 3), ref (N, 15, 3), how) with how "index" or "interpolated".
     """
+    return _match(motion, truth)[:3]
+
+
+def _match(motion: dict, truth: dict):
+    """`match_frames` and the number of truth frames that take part."""
     a, b = motion["joints"], truth["joints"]
     ta, tb = _times(motion), _times(truth)
     n = min(len(a), len(b))
     if abs(motion["fps"] - truth["fps"]) <= 1e-6 * truth["fps"] and \
             np.allclose(ta[:n], tb[:n], rtol=0, atol=1e-6):
-        return a[:n], b[:n], "index"
+        return a[:n], b[:n], "index", n
     keep = (ta >= tb[0] - 1e-9) & (ta <= tb[-1] + 1e-9)
     ta = ta[keep]
     if len(tb) == 1:
-        return a[keep], np.repeat(b, len(ta), 0), "interpolated"
+        return a[keep], np.repeat(b, len(ta), 0), "interpolated", int(keep.any())
     k = np.clip(np.searchsorted(tb, ta, side="right") - 1, 0, len(tb) - 2)
-    w = np.clip((ta - tb[k]) / (tb[k + 1] - tb[k]), 0.0, 1.0)[:, None, None]
-    return a[keep], (1 - w) * b[k] + w * b[k + 1], "interpolated"
+    w = np.clip((ta - tb[k]) / (tb[k + 1] - tb[k]), 0.0, 1.0)
+    # truth frames within the compared span: from the first to the last frame that weighs in
+    used = np.concatenate([k[w < 1.0], k[w > 0.0] + 1])
+    n_used = int(used.max() - used.min() + 1) if len(used) else 0
+    w = w[:, None, None]
+    return a[keep], (1 - w) * b[k] + w * b[k + 1], "interpolated", n_used
 
 
 def mpjpe(pred: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
@@ -166,12 +183,16 @@ def penetration(d: dict, body=None) -> dict[str, Any]:
 def evaluate(motion: dict, truth: dict) -> dict[str, Any]:
     """All metrics of ``motion`` against ``truth`` (dicts with joints (T, 15, 3), fps and,
     for the plausibility figures, body_model/body_pos/body_quat/contact)."""
-    pred, ref, how = match_frames(motion, truth)
+    pred, ref, how, truth_used = _match(motion, truth)
     if len(pred) == 0:
         raise ValueError("no frames of the motion fall inside the truth's time span")
     out: dict[str, Any] = {}
     out.update(mpjpe(pred, ref))
     out["frames"] = int(len(pred))
+    out["frames_compared"] = int(len(pred))
+    out["frames_motion"] = int(len(motion["joints"]))
+    out["frames_truth"] = int(len(truth["joints"]))
+    out["frames_truth_used"] = int(truth_used)
     out["frame_matching"] = how
     out["fps"] = float(motion["fps"])
     out["truth_fps"] = float(truth["fps"])
@@ -188,12 +209,40 @@ def evaluate(motion: dict, truth: dict) -> dict[str, Any]:
     return out
 
 
+def length_warning(result: dict[str, Any]) -> str | None:
+    """One line when `evaluate` left frames out (clips of different lengths or time spans),
+    else None."""
+    c, m = result["frames_compared"], result["frames_motion"]
+    t, u = result["frames_truth"], result["frames_truth_used"]
+    if c == m and u == t:
+        return None
+    return (f"compared {c} of {m} motion frames with {u} of {t} truth frames (the clips "
+            f"differ in {'length' if result['frame_matching'] == 'index' else 'time span'}; "
+            "the other frames are left out)")
+
+
 def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     """The reference of ``physcap evaluate``: a capture ``truth.npz`` (joints, fps), a
     ``motion.npz``, or a mocap clip (.bvh, .amc with its ASF; its evaluation markers)."""
+    return load_poses(path, "truth")
+
+
+def load_poses(path: str | os.PathLike, role: str = "truth") -> dict[str, Any]:
+    """Either side of ``physcap evaluate``: a full ``motion.npz`` (validated by
+    :func:`physcap_jax.io.motion.load_motion`), any other ``.npz`` with ``joints``
+    (T, 15, 3) and ``fps`` (and optionally ``time`` (T,)), or a mocap clip (.bvh, .amc with
+    its ASF: its evaluation markers, and body states for our own BVH exports).
+
+    Args:
+        path: The file.
+        role: "truth" or "motion", for the messages.
+
+    Raises:
+        FileNotFoundError, ValueError: One line naming the file and the problem.
+    """
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: truth file not found")
+        raise FileNotFoundError(f"{p}: {role} file not found")
     if p.suffix.lower() in (".bvh", ".amc"):
         clip = load_clip(p)
         d: dict[str, Any] = {"joints": clip_markers(clip), "fps": clip.fps}
@@ -215,7 +264,7 @@ def load_truth(path: str | os.PathLike) -> dict[str, Any]:
     for k in ("joints", "fps"):
         if k not in raw:
             raw_keys = ", ".join(sorted(raw)) or "none"
-            raise ValueError(f"{p}: {k}: missing (a truth file needs joints (T, 15, 3) and "
+            raise ValueError(f"{p}: {k}: missing (a {role} file needs joints (T, 15, 3) and "
                              f"fps, or all motion.npz keys; found {raw_keys})")
     j = np.asarray(raw["joints"])
     if j.ndim != 3 or j.shape[1:] != (15, 3) or j.shape[0] < 1 or \
@@ -237,11 +286,9 @@ def load_truth(path: str | os.PathLike) -> dict[str, Any]:
 
 def evaluate_files(motion_path: str | os.PathLike, truth_path: str | os.PathLike
                    ) -> dict[str, Any]:
-    """Loads a motion.npz and a truth (see :func:`load_truth`) and evaluates."""
-    if not Path(motion_path).is_file():
-        raise FileNotFoundError(f"{motion_path}: motion file not found")
-    motion = load_motion(motion_path)
-    truth = load_truth(truth_path)
+    """Loads a motion and a truth (each as :func:`load_poses` reads it) and evaluates."""
+    motion = load_poses(motion_path, "motion")
+    truth = load_poses(truth_path, "truth")
     if motion["joints"].shape[1] != len(MARKER_NAMES):
         raise ValueError(f"{motion_path}: joints: expected (T, {len(MARKER_NAMES)}, 3) "
                          f"markers, got "
