@@ -1,0 +1,283 @@
+"""Low-level motion control of the tracking motion model: thesis 4.2.2.2, Algorithm 2.
+
+The tracker's control loop (4.2.2) gives, once per frame, a desired kinematic pose q_d
+(or none: the passive policy). This module turns q_d into the `Control` of every
+simulation step, in two passes (Algorithm 2):
+
+1. **Desired velocities** (lines 1-2). With the root velocity fixed at its current value
+   (eq. 4.8), find joint angle rates u (nang,) that realise
+
+   - joint targets, eq. (4.7): u_k = -alpha_dof (q_k - q_d,k) / dt, alpha_dof = 0.2;
+   - toe-marker targets, eq. (4.6): zdot_j = -alpha_marker (z_j - z_d,j) / dt,
+     alpha_marker = 0.5, with z_d,j the toe marker of q_d (forward kinematics) moved out
+     of the ground plane (the "corrected" target of Fig. 4.7: the body is never driven
+     against the ground);
+   - joint limits, eq. (4.9): q_i + dt u_i within [q_min,i, q_max,i].
+
+   alpha is a fraction of the error per simulation step dt (the simulator's units,
+   docs/design.md). The objectives are first-order (velocity-level) constraints as in
+   the thesis, but solved in reduced coordinates as one damped least-squares problem
+   (I + w J^T J) u = v_dof + w J^T (v_marker - zdot_0), J = d zdot / d u the toe markers'
+   velocity Jacobian (exact: zdot is linear in u), w = `marker_weight` playing the role of
+   the softness ratio of the two kinds of rows, then u clipped to the velocity bounds of
+   the limits (4.9) (the one-sided rows of a limit that is reached are active, the others
+   inactive; the clip is that solution for the limit rows alone).
+2. **Motors track u** (line 3, eq. 4.10): one motor row per angular DOF with target
+   angle + dt u and alpha = 1, i.e. the row's velocity target is exactly u, with softness
+   `softness` and bounds +-gamma (m_X + m_Y) / 2 (eqs. 3.186-3.187). The simulator's own
+   PGS solve is the inverse-dynamics pass that finds the actuation impulses, and the
+   step applies them.
+
+The thesis' "magic" root torques (4.2.2.2: actuating the root orientation directly, not
+physically correct) are an option: with `root_magic` = 1 and a model built with
+`SolverOptions(root_motor=True)` the three root-orientation rows of eq. (5.7) drive the
+pelvis towards q_d's root orientation. Off by default.
+
+Pure JAX; imports only math, body and sim.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from physcap_jax.body.kinematics import ROOT_ORDER, Kinematics
+from physcap_jax.body.models import BOX, CAPSULE, BodyModel
+from physcap_jax.math.rotations import euler_to_mat, mat_to_quat
+from physcap_jax.sim.model import Control, Model, State, joint_angles
+
+__all__ = ["ALPHA_DOF", "ALPHA_MARKER", "TrackingCommand", "TrackingLayout", "TrackingParams",
+           "correct_marker_targets", "default_tracking_params", "desired_velocities",
+           "marker_positions", "pose_from_state", "tracking_control", "tracking_layout",
+           "tracking_policy", "velocity_control", "wrap_angle"]
+
+ALPHA_DOF = 0.2  # thesis 4.2.2.2 footnote 3
+ALPHA_MARKER = 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class TrackingLayout:
+    """Static tables of the tracking controller for one body model.
+
+    Attributes:
+        kin: the body's kinematics (pose vector <-> body states).
+        nchar: character parts (the first `nchar` bodies of a world).
+        ndof, nang: pose size and angular DOFs (ndof = 6 + nang).
+        marker_part: parts carrying the tracked toe markers (2,) (vondrak18: the toes;
+            a body without toes: the shins).
+        marker_local: (2, 3) marker positions in those parts' frames (the bottom of the
+            toe box / the lower end of the shin capsule).
+    """
+
+    kin: Kinematics
+    nchar: int
+    ndof: int
+    nang: int
+    marker_part: tuple
+    marker_local: tuple
+
+
+def _bottom_point(part) -> np.ndarray:
+    g = part.geoms[0]
+    pos = np.asarray(g.pos, float)
+    if g.type == BOX:
+        return pos - np.array([0.0, 0.0, g.size[2]])
+    if g.type == CAPSULE:  # capsule axis along the part's z at rest: its lower cap centre
+        return pos - np.array([0.0, 0.0, 0.5 * g.size[1] + g.size[0]])
+    return pos - np.array([0.0, 0.0, g.size[0]])
+
+
+def tracking_layout(body: BodyModel) -> TrackingLayout:
+    """The controller tables of a body model (toe markers on l_toes / r_toes, or the
+    shins of a body without feet)."""
+    names = [p.name for p in body.parts]
+    for cand in (("l_toes", "r_toes"), ("l_foot", "r_foot"), ("l_shin", "r_shin")):
+        if all(c in names for c in cand):
+            idx = tuple(names.index(c) for c in cand)
+            break
+    else:
+        raise ValueError(f"{body.name}: no toe, foot or shin parts for the toe markers")
+    local = tuple(tuple(_bottom_point(body.parts[i])) for i in idx)
+    kin = Kinematics(body)
+    return TrackingLayout(kin, len(body.parts), kin.ndof, kin.ndof - 6, idx, local)
+
+
+class TrackingParams(eqx.Module):
+    """Traced gains of the tracking controller (every field a scalar array).
+
+    alpha_dof / alpha_marker: fraction of the joint / toe-marker error removed per
+    simulation step (eqs. 4.6-4.7; 0.2 / 0.5). marker_weight: weight of the marker rows
+    against the joint rows in pass 1. softness, gamma: motor rows of pass 2 (CFM, N m per
+    kg). root_magic: 1 turns on the root-orientation rows (needs a model with
+    `SolverOptions(root_motor=True)`), root_alpha / root_softness their gain.
+    """
+
+    alpha_dof: jax.Array
+    alpha_marker: jax.Array
+    marker_weight: jax.Array
+    softness: jax.Array
+    gamma: jax.Array
+    root_magic: jax.Array
+    root_alpha: jax.Array
+    root_softness: jax.Array
+
+
+def default_tracking_params(alpha_dof: float = ALPHA_DOF, alpha_marker: float = ALPHA_MARKER,
+                            marker_weight: float = 1.0, softness: float = 1e-4,
+                            gamma: float = 120.0, root_magic: bool = False,
+                            root_alpha: float = 0.2, root_softness: float = 1e-4,
+                            dtype=jnp.float32) -> TrackingParams:
+    """The thesis' gains (alpha_dof 0.2, alpha_marker 0.5), magic root torques off."""
+    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    return TrackingParams(f(alpha_dof), f(alpha_marker), f(marker_weight), f(softness),
+                          f(gamma), f(1.0 if root_magic else 0.0), f(root_alpha),
+                          f(root_softness))
+
+
+class TrackingCommand(eqx.Module):
+    """What the decision process hands to the low-level control for one frame (one
+    world): the desired pose q_d (ndof,), active () 1.0 (active policy) or 0.0 (passive:
+    motors off) and the gains."""
+
+    q_d: jax.Array
+    active: jax.Array
+    params: TrackingParams
+
+
+def wrap_angle(a):
+    """Angles wrapped to (-pi, pi]."""
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def pose_from_state(layout: TrackingLayout, state: State):
+    """q (ndof,) and qdot (ndof,) of the character from body states (one world)."""
+    n = layout.nchar
+    q = layout.kin.inverse(state.xpos[:n], state.xquat[:n])
+    qdot = layout.kin.velocity_inverse(state.xquat[:n], state.vel[:n], state.angvel[:n], q)
+    return q, qdot
+
+
+def _markers_from(layout, pos, mats):
+    part = np.asarray(layout.marker_part)
+    local = jnp.asarray(np.asarray(layout.marker_local), pos.dtype)
+    return pos[part] + jnp.einsum("mij,mj->mi", mats[part], local)
+
+
+def marker_positions(layout: TrackingLayout, q):
+    """World toe-marker positions (2, 3) of the pose q (ndof,)."""
+    pos, mats = layout.kin.forward_mats(q)
+    return _markers_from(layout, pos, mats)
+
+
+def _marker_velocity(layout, q, qdot):
+    pos, mats = layout.kin.forward_mats(q)
+    lin, ang = layout.kin.forward_velocity(q, qdot)
+    part = np.asarray(layout.marker_part)
+    r = _markers_from(layout, pos, mats) - pos[part]
+    return lin[part] + jnp.cross(ang[part], r)
+
+
+def correct_marker_targets(model: Model, z_d):
+    """Marker targets (m, 3) moved out of the ground: a target below the first plane of
+    the world (the ground) is projected onto it (Fig. 4.7, step 3); no plane: unchanged."""
+    if not model.plane_normal.shape[0]:
+        return z_d
+    n, off = model.plane_normal[0], model.plane_offset[0]
+    d = z_d @ n - off
+    return z_d - jnp.minimum(d, 0.0)[:, None] * n[None]
+
+
+def desired_velocities(layout: TrackingLayout, params: TrackingParams, model: Model, q, qdot,
+                       q_d):
+    """Pass 1 of Algorithm 2: joint angle rates u (nang,) for eqs. (4.6)-(4.9).
+
+    Args:
+        layout, params: the controller.
+        model: the world (dt, ground plane, joint limits).
+        q, qdot: (ndof,) current pose and velocity; the root velocity qdot[:6] is kept
+            (eq. 4.8).
+        q_d: (ndof,) desired pose.
+
+    Returns:
+        (nang,) desired joint angle rates.
+    """
+    dt = model.dt
+    ang = q[6:]
+    v_dof = -params.alpha_dof / dt * wrap_angle(ang - q_d[6:])  # eq. (4.7)
+    z = marker_positions(layout, q)
+    z_d = correct_marker_targets(model, marker_positions(layout, q_d))
+    v_m = (-params.alpha_marker / dt * (z - z_d)).reshape(-1)  # eq. (4.6)
+
+    def zdot(u):  # toe-marker velocities with the root velocity fixed (eq. 4.8)
+        return _marker_velocity(layout, q, jnp.concatenate([qdot[:6], u])).reshape(-1)
+
+    u0 = jnp.zeros_like(ang)
+    z0 = zdot(u0)
+    jac = jax.jacfwd(zdot)(u0)  # (2*3, nang), exact: zdot is linear in u
+    w = params.marker_weight
+    lhs = jnp.eye(ang.shape[0], dtype=q.dtype) + w * jac.T @ jac
+    u = jnp.linalg.solve(lhs, v_dof + w * jac.T @ (v_m - z0))
+    lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]  # eq. (4.9), velocity level
+    return jnp.clip(u, jnp.minimum((lo - ang) / dt, 0.0), jnp.maximum((hi - ang) / dt, 0.0))
+
+
+def velocity_control(model: Model, params: TrackingParams, angles, u, active, root_quat=None
+                     ) -> Control:
+    """Pass 2 of Algorithm 2 (eq. 4.10): motor rows whose velocity target is u.
+
+    Args:
+        model: the world.
+        params: gains (softness, gamma, root options).
+        angles: (nang,) current joint angles as the motor rows measure them
+            (`sim.model.joint_angles`).
+        u: (nang,) desired joint angle rates.
+        active: () 1 to actuate, 0 for the passive policy (all motors and root rows off).
+        root_quat: (4,) wxyz root target of the magic root rows; None: rows off.
+
+    Returns:
+        The `Control` of the step.
+    """
+    dtype = angles.dtype
+    nang = angles.shape[0]
+    one = jnp.ones(nang, dtype)
+    zb = jnp.zeros((model.topo.nbody, 3), dtype)
+    target = angles + model.dt * u  # alpha = 1: the row's velocity target is u (3.178)
+    if root_quat is None:
+        root = (jnp.array([1.0, 0.0, 0.0, 0.0], dtype), jnp.zeros((), dtype),
+                jnp.zeros((), dtype), jnp.zeros((), dtype))
+    else:
+        root = (root_quat, params.root_alpha, params.root_softness,
+                params.root_magic * active)
+    return Control(target, one, one * params.softness, params.gamma, one * active, zb, zb,
+                   *root)
+
+
+def tracking_control(layout: TrackingLayout, model: Model, state: State, cmd: TrackingCommand
+                     ) -> Control:
+    """Algorithm 2 for one world and one simulation step: the `Control` that moves the
+    character from `state` towards `cmd.q_d` (passive when `cmd.active` is 0)."""
+    q, qdot = pose_from_state(layout, state)
+    u = desired_velocities(layout, cmd.params, model, q, qdot, cmd.q_d)
+    u = u * cmd.active
+    rq = None
+    if model.topo.root_motor:
+        rq = mat_to_quat(euler_to_mat(cmd.q_d[3:6], ROOT_ORDER))
+    return velocity_control(model, cmd.params, joint_angles(model, state), u, cmd.active, rq)
+
+
+def tracking_policy(layout: TrackingLayout):
+    """The tracking controller as a simulator policy (`sim.step.rollout_batch`):
+    ``policy(cmd, policy_state, obs, t) -> (Control, policy_state)`` with `cmd` a
+    :class:`TrackingCommand` (one per world, `params_axes=0`). The policy state is passed
+    through unchanged."""
+
+    def policy(cmd: TrackingCommand, policy_state, obs, t):
+        del t
+        return tracking_control(layout, obs.model, obs.state, cmd), policy_state
+
+    return policy
+
