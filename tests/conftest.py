@@ -5,26 +5,49 @@ Compilation cache: the session keeps JAX's persistent compilation cache
 (``.pytest_cache/d/physcap_xla``; ``pytest --cache-clear`` empties it), never in the
 user's own cache directory: the `physcap` commands that tests run, in-process or as
 subprocesses, see it as ``PHYSCAP_CACHE_DIR``. ``PHYSCAP_TEST_CACHE_DIR=off`` runs the
-session without a cache (a cold run), ``PHYSCAP_TEST_CACHE_DIR=DIR`` uses DIR.
+session without a cache (as does ``-p no:cacheprovider``), ``PHYSCAP_TEST_CACHE_DIR=DIR``
+uses DIR.
 """
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 import pytest  # noqa: E402
+
+TEST_CACHE_LIMIT = 1 << 30  # bytes; the oldest entries go first (every code change adds some)
 
 
 def pytest_configure(config):
     from physcap_jax.sim.compile import CACHE_ENV, CACHE_OFF, enable_cache
 
     env = os.environ.get("PHYSCAP_TEST_CACHE_DIR", "").strip()
-    if env.lower() in CACHE_OFF:
+    cache = getattr(config, "cache", None)  # None with -p no:cacheprovider
+    if env.lower() in CACHE_OFF or (not env and cache is None):
         path = "off"
     else:
-        path = env or str(config.cache.mkdir("physcap_xla"))
+        path = env or str(cache.mkdir("physcap_xla"))
     os.environ[CACHE_ENV] = path  # the commands under test use the same cache (or none)
-    enable_cache()
+    if enable_cache() is not None:
+        _prune(Path(path), TEST_CACHE_LIMIT)
+
+
+def _prune(d: Path, limit: int) -> None:
+    """Deletes the oldest cache entries until the directory holds at most `limit` bytes."""
+    entries = []
+    for p in d.iterdir():
+        try:
+            st = p.stat()
+        except OSError:  # deleted meanwhile by a concurrent session
+            continue
+        entries.append((st.st_mtime, st.st_size, p))
+    total = sum(e[1] for e in entries)
+    for _, size, p in sorted(entries, key=lambda e: e[0]):
+        if total <= limit:
+            break
+        p.unlink(missing_ok=True)
+        total -= size
 
 
 @pytest.fixture(scope="session")
