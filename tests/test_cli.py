@@ -452,3 +452,15 @@ def test_cli_cache_dir_and_no_cache(tmp_path):
                        env=env)
     assert r.returncode == 0, r.stderr
     assert not (tmp_path / "unused").exists()
+
+
+def test_progress_counts_whole_frames():
+    from physcap_jax.cli.args import whole_units
+
+    calls = []
+    advance = whole_units(calls.append)
+    for n in [0.5] * 7 + [1 / 3] * 3 + [2.0]:  # two passes of half frames, thirds, a jump
+        advance(n)
+    assert all(isinstance(c, int) and c > 0 for c in calls)
+    # running totals 1, 2, 3 (halves), 4 (three thirds after 3.5: 4.5 less rounding), 6
+    assert calls == [1, 1, 1, 1, 2] and sum(calls) == int(7 * 0.5 + 1 + 2.0)

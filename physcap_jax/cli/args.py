@@ -8,11 +8,11 @@ import argparse
 import math
 import os
 import textwrap
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 __all__ = ["int_list", "nonneg_int", "output_dir", "output_file", "paragraphs",
-           "positive_float", "positive_int", "text_table", "unit_interval"]
+           "positive_float", "positive_int", "text_table", "unit_interval", "whole_units"]
 
 
 def paragraphs(*texts: str) -> str:
@@ -79,6 +79,22 @@ def text_table(head: Sequence[str], lines: Sequence[Sequence[str]], left=(0,)) -
                          for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
 
     return "\n".join([fmt(head), fmt(["-" * w for w in widths])] + [fmt(x) for x in lines])
+
+
+def whole_units(update: Callable[[int], object]) -> Callable[[float], None]:
+    """A progress callback that takes fractional counts (``0.5`` frame per pass) and calls
+    ``update`` (e.g. ``tqdm.update``) with whole ones, so a bar reads ``179/343``, never
+    ``179.5/343``."""
+    done = [0.0, 0]  # fractional total, whole units passed on
+
+    def advance(n: float) -> None:
+        done[0] += n
+        whole = int(done[0] + 1e-6)
+        if whole > done[1]:
+            update(whole - done[1])
+            done[1] = whole
+
+    return advance
 
 
 # ------------------------------------------------------------------------ output paths

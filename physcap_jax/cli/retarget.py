@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from physcap_jax.cli.args import output_dir
+from physcap_jax.cli.args import output_dir, whole_units
 from physcap_jax.cli.args import paragraphs as _p
 from physcap_jax.cli.args import positive_float as _positive_float
 
@@ -109,8 +109,9 @@ def retarget_command(args) -> str:
     t0 = time.perf_counter()
     with tqdm(total=clip.positions.shape[0], desc="retarget", unit="frame", file=sys.stderr,
               disable=args.no_progress, leave=False) as bar:
+        # retarget_clip counts fractions of frames (one per pass); the bar shows whole ones
         res = retarget_clip(clip, args.body, scale=scale, height=args.height, mass=args.mass,
-                            calibrate=not args.no_calibrate, progress=bar.update)
+                            calibrate=not args.no_calibrate, progress=whole_units(bar.update))
     if args.fps is not None and abs(args.fps - res.fps) > 1e-9:
         res = resample(res, args.fps)
     arrays = res.motion_arrays()
