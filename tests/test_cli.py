@@ -215,8 +215,15 @@ def test_bench_sim_bad_solver_option(capsys, bad):
     except SystemExit as e:
         rc = e.code
     assert rc == 2
-    err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "--solver" in err and bad.split("=")[0] in err and len(err) < 300
+    lines = capsys.readouterr().err.strip().splitlines()
+    err = lines[-1]  # argparse prints its usage line first; a bad key or value is one line
+    assert err.startswith("physcap bench") and ": error: " in err
+    assert "--solver" in err and bad.split("=")[0] in err
+    if "=" in bad:  # a bad key or value: one line, however long the list of keys grows
+        assert len(lines) == 1
+    else:  # a syntax error: argparse's usage, then the line
+        assert lines[0].startswith("usage: physcap bench sim ")
+        assert all(x.startswith(" ") for x in lines[1:-1])
 
 
 def test_demo_quick(tmp_path):
