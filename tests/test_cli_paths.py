@@ -151,6 +151,14 @@ def test_good_paths_pass_the_check_and_create_nothing(tmp_path, capsys, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old.bvh"]
 
 
+@pytest.mark.parametrize("argv", [["simulate", "s.yaml", "--out", ""],
+                                  ["export", "m.npz", "--bvh", ""],
+                                  ["calibrate", "p.json", "--out", " "]])
+def test_empty_output_path(capsys, no_work, argv):
+    rc, err = _run(argv, capsys)
+    assert rc == 2 and err == [f"physcap {argv[0]}: error: {argv[-2]}: the path is empty"]
+
+
 def test_unwritable_message(tmp_path, monkeypatch):
     # the permission branch, also where the tests run as root: os.access says no
     monkeypatch.setattr(cli_args.os, "access", lambda p, mode: False)

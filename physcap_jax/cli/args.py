@@ -140,6 +140,8 @@ def output_dir(path: str | os.PathLike, option: str = "--out", files: Sequence[s
         ValueError: One line naming the path and why: it, or a directory above it, is a
             file; it cannot be written; one of ``files`` is a directory.
     """
+    if not str(path).strip():
+        raise ValueError(f"{option}: the path is empty")
     d = Path(path)
     _usable_dir(d, option, path)
     if replaced and d.exists():
@@ -158,6 +160,8 @@ def output_file(path: str | os.PathLike, option: str) -> Path:
     Raises:
         ValueError: One line naming the path and why.
     """
+    if not str(path).strip():
+        raise ValueError(f"{option}: the path is empty")
     p = Path(path)
     if p.is_dir() or str(path).endswith(("/", os.sep)):
         raise ValueError(f"{option} {path}: is a directory, not a file")

@@ -94,10 +94,10 @@ def _export_targets(args) -> dict[str, str | None]:
     if all(v is None for v in targets.values()):
         raise ValueError("nothing to write: give --bvh, --glb, --mp4 or --out DIR")
     for k, v in targets.items():
-        if v is not None and Path(v).suffix.lower() != "." + k:
-            raise ValueError(f"--{k} {v}: the file name must end in .{k}")
         if v is not None:
             output_file(v, option[k])
+            if Path(v).suffix.lower() != "." + k:
+                raise ValueError(f"--{k} {v}: the file name must end in .{k}")
     return targets
 
 
