@@ -21,7 +21,7 @@ ALLOWED = {
     "mocap": {"math", "body", "io"},
     "control": {"math", "body", "sim"},
     "inference": {"math", "body", "io", "sim", "control", "vision", "mocap"},
-    "bench": {"math", "body", "io", "sim", "control", "vision", "mocap", "inference"},
+    "bench": {"math", "body", "io", "sim", "control", "vision", "mocap", "inference", "app"},
     "app": {"math", "body", "io", "sim", "control", "vision", "mocap", "inference"},
     "cli": {"math", "body", "io", "sim", "control", "vision", "mocap", "inference", "bench",
             "app"},

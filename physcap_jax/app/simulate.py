@@ -36,8 +36,11 @@ Nothing is written when validation fails: every check runs before DIR is created
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import os
+import sys
 import time
 from functools import partial
 from importlib import resources
@@ -81,10 +84,6 @@ def _validate(scene: Scene, out_dir, fps):
     fps = _check_fps(scene, fps)
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"{out_dir}: --out exists and is not a directory")
-    ctl = scene.controller
-    if ctl.type == "file":
-        raise ValueError(f"{src}: controller.file: controller files are not supported until "
-                         "controller capture lands (use type: passive or hold)")
     if scene.initial.joints_file is not None:
         raise ValueError(f"{src}: initial.joints_file: initial poses from a joints file are not "
                          "supported yet (use pose: stand or {q: [...]})")
@@ -107,15 +106,22 @@ def _validate(scene: Scene, out_dir, fps):
 # --------------------------------------------------------------------------- simulation
 
 
-def _make_chunk(nsteps: int):
-    """Jitted function running `nsteps` steps and returning what motion.npz needs."""
+@functools.lru_cache(maxsize=8)
+def _make_chunk(nsteps: int, structure=None):
+    """Jitted function running `nsteps` steps and returning what motion.npz needs; with a
+    controller `structure` (control.Structure) the steps are driven by the state-space
+    controller (`control.lowlevel.control_terms`), whose parameters, policy state and
+    last StepInfo come in `pol` and go out with the final state."""
     from physcap_jax.math.rotations import quat_to_mat
     from physcap_jax.sim.collision import collide_bodies
     from physcap_jax.sim.compile import jit
-    from physcap_jax.sim.step import external_wrench, step
+    from physcap_jax.sim.step import Observation, external_wrench, step
+
+    if structure is not None:
+        from physcap_jax.control.lowlevel import control_terms
 
     @jit
-    def chunk(model, state, ctrl, start_step, off_step):
+    def chunk(model, state, ctrl, start_step, off_step, pol=None):
         t = model.topo
         nchar = t.nchar
         cpb = np.asarray(t.cp_body, int)
@@ -124,9 +130,17 @@ def _make_chunk(nsteps: int):
         m0 = t.motor_row_start
         mass = model.body_mass[:nchar, None]
 
-        def body(s, k):
+        def body(carry, k):
+            s, ps, inf = carry
+            extra = {}
+            c = ctrl
+            if structure is not None:
+                terms = control_terms(structure, pol[0], ps, Observation(s, inf, model))
+                c, ps = terms.ctrl, terms.pstate
+                extra = {"controller_state": ps.index, "stance": ps.stance,
+                         "root_torque": terms.tau_root}
             on = (start_step + k < off_step).astype(ctrl.active.dtype)
-            c = eqx.tree_at(lambda c: c.active, ctrl, ctrl.active * on)
+            c = eqx.tree_at(lambda c: (c.active, c.torque), c, (c.active * on, c.torque * on))
             mats = quat_to_mat(s.xquat)
             force, _ = external_wrench(model, s, c, mats)
             s2, info = step(model, s, c)
@@ -141,11 +155,13 @@ def _make_chunk(nsteps: int):
                 "xpos": s2.xpos, "xquat": s2.xquat, "supported": info.supported[:nchar],
                 "grf": grf, "grf_normal": grf_n, "torque": s2.lam[m0:m0 + t.nang] / model.dt,
                 "penetration": jnp.maximum(pen, 0.0), "impact": info.impact_speed,
-                "residual": info.residual_max, "nonfinite": info.nonfinite,
+                "residual": info.residual_max, "nonfinite": info.nonfinite, **extra,
             }
-            return s2, out
+            return (s2, ps, info if structure is not None else None), out
 
-        return jax.lax.scan(body, state, jnp.arange(nsteps))
+        ps0, inf0 = (None, None) if pol is None else (pol[1], pol[2])
+        (final, ps, inf), out = jax.lax.scan(body, (state, ps0, inf0), jnp.arange(nsteps))
+        return (final, None if pol is None else (pol[0], ps, inf)), out
 
     return chunk
 
@@ -190,7 +206,8 @@ def _camera_for(body_pos: np.ndarray, obj_pos: np.ndarray, com: np.ndarray, size
 
 
 def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bool = True,
-                   preview: bool = True, preview_size=(640, 360)) -> dict:
+                   preview: bool = True, preview_size=(640, 360), controller=None,
+                   stop_on_nonfinite: bool = False) -> dict:
     """Simulate a scene and write DIR/motion.npz (and DIR/preview.mp4).
 
     Args:
@@ -201,23 +218,49 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         progress: Show tqdm progress bars (stderr).
         preview: Also render preview.mp4.
         preview_size: (width, height) of the preview video.
+        controller: a loaded controller file (`io.controller.ControllerFile`) to drive
+            the character, or None: the scene's own `controller` (a `file:` controller
+            is loaded from its path). A controller brings its body model, scale, time
+            step and initial pose (they must agree with the scene's body, height, mass
+            and dt); the scene gives the world, the pushes and the duration.
+        stop_on_nonfinite: on a non-finite state, write what was simulated before it as
+            a valid motion.npz flagged ``incomplete`` (with ``nonfinite_step``) instead
+            of raising.
 
     Returns:
         A summary dict: out_dir, motion, preview (paths or None), frames, fps, steps,
         sim_s (wall seconds stepping, without compilation), compile_s, steps_per_s,
-        max_penetration_m, max_impact_speed, max_residual, final_com.
+        max_penetration_m, max_impact_speed, max_residual, final_com, incomplete
+        (the first non-finite step, or None).
 
     Raises:
         ValueError: Invalid scene or arguments ("<file>: <field>: <problem>"); nothing is
             written.
         FloatingPointError: The simulation became non-finite (names world and step);
-            nothing is written.
+            nothing is written (unless `stop_on_nonfinite`).
     """
     out_dir = Path(out_dir)
     fps, body = _validate(scene, out_dir, fps)
-    world = _scene_world(scene, body)
-    steps, sim_s, compile_s = _run_steps(scene, world, progress)
-    arrays = _motion_arrays(scene, world, steps, fps)
+    if controller is None and scene.controller.type == "file":
+        from physcap_jax.io.controller import load_controller
+
+        controller = load_controller(scene.controller.file)
+    if controller is not None:
+        _check_controller_scene(scene, controller)
+        world, pol = _controlled_world(scene, controller)
+    else:
+        world, pol = _scene_world(scene, body), None
+    steps, sim_s, compile_s, bad = _run_steps(scene, world, progress, pol, stop_on_nonfinite)
+    if bad is not None:
+        scene = dataclasses.replace(scene, duration=max(bad, 1) * scene.dt)
+        steps = {k: v[:max(bad, 1)] for k, v in steps.items()}
+    if bad is not None:
+        with np.errstate(all="ignore"):
+            arrays = _finite_frames(_motion_arrays(scene, world, steps, fps))
+        arrays["incomplete"] = True
+        arrays["nonfinite_step"] = int(bad)
+    else:
+        arrays = _motion_arrays(scene, world, steps, fps)
     motion_path, preview_path = _write_outputs(out_dir, scene, world.info, arrays, fps,
                                                preview, preview_size, progress)
     n_steps = scene.n_steps
@@ -231,7 +274,55 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         "max_impact_speed": float(np.max(steps["impact"])),
         "max_residual": float(np.max(steps["residual"])),
         "final_com": [float(v) for v in arrays["com"][-1]],
+        "incomplete": bad,
     }
+
+
+def _finite_frames(arrays: dict) -> dict:
+    """The frames before the first one with a non-finite value in any per-frame array
+    (at least frame 0): an incomplete run's last steps can be finite in the state but
+    overflow in what is derived from it (markers, pose angles)."""
+    n = len(arrays["time"])
+    keep = n
+    for v in arrays.values():
+        if isinstance(v, np.ndarray) and v.ndim and len(v) == n and v.dtype.kind == "f":
+            bad = ~np.isfinite(v.reshape(n, -1)).all(-1)
+            if bad.any():
+                keep = min(keep, int(np.argmax(bad)))
+    keep = max(keep, 1)
+    return {k: (v[:keep] if isinstance(v, np.ndarray) and v.ndim and len(v) == n else v)
+            for k, v in arrays.items()}
+
+
+def _check_controller_scene(scene: Scene, cf) -> None:
+    """A controller brings its own body, scale and step: the scene must agree."""
+    for key in ("body", "height", "mass", "dt"):
+        a, b = getattr(scene, key), getattr(cf, key)
+        if a != b and not (isinstance(a, float) and abs(a - b) <= 1e-9 * max(1.0, abs(b))):
+            raise ValueError(f"{scene.source}: {key}: {a!r} differs from the controller's "
+                             f"{b!r} ({cf.source}); set {key}: {b!r} in the scene")
+
+
+def _controlled_world(scene: Scene, cf):
+    """(World, (structure, params, policy state, info)) of a controller in the scene's
+    world: the controller's body and initial pose, the scene's environment, objects,
+    pushes and attachments, the root-orientation rows on (thesis eq. 5.7)."""
+    from physcap_jax.app.controller import controller_from_file, controller_world
+    from physcap_jax.control.policy import initial_policy_state, initial_world_state
+    from physcap_jax.sim.model import hold_control
+    from physcap_jax.sim.setup import World
+    from physcap_jax.sim.step import zero_info
+
+    cf = dataclasses.replace(cf, environment=scene.environment, objects=scene.objects,
+                             pushes=scene.pushes, attachments=scene.attachments)
+    model, info = controller_world(cf)
+    structure, params = controller_from_file(cf, info)
+    state = initial_world_state(model, info, params)
+    ps = initial_policy_state(structure, model, state)
+    ps = eqx.tree_at(lambda p: p.index, ps, jnp.asarray(cf.initial_state, jnp.int32))
+    ctrl = hold_control(model, params.q0[6:], gamma=params.gamma)  # unused by the steps
+    world = World(model, info, state, ctrl, np.asarray(cf.q0))
+    return world, (structure, params, ps, zero_info(model))
 
 
 def _scene_world(scene: Scene, body):
@@ -256,15 +347,18 @@ def _scene_world(scene: Scene, body):
         raise ValueError(f"{src}: initial: {e}") from None
 
 
-def _run_steps(scene: Scene, world, progress: bool) -> tuple[dict, float, float]:
-    """Steps the world for ``scene.n_steps`` steps in compiled chunks of CHUNK_STEPS.
+def _run_steps(scene: Scene, world, progress: bool, pol=None, stop_on_nonfinite=False):
+    """Steps the world for ``scene.n_steps`` steps in compiled chunks of CHUNK_STEPS,
+    driven by its hold/passive control or by the controller `pol` = (structure, params,
+    policy state, last StepInfo).
 
     Returns:
         (per-step outputs of :func:`_make_chunk`, each (n_steps, ...); wall seconds
-        stepping; seconds compiling).
+        stepping; seconds compiling; the first non-finite step with
+        `stop_on_nonfinite`, else None).
 
     Raises:
-        FloatingPointError: At the first non-finite step.
+        FloatingPointError: At the first non-finite step (without `stop_on_nonfinite`).
     """
     from tqdm import tqdm
 
@@ -276,11 +370,13 @@ def _run_steps(scene: Scene, world, progress: bool) -> tuple[dict, float, float]
     if scene.controller.passive_after is not None:
         off_step = int(math.ceil(scene.controller.passive_after / scene.dt - 1e-6))
     chunk_len = min(CHUNK_STEPS, n_steps)
-    chunk = _make_chunk(chunk_len)
+    chunk = _make_chunk(chunk_len, None if pol is None else pol[0])
+    carry = None if pol is None else pol[1:]
     t0 = time.perf_counter()
     start_arg = jnp.asarray(0, jnp.int32)
-    compiled = chunk.lower(model, world.state, ctrl, start_arg, start_arg).compile()
+    compiled = chunk.lower(model, world.state, ctrl, start_arg, start_arg, carry).compile()
     compile_s = time.perf_counter() - t0
+    bad = None
     pieces: list[dict] = []
     state = world.state
     t0 = time.perf_counter()
@@ -288,19 +384,25 @@ def _run_steps(scene: Scene, world, progress: bool) -> tuple[dict, float, float]
               leave=False) as bar:
         done = 0
         while done < n_steps:
-            state, out = compiled(model, state, ctrl, jnp.asarray(done, jnp.int32),
-                                  jnp.asarray(off_step, jnp.int32))
+            (state, carry), out = compiled(model, state, ctrl, jnp.asarray(done, jnp.int32),
+                                           jnp.asarray(off_step, jnp.int32), carry)
             out = jax.device_get(out)
             take = min(chunk_len, n_steps - done)
             out = {k: v[:take] for k, v in out.items()}
+            pieces.append(out)
+            if stop_on_nonfinite and out["nonfinite"].any():
+                bad = done + int(np.argmax(out["nonfinite"]))
+                bar.write(f"{scene.source}: the simulation turned non-finite at step {bad} "
+                          f"(t = {bad * scene.dt:.3f} s); keeping what came before it",
+                          file=sys.stderr)
+                break
             flags = np.concatenate([np.zeros(done, bool), out["nonfinite"]])
             check_finite(flags, f"{scene.source}: simulation")
-            pieces.append(out)
             done += take
             bar.update(take)
     sim_s = time.perf_counter() - t0
     steps = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
-    return steps, sim_s, compile_s
+    return steps, sim_s, compile_s, bad
 
 
 def _per_state(a: np.ndarray) -> np.ndarray:
@@ -344,6 +446,11 @@ def _motion_arrays(scene: Scene, world, steps: dict, fps: float) -> dict:
     arrays["com"] = np.einsum("b,tbi->ti", m, sim_pos[:, :nchar]) / m.sum()
     for key in ("grf", "grf_normal", "torque"):
         arrays[key] = _per_state(steps[key])[idx].astype(np.float64)
+    for key in ("controller_state", "stance"):  # the state-space controller's
+        if key in steps:
+            arrays[key] = _per_state(steps[key])[idx].astype(np.int32)
+    if "root_torque" in steps:
+        arrays["root_torque"] = _per_state(steps["root_torque"])[idx].astype(np.float64)
     return arrays
 
 

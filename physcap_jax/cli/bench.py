@@ -42,6 +42,26 @@ def register(bench_sub, fmt) -> None:
             "physcap_jax/bench/render.py for the method."))
     add_render_arguments(br)
     br.set_defaults(handler=lambda args: run_render(args)[1])
+    bp = bench_sub.add_parser(
+        "replay", formatter_class=fmt, help="controlled steps per second (the walk)",
+        description=_paragraphs(
+            "Steps per second of a state-space controller (default: the bundled "
+            "configs/controllers/walk.json) at each batch size, against the passive "
+            "humanoid of `bench sim` in the same run (ratio = the control layer's cost: "
+            "the controller solves twice per step, thesis Algorithm 3). See "
+            "physcap_jax/bench/replay.py; the push test's wall time is `physcap "
+            "push-test`'s summary."))
+    bp.add_argument("--json", action="store_true",
+                    help="print the JSON list of rows on stdout; default: a table")
+    bp.add_argument("--controller", metavar="CONTROLLER.json", default=None,
+                    help="controller to run (default: configs/controllers/walk.json)")
+    bp.add_argument("--batches", type=_batches_arg, default=[1, 64, 1024],
+                    metavar="B1,B2,...", help="comma-separated batch sizes (default: 1,64,1024)")
+    bp.add_argument("--steps", type=_positive_int, default=60, metavar="N",
+                    help="steps per compiled call (default: %(default)s)")
+    bp.add_argument("--min-time", type=float, default=1.0, metavar="S",
+                    help="seconds of timed calls per measurement (default: %(default)s)")
+    bp.set_defaults(handler=lambda args: run_replay(args)[1])
 
 
 def solver_overrides(text: str) -> dict:
@@ -170,3 +190,25 @@ def run_render(args) -> tuple[list[dict], str]:
                f"{best['per_s']:.0f} poses/s at batch {best['batch']} "
                f"({brender.WIDTH}x{brender.HEIGHT}, {args.views} view{ratio})")
     return rows, summary
+
+
+def run_replay(args) -> tuple[list[dict], str]:
+    """`bench replay` for parsed arguments: prints the rows; returns them and a summary."""
+    from physcap_jax.bench.replay import bench_replay
+
+    t0 = time.perf_counter()
+    if not (args.min_time > 0):
+        raise ValueError(f"--min-time must be > 0, got {args.min_time}")
+    rows = bench_replay(args.controller, args.batches, args.steps, args.min_time,
+                        log=lambda m: print(m, file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps(rows, indent=1), flush=True)
+    else:
+        head = ("name", "batch", "steps/s", "passive steps/s", "ratio", "compile s")
+        print(text_table(head, [(r["name"], str(r["batch"]), f"{r['per_s']:.0f}",
+                                 f"{r['reference_per_s']:.0f}", f"{r['ratio']:.2f}",
+                                 f"{r['compile_s']:.1f}") for r in rows]), flush=True)
+    best = max(rows, key=lambda r: r["per_s"])
+    return rows, (f"bench replay: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; best "
+                  f"{best['per_s']:.0f} controlled steps/s at batch {best['batch']} "
+                  f"({best['ratio']:.2f}x the passive humanoid)")
