@@ -14,11 +14,12 @@ linear, so the two cap centres already hold its minimum).
 
 Contacts between two dynamic bodies (free objects against character parts and against
 each other, `SolverOptions.object_contacts`) use pairwise geometry, one pair of geoms per
-entry (`segment_points`, `segment_box_points`, `box_corners`, `point_box_distance`):
-sphere/capsule against sphere/capsule at the closest points of their segments,
-sphere/capsule against a box at the point of the segment of least signed distance to the
-box, box against box at the corners of each box against the other
-(docs/physics_collision.md, "Contacts between dynamic bodies").
+entry (`segment_points`, `segment_box_points`, `box_corners`, `box_edges`,
+`box_pair_normal`, `point_box_distance`): sphere/capsule against sphere/capsule at the
+closest points of their segments, sphere/capsule against a box at the point of the segment
+of least signed distance to the box, box against box at the corners and the deepest point
+of every edge of each box against the other, with one normal per pair from the separating
+axis test (docs/physics_collision.md, "Contacts between dynamic bodies").
 """
 
 from __future__ import annotations
@@ -31,11 +32,14 @@ import numpy as np
 from physcap_jax.math.rotations import safe_norm, safe_normalize
 
 __all__ = [
+    "BOX_EDGES",
     "BOX_SIGNS",
     "SLIDE_ITERS",
     "SLIDE_TIE",
     "Contacts",
     "box_corners",
+    "box_edges",
+    "box_pair_normal",
     "candidate_geometry",
     "collide",
     "collide_bodies",
@@ -256,6 +260,53 @@ def segment_box_points(a, b, center, rot, half, iters=SLIDE_ITERS):
     one = lambda a_, b_, c_, r_, h_: segment_box_closest(
         a_[None], b_[None], c_[None], r_[None], h_[None], iters)[0, 0]
     return jax.vmap(one)(a, b, center, rot, half)
+
+
+# the 12 edges of a box as sign patterns of their two ends (12, 2, 3): 4 along each axis
+BOX_EDGES = np.array([[[(-1.0 if k == a else s1 if k == b else s2) for k in range(3)],
+                       [(1.0 if k == a else s1 if k == b else s2) for k in range(3)]]
+                      for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1))
+                      for s1 in (-1.0, 1.0) for s2 in (-1.0, 1.0)])
+
+
+def box_edges(center, rot, half):
+    """World end points (m, 12, 2, 3) of the edges of boxes (centre (m, 3), rotation
+    (m, 3, 3), half extents (m, 3)), in the order of `BOX_EDGES`."""
+    local = half[:, None, None, :] * jnp.asarray(BOX_EDGES, half.dtype)[None]
+    return center[:, None, None, :] + jnp.einsum("mij,mekj->meki", rot, local)
+
+
+# an edge-edge axis must overlap less than this fraction of the best face axis's overlap
+# (less 0.1 mm) to be the contact normal: faces win near-ties, as in ODE's box-box test
+EDGE_AXIS_FUDGE = 0.95
+
+
+def box_pair_normal(cx, rx, hx, cy, ry, hy):
+    """Contact normal (m, 3) of box pairs X, Y (centres (m, 3), rotations box -> world
+    (m, 3, 3), half extents (m, 3)), from Y towards X: the separating axis test's axis of
+    least overlap among the 3 + 3 face axes and the 9 edge-edge cross products (Gottschalk
+    et al. 1996; an edge axis wins only if it overlaps less than EDGE_AXIS_FUDGE of the
+    best face axis, as in ODE's dBoxBox). Unlike the signed-distance gradient of a single
+    point it is defined where corners or edges of the two boxes coincide (two boxes of one
+    size stacked). Constant for automatic differentiation."""
+    cx, rx, hx, cy, ry, hy = (jax.lax.stop_gradient(a) for a in (cx, rx, hx, cy, ry, hy))
+    ax = jnp.swapaxes(rx, 1, 2)  # (m, 3, 3): row k = X's axis k in world
+    ay = jnp.swapaxes(ry, 1, 2)
+    cross = jnp.cross(ax[:, :, None, :], ay[:, None, :, :]).reshape(-1, 9, 3)
+    clen = jnp.sqrt(jnp.sum(cross * cross, -1))
+    axes = jnp.concatenate([ax, ay, cross / jnp.maximum(clen, 1e-12)[..., None]], 1)
+    d = cx - cy
+    proj = lambda a, h: jnp.sum(h[:, None, :] * jnp.abs(jnp.einsum("mlj,mkj->mlk", axes, a)),
+                                -1)  # (m, 15): a box's half extent along each axis
+    overlap = proj(ax, hx) + proj(ay, hy) - jnp.abs(jnp.einsum("mlj,mj->ml", axes, d))
+    face = jnp.min(overlap[:, :6], -1)
+    kf = jnp.argmin(overlap[:, :6], -1)
+    edge = jnp.where(clen > 1e-6, overlap[:, 6:], jnp.inf)
+    ke = jnp.argmin(edge, -1)
+    use_edge = jnp.min(edge, -1) < EDGE_AXIS_FUDGE * face - 1e-4
+    k = jnp.where(use_edge, 6 + ke, kf)
+    n = jnp.take_along_axis(axes, k[:, None, None], 1)[:, 0]
+    return n * jnp.where(jnp.sum(n * d, -1) < 0, -1.0, 1.0)[:, None]
 
 
 def box_corners(center, rot, half):

@@ -354,6 +354,10 @@ class SolverOptions:
     # pair is a block of its own that shares the object, so an object adds about one solver
     # colour per character geom (docs/design.md, "Contacts between dynamic bodies")
     object_contacts: bool = False
+    # static; corners that get contact rows in a box-box pair of an object and a part (its
+    # deepest of 16; two objects' box pairs get box_contacts): each slot lengthens the
+    # object's chain of rows in every sweep
+    object_box_contacts: int = 1
 
 
 @dataclass(frozen=True)
@@ -762,13 +766,15 @@ class _ObjPairs:
     restitution: list = dataclasses.field(default_factory=list)
 
 
-def _object_pairs(bodies: _Bodies, surfaces, joints, box_contacts) -> _ObjPairs:
+def _object_pairs(bodies: _Bodies, surfaces, joints, box_contacts,
+                  part_box_contacts) -> _ObjPairs:
     """Geom pairs of the object contacts: every free object's geom against every geom of
     the character (attachments included) and against every other object's geom, except
     bodies joined by an extra joint. Sphere/capsule pairs and sphere/capsule-box pairs get
-    one contact slot, box-box pairs the `box_contacts` deepest of their 16 corners (8 of
-    each box against the other); friction is the smaller of the two surfaces' values,
-    restitution the larger."""
+    one contact slot, box-box pairs the deepest of their 16 corners (8 of each box against
+    the other): `box_contacts` of them between two objects, `part_box_contacts` between an
+    object and a part; friction is the smaller of the two surfaces' values, restitution
+    the larger."""
     nchar, nbody = bodies.nchar, bodies.nbody
     jointed = {frozenset((js.child, js.parent)) for js in joints}
     fric, rest = surfaces
@@ -781,7 +787,9 @@ def _object_pairs(bodies: _Bodies, surfaces, joints, box_contacts) -> _ObjPairs:
         if bodies.g_type[ga] == BOX and bodies.g_type[gb] != BOX:
             ga, gb = gb, ga  # X is the sphere/capsule
         boxes = (bodies.g_type[ga] == BOX) + (bodies.g_type[gb] == BOX)
-        kind, slots = (("ss", 1), ("sb", 1), ("bb", int(box_contacts)))[boxes]
+        keep = part_box_contacts if min(bodies.g_body[ga], bodies.g_body[gb]) < nchar \
+            else box_contacts
+        kind, slots = (("ss", 1), ("sb", 1), ("bb", int(keep)))[boxes]
         bx, by = bodies.g_body[ga], bodies.g_body[gb]
         out.pairs.append((bx, by, kind, slots))
         out.pos.append([bodies.g_pos[ga], bodies.g_pos[gb]])
@@ -1075,7 +1083,11 @@ def build_model(
                                  and body is not None else ((), [], []))
     if options.root_motor and bodies.nchar == 0:
         raise ValueError("root_motor needs a body model (the root part is body 0)")
-    obj = (_object_pairs(bodies, surfaces, joints, options.box_contacts)
+    if not 1 <= int(options.object_box_contacts) <= 8:
+        raise ValueError("options.object_box_contacts must be in 1..8, got "
+                         f"{options.object_box_contacts}")
+    obj = (_object_pairs(bodies, surfaces, joints, options.box_contacts,
+                         options.object_box_contacts)
            if options.object_contacts else _ObjPairs())
     nrows, friction_of, warm, blocks = _row_layout(jnt, cand.slot_body(), pairs, nbody,
                                                    bool(options.root_motor), obj.pairs)

@@ -35,6 +35,8 @@ from physcap_jax.math.rotations import (
 )
 from physcap_jax.sim.collision import (
     box_corners,
+    box_edges,
+    box_pair_normal,
     collide_bodies,
     point_box_distance,
     segment_box_points,
@@ -388,26 +390,63 @@ def self_rows(model, state, vel, angvel, mats):
 
 @functools.lru_cache(maxsize=64)
 def _obj_plan(topo):
-    """Static index plan of the object contacts: the pairs of each kind, and where each
-    computed slot (the "ss" slots, then "sb", then the kept corners of the "bb" pairs)
-    goes in the flat pair-by-pair slot order."""
-    kinds = {k: [i for i, p in enumerate(topo.obj_pairs) if p[2] == k] for k in
-             ("ss", "sb", "bb")}
-    keep = max([topo.obj_pairs[i][3] for i in kinds["bb"]], default=0)
-    pos = {}  # pair -> first index in the concatenated (ss, sb, bb) slot order
+    """Static index plan of the object contacts: the pairs of each kind ("bb" pairs
+    grouped by their number of slots), and where each computed slot (the "ss" slots, then
+    "sb", then the kept candidates of each group of "bb" pairs) goes in the flat pair-by-pair
+    slot order."""
+    pairs = topo.obj_pairs
+    kinds = {k: [i for i, p in enumerate(pairs) if p[2] == k] for k in ("ss", "sb")}
+    bb = {}  # slots -> pairs
+    for i, p in enumerate(pairs):
+        if p[2] == "bb":
+            bb.setdefault(p[3], []).append(i)
+    pos = {}  # pair -> first index in the concatenated slot order
     off = 0
-    for k in ("ss", "sb"):
-        for i in kinds[k]:
-            pos[i] = off
-            off += 1
-    for i in kinds["bb"]:
+    for i in kinds["ss"] + kinds["sb"] + [i for v in bb.values() for i in v]:
         pos[i] = off
-        off += keep
-    src = [pos[i] + j for i, p in enumerate(topo.obj_pairs) for j in range(p[3])]
-    bx = np.asarray([p[0] for p in topo.obj_pairs], int)
-    by = np.asarray([p[1] for p in topo.obj_pairs], int)
-    return ({k: np.asarray(v, int) for k, v in kinds.items()}, keep, np.asarray(src, int),
+        off += pairs[i][3]
+    src = [pos[i] + j for i, p in enumerate(pairs) for j in range(p[3])]
+    bx = np.asarray([p[0] for p in pairs], int)
+    by = np.asarray([p[1] for p in pairs], int)
+    groups = tuple((keep, np.asarray(v, int)) for keep, v in bb.items())
+    return ({k: np.asarray(v, int) for k, v in kinds.items()}, groups, np.asarray(src, int),
             bx, by)
+
+
+def _box_pair_slots(cx, rx, hx, cy, ry, hy, keep):
+    """The `keep` deepest of the 40 contact candidates of box pairs X, Y (centres (m, 3),
+    rotations (m, 3, 3), half extents (m, 3)): the 8 corners of each box against the other,
+    then the point of each of the 12 edges of each box of least signed distance to the other
+    (so an edge crossing a face or an edge, a plank across a box, is seen), in that order,
+    earlier candidates winning ties by 1e-6 m per group. All slots of a pair share the
+    separating-axis normal (`box_pair_normal`); a slot's distance is its point's signed
+    distance to the other box. Returns n, px, py (m * keep, 3) and dist (m * keep,)."""
+    m = cx.shape[0]
+    n = box_pair_normal(cx, rx, hx, cy, ry, hy)  # from Y towards X
+    ex, ey = box_edges(cx, rx, hx), box_edges(cy, ry, hy)  # (m, 12, 2, 3)
+    rep = lambda a, k: jnp.repeat(a, k, 0)
+    segs = jnp.concatenate([ex.reshape(-1, 2, 3), ey.reshape(-1, 2, 3)], 0)
+    oc = jnp.concatenate([rep(cy, 12), rep(cx, 12)])
+    orot = jnp.concatenate([rep(ry, 12), rep(rx, 12)])
+    oh = jnp.concatenate([rep(hy, 12), rep(hx, 12)])
+    epts = segment_box_points(segs[:, 0], segs[:, 1], oc, orot, oh)  # (24 m, 3)
+    pts_x = jnp.concatenate([box_corners(cx, rx, hx), epts[:12 * m].reshape(m, 12, 3)], 1)
+    pts_y = jnp.concatenate([box_corners(cy, ry, hy), epts[12 * m:].reshape(m, 12, 3)], 1)
+    dx, _ = point_box_distance(pts_x.reshape(-1, 3), rep(cy, 20), rep(ry, 20), rep(hy, 20))
+    dy, _ = point_box_distance(pts_y.reshape(-1, 3), rep(cx, 20), rep(rx, 20), rep(hx, 20))
+    dx, dy = dx.reshape(m, 20), dy.reshape(m, 20)
+    nn = n[:, None, :]
+    # candidate order: X corners, Y corners, X edges, Y edges
+    order = lambda a, b: jnp.concatenate([a[:, :8], b[:, :8], a[:, 8:], b[:, 8:]], 1)
+    px = order(pts_x, pts_y + dy[..., None] * nn)
+    py = order(pts_x - dx[..., None] * nn, pts_y)
+    dist = order(dx, dy)
+    bias = np.repeat(np.arange(4) * 1e-6, [8, 8, 12, 12])
+    _, top = jax.lax.top_k(-jax.lax.stop_gradient(dist + jnp.asarray(bias, dist.dtype)), keep)
+    top = jnp.sort(top, -1)  # (m, keep)
+    pick_pt = lambda a: jnp.take_along_axis(a, top[..., None], 1).reshape(m * keep, 3)
+    return (jnp.repeat(n, keep, 0), pick_pt(px), pick_pt(py),
+            jnp.take_along_axis(dist, top, 1).reshape(-1))
 
 
 def object_contacts(model, xpos, mats):
@@ -419,13 +458,11 @@ def object_contacts(model, xpos, mats):
     sphere/capsule pairs ("ss"): the closest points of the two segments (a sphere's is
     its centre) offset by the radii; sphere/capsule against a box ("sb"): the point of
     X's segment of least signed distance to the box (`segment_box_points`); box against
-    box ("bb"): the 8 corners of each box against the other, the `slots` deepest of the
-    16 kept (in corner order, X's corners first, so a resting pair keeps its slots and
-    their warm-start impulses; at equal depth X's corners win by a 1e-6 m tie-break, so
-    two boxes of one size resting face to face hold on one box's four corners)."""
+    box ("bb"): the corners and the deepest edge points of each box against the other with
+    the pair's separating-axis normal, the `slots` deepest kept in candidate order (so a
+    resting pair keeps its slots and their warm-start impulses; `_box_pair_slots`)."""
     t = model.topo
-    kinds, keep, src, bx, by = _obj_plan(t)
-    dtype = xpos.dtype
+    kinds, bb_groups, src, bx, by = _obj_plan(t)
     # world geom frames: centre (np, 2, 3), rotation (np, 2, 3, 3)
     body = np.stack([bx, by], 1)
     rb = mats[body]
@@ -456,34 +493,9 @@ def object_contacts(model, xpos, mats):
         d, n = point_box_distance(pt, c, r, h)  # n: outward from the box, towards X
         ra = size[i, 0, 0]
         out.append((n, pt - ra[:, None] * n, pt - d[:, None] * n, d - ra))
-    i = kinds["bb"]
-    if i.size:
-        m = i.size
-        cx, rx, hx = centre[i, 0], rot[i, 0], size[i, 0]
-        cy, ry, hy = centre[i, 1], rot[i, 1], size[i, 1]
-        kx, ky = box_corners(cx, rx, hx), box_corners(cy, ry, hy)  # (m, 8, 3)
-        rep8 = lambda a: jnp.repeat(a, 8, 0)
-        dx, nx = point_box_distance(kx.reshape(-1, 3), rep8(cy), rep8(ry), rep8(hy))
-        dy, ny = point_box_distance(ky.reshape(-1, 3), rep8(cx), rep8(rx), rep8(hx))
-        kx, ky = kx.reshape(-1, 3), ky.reshape(-1, 3)
-        # X's corners against Y: n outward from Y; Y's corners against X: n = -outward of X
-        n = jnp.concatenate([nx.reshape(m, 8, 3), -ny.reshape(m, 8, 3)], 1)
-        px = jnp.concatenate([kx.reshape(m, 8, 3), (ky - dy[:, None] * ny).reshape(m, 8, 3)],
-                             1)
-        py = jnp.concatenate([(kx - dx[:, None] * nx).reshape(m, 8, 3), ky.reshape(m, 8, 3)],
-                             1)
-        dist = jnp.concatenate([dx.reshape(m, 8), dy.reshape(m, 8)], 1)
-        rank = dist + jnp.concatenate([jnp.zeros((m, 8), dtype),
-                                       jnp.full((m, 8), 1e-6, dtype)], 1)
-        _, top = jax.lax.top_k(-jax.lax.stop_gradient(rank), keep)
-        top = jnp.sort(top, -1)
-
-        def pick(a):  # (m, 16, ...) -> the kept slots (m * keep, ...)
-            idx = jnp.broadcast_to(top.reshape(top.shape + (1,) * (a.ndim - 2)),
-                                   top.shape + a.shape[2:])
-            return jnp.take_along_axis(a, idx, 1).reshape((m * keep,) + a.shape[2:])
-
-        out.append((pick(n), pick(px), pick(py), pick(dist)))
+    for keep, i in bb_groups:
+        out.append(_box_pair_slots(centre[i, 0], rot[i, 0], size[i, 0], centre[i, 1],
+                                   rot[i, 1], size[i, 1], keep))
     n, px, py, dist = (jnp.concatenate([o[k] for o in out], 0)[src] for k in range(4))
     return n, px, py, dist
 
