@@ -354,3 +354,70 @@ def test_environment_from_dict_field_prefix():
     with pytest.raises(ValueError, match=r"^x\.yaml: env\.boxes\[0\]\.size: "):
         environment_from_dict({"boxes": [{"size": [0, 1, 1]}]}, "x.yaml", "env")
     assert environment_from_dict(None, "x.yaml") == Environment()
+
+
+# --------------------------------------------------------------------------- attachments
+
+SPEC_ATTACHMENTS = SPEC_EXAMPLE + """\
+attachments:               # rigid objects fixed to a body part (carried loads, skis)
+  - {body: r_hand, shape: box, size: [0.2, 0.2, 0.2], mass: 13.0, offset: [0, 0, -0.1]}
+"""
+
+
+def test_attachments_parse():
+    from physcap_jax.io.scene import Attachment, attachments_from_list
+
+    s = parse_scene(yaml.safe_load(SPEC_ATTACHMENTS), "a.yaml")
+    (a,) = s.attachments
+    assert a == Attachment("r_hand", "box", (0.2, 0.2, 0.2), 13.0, (0.0, 0.0, -0.1))
+    assert a.quat == (1.0, 0.0, 0.0, 0.0) and a.friction == 1.0 and a.restitution == 0.0
+    assert parse_scene(yaml.safe_load(yaml.safe_dump(s.to_dict())), "a.yaml") == s
+    assert parse_scene({}, "e.yaml").attachments == ()
+    # aliases resolve, rpy becomes the quaternion of R = Rz Ry Rx, shapes get default sizes
+    (b, c) = attachments_from_list(
+        [{"body": "torso", "shape": "capsule", "rpy": [0.3, 0, 0], "friction": 0.2},
+         {"body": "l_foot", "shape": "sphere", "quat": [2, 0, 0, 0]}], "env.yaml", "vondrak18")
+    assert b.body == "thorax" and b.size == (0.05, 0.2) and b.friction == 0.2
+    np.testing.assert_allclose(b.quat, [math.cos(0.15), math.sin(0.15), 0, 0], atol=1e-12)
+    assert c.quat == (1.0, 0.0, 0.0, 0.0) and c.size == (0.1,) and c.mass == 1.0
+    assert attachments_from_list(None, "env.yaml", "vondrak13") == ()
+
+
+BAD_ATTACHMENTS = [
+    ("attachments: [{body: tail, shape: box}]\n", "attachments[0].body"),
+    ("attachments: [{shape: box}]\n", "attachments[0].body"),
+    ("attachments: [{body: 3, shape: box}]\n", "attachments[0].body"),
+    ("attachments: [{body: pelvis, shape: box}]\n", "attachments[0].body"),
+    ("body: none\nobjects: [{shape: box}]\nattachments: [{body: r_hand, shape: box}]\n",
+     "attachments[0].body"),
+    ("body: vondrak13\nattachments: [{body: r_foot, shape: box}]\n", "attachments[0].body"),
+    ("attachments: [{body: r_hand}]\n", "attachments[0].shape"),
+    ("attachments: [{body: r_hand, shape: cone}]\n", "attachments[0].shape"),
+    ("attachments: [{body: r_hand, shape: box, size: [0.1, 0.1]}]\n", "attachments[0].size"),
+    ("attachments: [{body: r_hand, shape: sphere, size: [-0.1]}]\n", "attachments[0].size"),
+    ("attachments: [{body: r_hand, shape: box}, {body: r_hand, shape: box, mass: 0}]\n",
+     "attachments[1].mass"),
+    ("attachments: [{body: r_hand, shape: box, mass: -13}]\n", "attachments[0].mass"),
+    ("attachments: [{body: r_hand, shape: box, offset: [0, 0]}]\n", "attachments[0].offset"),
+    ("attachments: [{body: r_hand, shape: box, quat: [0, 0, 0, 0]}]\n", "attachments[0].quat"),
+    ("attachments: [{body: r_hand, shape: box, rpy: [0, .nan, 0]}]\n", "attachments[0].rpy"),
+    ("attachments: [{body: r_hand, shape: box, rpy: [0, 0, 0], quat: [1, 0, 0, 0]}]\n",
+     "attachments[0]"),
+    ("attachments: [{body: r_hand, shape: box, friction: -1}]\n", "attachments[0].friction"),
+    ("attachments: [{body: r_hand, shape: box, restitution: 2}]\n",
+     "attachments[0].restitution"),
+    ("attachments: [{body: r_hand, shape: box, colour: red}]\n", "attachments[0].colour"),
+    ("attachments: {body: r_hand, shape: box}\n", "attachments"),
+    ("attachments: [box]\n", "attachments[0]"),
+]
+
+
+@pytest.mark.parametrize("text,field", BAD_ATTACHMENTS, ids=[f for _, f in BAD_ATTACHMENTS])
+def test_attachment_errors_name_file_and_field(tmp_path, text, field):
+    path = write(tmp_path, text, "bad_scene.yaml")
+    with pytest.raises(ValueError) as info:
+        load_scene(path)
+    msg = str(info.value)
+    assert msg.startswith(path + ": "), msg
+    assert f": {field}: " in msg, msg
+    assert "\n" not in msg
