@@ -413,23 +413,29 @@ def _obj_plan(topo):
             bx, by)
 
 
-def _box_pair_slots(cx, rx, hx, cy, ry, hy, keep):
+def _edge_queries(cx, rx, hx, cy, ry, hy):
+    """The segment-box queries of box pairs X, Y (centres (m, 3), rotations (m, 3, 3), half
+    extents (m, 3)) for `segment_box_points`: the 12 edges of X against Y, then the 12
+    edges of Y against X (segment ends (24 m, 2, 3), box centres, rotations, halves)."""
+    ex, ey = box_edges(cx, rx, hx), box_edges(cy, ry, hy)  # (m, 12, 2, 3)
+    rep = lambda a: jnp.repeat(a, 12, 0)
+    return (jnp.concatenate([ex.reshape(-1, 2, 3), ey.reshape(-1, 2, 3)], 0),
+            jnp.concatenate([rep(cy), rep(cx)]), jnp.concatenate([rep(ry), rep(rx)]),
+            jnp.concatenate([rep(hy), rep(hx)]))
+
+
+def _box_pair_slots(cx, rx, hx, cy, ry, hy, epts, keep):
     """The `keep` deepest of the 40 contact candidates of box pairs X, Y (centres (m, 3),
     rotations (m, 3, 3), half extents (m, 3)): the 8 corners of each box against the other,
     then the point of each of the 12 edges of each box of least signed distance to the other
-    (so an edge crossing a face or an edge, a plank across a box, is seen), in that order,
-    earlier candidates winning ties by 1e-6 m per group. All slots of a pair share the
-    separating-axis normal (`box_pair_normal`); a slot's distance is its point's signed
-    distance to the other box. Returns n, px, py (m * keep, 3) and dist (m * keep,)."""
+    (`epts` (24 m, 3), `segment_box_points` of `_edge_queries`; so an edge crossing a face
+    or an edge, a plank across a box, is seen), in that order, earlier candidates winning
+    ties by 1e-6 m per group. All slots of a pair share the separating-axis normal
+    (`box_pair_normal`); a slot's distance is its point's signed distance to the other box.
+    Returns n, px, py (m * keep, 3) and dist (m * keep,)."""
     m = cx.shape[0]
     n = box_pair_normal(cx, rx, hx, cy, ry, hy)  # from Y towards X
-    ex, ey = box_edges(cx, rx, hx), box_edges(cy, ry, hy)  # (m, 12, 2, 3)
     rep = lambda a, k: jnp.repeat(a, k, 0)
-    segs = jnp.concatenate([ex.reshape(-1, 2, 3), ey.reshape(-1, 2, 3)], 0)
-    oc = jnp.concatenate([rep(cy, 12), rep(cx, 12)])
-    orot = jnp.concatenate([rep(ry, 12), rep(rx, 12)])
-    oh = jnp.concatenate([rep(hy, 12), rep(hx, 12)])
-    epts = segment_box_points(segs[:, 0], segs[:, 1], oc, orot, oh)  # (24 m, 3)
     pts_x = jnp.concatenate([box_corners(cx, rx, hx), epts[:12 * m].reshape(m, 12, 3)], 1)
     pts_y = jnp.concatenate([box_corners(cy, ry, hy), epts[12 * m:].reshape(m, 12, 3)], 1)
     dx, _ = point_box_distance(pts_x.reshape(-1, 3), rep(cy, 20), rep(ry, 20), rep(hy, 20))
@@ -485,17 +491,29 @@ def object_contacts(model, xpos, mats):
         ra, rb_ = size[i, 0, 0], size[i, 1, 0]
         dist = jnp.sum(diff * n, -1) - ra - rb_
         out.append((n, ca - ra[:, None] * n, cb + rb_[:, None] * n, dist))
+    # every segment-box query (sphere/capsule segments, box edges) in one search
+    queries, counts = [], []
     i = kinds["sb"]
     if i.size:
         a, b = segment(i, 0)
+        queries.append((jnp.stack([a, b], 1), centre[i, 1], rot[i, 1], size[i, 1]))
+    for _, j in bb_groups:
+        queries.append(_edge_queries(centre[j, 0], rot[j, 0], size[j, 0], centre[j, 1],
+                                     rot[j, 1], size[j, 1]))
+    if queries:
+        counts = np.cumsum([0] + [q[0].shape[0] for q in queries])
+        seg, c, r, h = (jnp.concatenate([q[k] for q in queries], 0) for k in range(4))
+        found = segment_box_points(seg[:, 0], seg[:, 1], c, r, h)
+        found = [found[counts[k]:counts[k + 1]] for k in range(len(queries))]
+    if i.size:
+        pt = found.pop(0)
         c, r, h = centre[i, 1], rot[i, 1], size[i, 1]
-        pt = segment_box_points(a, b, c, r, h)
         d, n = point_box_distance(pt, c, r, h)  # n: outward from the box, towards X
         ra = size[i, 0, 0]
         out.append((n, pt - ra[:, None] * n, pt - d[:, None] * n, d - ra))
-    for keep, i in bb_groups:
-        out.append(_box_pair_slots(centre[i, 0], rot[i, 0], size[i, 0], centre[i, 1],
-                                   rot[i, 1], size[i, 1], keep))
+    for keep, j in bb_groups:
+        out.append(_box_pair_slots(centre[j, 0], rot[j, 0], size[j, 0], centre[j, 1],
+                                   rot[j, 1], size[j, 1], found.pop(0), keep))
     n, px, py, dist = (jnp.concatenate([o[k] for o in out], 0)[src] for k in range(4))
     return n, px, py, dist
 
