@@ -9,6 +9,7 @@ function that fails the test). The checks run before anything heavy is imported,
 these tests take milliseconds.
 """
 
+import argparse
 import os
 import subprocess
 import sys
@@ -31,6 +32,8 @@ DIR_COMMANDS = {
     "silhouettes": ["silhouettes", "{d}/video.mp4", "--out", "{out}"],
     "render": ["render", "{d}/motion.npz", "--camera", "{d}/camera.json", "--out", "{out}"],
     "export --out": ["export", "{d}/motion.npz", "--out", "{out}"],
+    "replay": ["replay", "{d}/controller.json", "--out", "{out}"],
+    "push-test": ["push-test", "{d}/controller.json", "--out", "{out}"],
 }
 FILE_COMMANDS = {
     "export --bvh": ["export", "{d}/motion.npz", "--bvh", "{out}.bvh"],
@@ -119,6 +122,28 @@ def test_bad_output_file(tmp_path, capsys, no_work, command, kind):
     assert err[0].startswith(f"physcap {argv[0]}: error: {option} {out}"), err[0]
     assert why in err[0]
     assert _tree(tmp_path) == before
+
+
+def _leaf_parsers(parser, prefix=()):
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield " ".join(prefix), parser
+    for a in subs:
+        for name, sub in a.choices.items():
+            yield from _leaf_parsers(sub, prefix + (name,))
+
+
+def test_every_command_that_writes_checks_and_is_tested_here():
+    # a new command with an output option needs a check= and a row in the tables above
+    tested = {c.split()[0] for c in DIR_COMMANDS} | {c.split()[0] for c in FILE_COMMANDS}
+    writers = set()
+    for name, parser in _leaf_parsers(cli_main._parser()):
+        if {a.dest for a in parser._actions} & {"out", "bvh", "glb", "mp4"}:
+            writers.add(name)
+            assert parser.get_default("check") is not None, f"{name}: no check="
+    assert writers == tested, (writers ^ tested)
+    assert {"simulate", "demo", "retarget", "silhouettes", "render", "export",
+            "calibrate"} <= writers
 
 
 def test_files_inside_the_output_directory(tmp_path, capsys, no_work):
