@@ -71,6 +71,8 @@ class TrackingLayout:
             a body without toes: the shins).
         marker_local: (2, 3) marker positions in those parts' frames (the bottom of the
             toe box / the lower end of the shin capsule).
+        marker_dofs: indices (into the joint angles) of the DOFs that move the markers
+            (the leg chains); the others have zero columns in the marker Jacobian.
     """
 
     kin: Kinematics
@@ -79,6 +81,7 @@ class TrackingLayout:
     nang: int
     marker_part: tuple
     marker_local: tuple
+    marker_dofs: tuple
 
 
 def _bottom_point(part) -> np.ndarray:
@@ -86,8 +89,11 @@ def _bottom_point(part) -> np.ndarray:
     pos = np.asarray(g.pos, float)
     if g.type == BOX:
         return pos - np.array([0.0, 0.0, g.size[2]])
-    if g.type == CAPSULE:  # capsule axis along the part's z at rest: its lower cap centre
-        return pos - np.array([0.0, 0.0, 0.5 * g.size[1] + g.size[0]])
+    if g.type == CAPSULE:  # the lower end of the capsule (half segment size[1], radius size[0])
+        w, x, y, z = np.asarray(g.quat, float) / np.linalg.norm(g.quat)
+        axis = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+        end = pos + axis * g.size[1] if axis[2] < 0 else pos - axis * g.size[1]
+        return end - np.array([0.0, 0.0, g.size[0]])
     return pos - np.array([0.0, 0.0, g.size[0]])
 
 
@@ -103,7 +109,14 @@ def tracking_layout(body: BodyModel) -> TrackingLayout:
         raise ValueError(f"{body.name}: no toe, foot or shin parts for the toe markers")
     local = tuple(tuple(_bottom_point(body.parts[i])) for i in idx)
     kin = Kinematics(body)
-    return TrackingLayout(kin, len(body.parts), kin.ndof, kin.ndof - 6, idx, local)
+    chain = set()
+    for i in idx:  # the parts between the root and each marker part
+        while i > 0:
+            chain.add(i)
+            i = int(kin.parent[i])
+    dofs = tuple(d - 6 for i in sorted(chain) for d in range(kin.slices[i].start,
+                                                             kin.slices[i].stop))
+    return TrackingLayout(kin, len(body.parts), kin.ndof, kin.ndof - 6, idx, local, dofs)
 
 
 class TrackingParams(eqx.Module):
@@ -212,12 +225,17 @@ def desired_velocities(layout: TrackingLayout, params: TrackingParams, model: Mo
     z_d = correct_marker_targets(model, marker_positions(layout, q_d))
     v_m = (-params.alpha_marker / dt * (z - z_d)).reshape(-1)  # eq. (4.6)
 
-    def zdot(u):  # toe-marker velocities with the root velocity fixed (eq. 4.8)
-        return _marker_velocity(layout, q, jnp.concatenate([qdot[:6], u])).reshape(-1)
+    # toe-marker velocities with the root velocity fixed (eq. 4.8): zdot = zdot_0 + J u,
+    # zdot_0 from the root's motion alone, J = dz/dq_ang (only the leg DOFs move them)
+    z0 = _marker_velocity(layout, q, jnp.concatenate([qdot[:6], jnp.zeros_like(ang)])
+                          ).reshape(-1)
+    idx = np.asarray(layout.marker_dofs, int)
 
-    u0 = jnp.zeros_like(ang)
-    z0 = zdot(u0)
-    jac = jax.jacfwd(zdot)(u0)  # (2*3, nang), exact: zdot is linear in u
+    def z_of(a):
+        return marker_positions(layout, q.at[6 + idx].set(a)).reshape(-1)
+
+    jac = jnp.zeros((z0.shape[0], ang.shape[0]), q.dtype).at[:, idx].set(
+        jax.jacfwd(z_of)(ang[idx]))
     w = params.marker_weight
     lhs = jnp.eye(ang.shape[0], dtype=q.dtype) + w * jac.T @ jac
     u = jnp.linalg.solve(lhs, v_dof + w * jac.T @ (v_m - z0))

@@ -1,0 +1,185 @@
+"""The physics-based motion model of the tracker (thesis 4.2.2, Algorithm 1 lines 2-11).
+
+A particle is the model state [q, qdot, v] (4.2.1), held as the simulator's body states
+(`sim.model.State`, so contacts and warm-start impulses carry over between frames) plus
+the policy flag v (1 active, 0 passive), the impact indicator e of its last frame, its
+supported parts and whether it passed the early rejection (`inference.checks`).
+
+One frame for all particles at once:
+
+1. desired pose (line 4, active policy): k-NN kernel regression over the exemplar
+   database, q_d = pi^A([q, qdot]) (eqs. 4.4-4.5, `mocap.exemplars.predict`);
+2. noise on the desired pose (line 5): q_d += eta_d, eta_d ~ N(0, Sigma_d);
+3. simulation (line 9): `steps` simulator steps of `sim.step.rollout_batch` under the
+   two-pass tracking control of Algorithm 2 (`control.tracking`), passive (motors off)
+   for particles with v = P;
+4. noise on the simulated state (line 10, hybrid only): [q, qdot] += eta_s;
+5. next policy (line 11): v' = A with probability p_active (0.9) without an impact and
+   p_active_impact (0) after one; an impact is a contact whose approach speed exceeded
+   `impact_speed` (1 m/s) in any step of the frame (`StepInfo.impact_speed`);
+6. early rejection: penetrating or limit-breaking poses and non-finite simulations get
+   log-likelihood -inf.
+
+Noise (4.2.4): "plausible": Sigma_d = Sigma, Sigma_s = 0 (every particle's history is one
+simulation; the output is the MAP history); "hybrid": Sigma_d = rho Sigma, Sigma_s =
+(1 - rho) Sigma (covariances; rho = 0.5 by default), and the output is the expected pose.
+Sigma is diagonal with standard deviations `sigma` (per DOF, per frame; root position in
+m, angles in rad); the velocity part of eta_s has standard deviation
+`velocity_noise * fps * sigma_s`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from physcap_jax.control.tracking import (
+    TrackingCommand,
+    TrackingLayout,
+    TrackingParams,
+    pose_from_state,
+    tracking_policy,
+)
+from physcap_jax.inference.checks import ValidityCheck, valid_poses
+from physcap_jax.mocap.exemplars import ExemplarDB, predict
+from physcap_jax.sim.model import Model, State
+from physcap_jax.sim.step import rollout_batch
+
+__all__ = ["PhysicsModel", "PhysicsParticles", "initial_physics_particles",
+           "physics_propagate", "physics_record", "states_from_poses"]
+
+
+class PhysicsParticles(eqx.Module):
+    """The particle set of the physics tracker (leading axis P everywhere).
+
+    state: simulator states; q, qdot: (P, ndof) the pose and velocity they represent;
+    active: (P,) float 1/0 policy flag for the next frame; impact: (P,) bool impact in the
+    last frame; contact: (P, nchar) bool supported parts; valid: (P,) bool passed the early
+    rejection.
+    """
+
+    state: State
+    q: jax.Array
+    qdot: jax.Array
+    active: jax.Array
+    impact: jax.Array
+    contact: jax.Array
+    valid: jax.Array
+
+
+@dataclass(frozen=True, eq=False)
+class PhysicsModel:
+    """Static configuration of the physics motion model (module docstring).
+
+    Attributes:
+        model: the simulator world (ground, body) at dt = 1 / (fps * steps).
+        layout: tracking-control tables; check: the early-rejection tables.
+        db: exemplar database of the active policy.
+        params: tracking-control gains (traced pytree, shared by all particles).
+        sigma: (ndof,) per-frame noise standard deviations (Sigma's diagonal).
+        steps: simulator steps per frame; fps: frame rate.
+        hybrid: hybrid noise (else physically plausible); rho: the split.
+        velocity_noise: factor of the velocity part of eta_s.
+        p_active, p_active_impact: p(v' = A | e = 0), p(v' = A | e = 1).
+        impact_speed: impact threshold (m/s).
+        k: neighbours of the kernel regression.
+    """
+
+    model: Model
+    layout: TrackingLayout
+    check: ValidityCheck
+    db: ExemplarDB
+    params: TrackingParams
+    sigma: jax.Array
+    steps: int
+    fps: float
+    hybrid: bool = True
+    rho: float = 0.5
+    velocity_noise: float = 0.5
+    p_active: float = 0.9
+    p_active_impact: float = 0.0
+    impact_speed: float = 1.0
+    k: int = 8
+
+
+def states_from_poses(pm: PhysicsModel, q, qdot, like: State | None = None) -> State:
+    """Simulator states (P, ...) of poses q, qdot (P, ndof) (forward kinematics); time
+    and warm-start impulses from `like` (zeros without it)."""
+    kin = pm.layout.kin
+    xpos, xquat = jax.vmap(kin.forward)(q)
+    lin, ang = jax.vmap(kin.forward_velocity)(q, qdot)
+    P = q.shape[0]
+    if like is None:
+        time = jnp.zeros((P,), q.dtype)
+        lam = jnp.zeros((P, pm.model.topo.nrows), q.dtype)
+    else:
+        time, lam = like.time, like.lam
+    return State(xpos, xquat, lin, ang, time, lam)
+
+
+def initial_physics_particles(pm: PhysicsModel, key, q0, n: int, qdot_std,
+                              spread: float = 1.0) -> PhysicsParticles:
+    """n particles around the initial pose q0 (ndof,): q ~ N(q0, (spread sigma)^2),
+    qdot ~ N(0, (qdot_std / 2)^2) (the coupled likelihood of the first frames picks the
+    velocities; the initial pose carries none), policies active with p_active."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    nd = q0.shape[0]
+    q = q0[None] + spread * pm.sigma[None] * jax.random.normal(k1, (n, nd), q0.dtype)
+    qdot = 0.5 * jnp.asarray(qdot_std, q0.dtype)[None] * jax.random.normal(k2, (n, nd),
+                                                                             q0.dtype)
+    state = states_from_poses(pm, q, qdot)
+    active = (jax.random.uniform(k3, (n,)) < pm.p_active).astype(q0.dtype)
+    valid = valid_poses(pm.check, q)
+    nchar = pm.layout.nchar
+    return PhysicsParticles(state, q, qdot, active, jnp.zeros((n,), bool),
+                            jnp.zeros((n, nchar), bool), valid)
+
+
+def physics_propagate(pm: PhysicsModel, key, parts: PhysicsParticles, t) -> PhysicsParticles:
+    """Lines 2-11 of Algorithm 1 for all particles (module docstring); pure, jit it."""
+    del t
+    k_d, k_s, k_v, k_pol = jax.random.split(key, 4)
+    P, nd = parts.q.shape
+    dtype = parts.q.dtype
+    sd = pm.sigma.astype(dtype)
+    sd_d = sd * (jnp.sqrt(pm.rho) if pm.hybrid else 1.0)
+    # line 4: desired pose from the kernel regression (eq. 4.4); line 5: its noise
+    q_pred = predict(pm.db, parts.q, parts.qdot, pm.k)
+    q_d = q_pred + sd_d[None] * jax.random.normal(k_d, (P, nd), dtype)
+    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (P,) + x.shape), pm.params)
+    cmd = TrackingCommand(q_d, parts.active, params)
+    # line 9: simulate one frame under Algorithm 2
+    final, infos, _, last = rollout_batch(pm.model, parts.state, None, pm.steps,
+                                          policy=tracking_policy(pm.layout), params=cmd,
+                                          collect=True, chunk=_chunk(P), devices=None)
+    impact = jnp.max(infos.impact_speed, 0) > pm.impact_speed
+    nonfinite = jnp.any(infos.nonfinite, 0)
+    q1, qd1 = jax.vmap(lambda s: pose_from_state(pm.layout, s))(final)
+    state = final
+    if pm.hybrid:  # line 10: noise on the simulated state
+        sd_s = sd * jnp.sqrt(1.0 - pm.rho)
+        q1 = q1 + sd_s[None] * jax.random.normal(k_s, (P, nd), dtype)
+        qd1 = qd1 + (pm.velocity_noise * pm.fps) * sd_s[None] * jax.random.normal(
+            k_v, (P, nd), dtype)
+        state = states_from_poses(pm, q1, qd1, final)
+    # line 11: next policy from the impact indicator
+    p_a = jnp.where(impact, pm.p_active_impact, pm.p_active)
+    active = (jax.random.uniform(k_pol, (P,)) < p_a).astype(dtype)
+    valid = valid_poses(pm.check, q1) & ~nonfinite
+    contact = last.supported[:, :pm.layout.nchar]
+    return PhysicsParticles(state, q1, qd1, active, impact, contact, valid)
+
+
+def _chunk(P: int, size: int = 16):
+    """Batch-last chunks of 16 worlds (their working set stays in cache, as in
+    docs/performance.md), or the whole batch when it does not divide."""
+    return size if P > size and P % size == 0 else None
+
+
+def physics_record(parts: PhysicsParticles) -> dict:
+    """What the filter keeps of every particle per frame."""
+    return {"q": parts.q, "qdot": parts.qdot, "active": parts.active > 0.5,
+            "contact": parts.contact, "valid": parts.valid, "impact": parts.impact}

@@ -1,0 +1,441 @@
+"""Tracking a person through silhouettes (thesis ch. 4): the physics-based particle
+filter and its kinematic baselines behind one interface.
+
+:func:`build_tracker` sets up, once, everything a run needs: the body model scaled to the
+subject and the initial pose (inverse kinematics of the capture's init.json markers,
+`mocap.retarget.retarget_points`), the simulator world at dt = 1 / (fps steps) with
+`steps` = round(120 / fps) simulator steps per frame, the early-rejection tables, the
+soft rasterizer and the observations, the priors and the compiled per-frame functions.
+:meth:`Tracker.run` filters the frames (one compiled motion-model call and one compiled
+likelihood call per frame for all particles) and :func:`estimates` turns the result into
+the reported trajectories:
+
+- ``physics`` + ``plausible`` noise: the MAP history (4.2.4.1), a raw simulation;
+- ``physics`` + ``hybrid`` noise, and the PF / APF baselines: the expected pose per frame
+  (4.2.4.2; the thesis reports the expected pose for every method it compares).
+
+Both the MAP and the expected trajectories are always computed and returned.
+
+Two compiled functions per frame: the motion model (with the simulator's XLA options,
+`sim.compile.jit`) and the likelihood (plain `jax.jit`: those options slow the
+rasterizer down, docs/design.md), which also gives the time split of the benchmark.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from physcap_jax.body.kinematics import Kinematics
+from physcap_jax.inference.checks import validity_check
+from physcap_jax.inference.kinematic import (
+    PRIORS,
+    KinematicModel,
+    apf_frame,
+    initial_kinematic_particles,
+    kinematic_propagate,
+    kinematic_record,
+    pose_delta,
+)
+from physcap_jax.inference.likelihood import (
+    Observations,
+    dynamic_pose_log_likelihood,
+    predict_pose,
+)
+from physcap_jax.inference.pf import (
+    FilterResult,
+    lineage,
+    map_index,
+    run_filter,
+    take,
+)
+from physcap_jax.inference.physics import (
+    PhysicsModel,
+    initial_physics_particles,
+    physics_propagate,
+    physics_record,
+)
+from physcap_jax.inference.priors import PriorData, default_noise
+from physcap_jax.inference.resampling import normalized_weights, resample
+
+__all__ = ["METHODS", "NOISE_MODELS", "TrackSettings", "Tracker", "build_tracker",
+           "estimates", "lift_out_of_ground", "mpjpe", "pose_arrays", "subject_from_init"]
+
+METHODS = ("physics", "pf", "apf")
+NOISE_MODELS = ("plausible", "hybrid")
+SIM_RATE = 120.0
+
+
+@dataclass(frozen=True)
+class TrackSettings:
+    """Settings of a tracking run (defaults: the thesis' where it gives them).
+
+    Attributes:
+        method: "physics" (the physics-based PF), "pf" or "apf" (kinematic baselines).
+        prior: temporal prior of the baselines: "smooth", "constvel" or "mocap".
+        noise: physics noise model: "hybrid" (thesis default in its experiments) or
+            "plausible".
+        particles: P >= 2.
+        rho: hybrid split of Sigma between desired pose and simulated state.
+        noise_scale: Sigma's standard deviations are noise_scale x the training data's
+            per-frame change of q (`inference.priors`).
+        velocity_noise: factor of the velocity noise of the hybrid model.
+        init_spread: initial particle spread in units of Sigma.
+        p_active, p_active_impact, impact_speed: policy switching (4.2.2.1).
+        k: neighbours of the kernel regression (eq. 4.4).
+        layers, shrink, survival: APF layers (5), noise shrink per layer, survival rate.
+        likelihood_scale: sharpness of the likelihood (energies times this).
+        weight_next: exponent of the second factor of eq. (4.15).
+        resampling: "systematic" or "stratified".
+        root_magic: the thesis' magic root torques (off by default).
+        chunk: particles per rasterizer chunk.
+        seed: random seed.
+    """
+
+    method: str = "physics"
+    prior: str = "mocap"
+    noise: str = "hybrid"
+    particles: int = 1000
+    rho: float = 0.5
+    noise_scale: float = 1.0
+    velocity_noise: float = 0.5
+    init_spread: float = 1.0
+    p_active: float = 0.9
+    p_active_impact: float = 0.0
+    impact_speed: float = 1.0
+    k: int = 8
+    layers: int = 5
+    shrink: float = 0.5
+    survival: float = 0.5
+    likelihood_scale: float = 20.0
+    weight_next: float = 1.0
+    resampling: str = "systematic"
+    root_magic: bool = False
+    chunk: int = 64
+    seed: int = 0
+
+    def check(self) -> None:
+        """Raises ValueError naming the first setting out of range."""
+        if self.method not in METHODS:
+            raise ValueError(f"--method: expected one of {', '.join(METHODS)}, got "
+                             f"{self.method!r}")
+        if self.prior not in PRIORS:
+            raise ValueError(f"--prior: expected one of {', '.join(PRIORS)}, got "
+                             f"{self.prior!r}")
+        if self.noise not in NOISE_MODELS:
+            raise ValueError(f"--noise: expected plausible or hybrid, got {self.noise!r}")
+        if self.particles < 2:
+            raise ValueError(f"--particles: need at least 2 particles, got {self.particles}")
+        if not 0.0 <= self.rho <= 1.0:
+            raise ValueError(f"rho must lie in [0, 1], got {self.rho}")
+        for name in ("p_active", "p_active_impact"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {v}")
+        if self.layers < 1:
+            raise ValueError(f"APF layers must be >= 1, got {self.layers}")
+        if self.resampling not in ("systematic", "stratified"):
+            raise ValueError(f"resampling: systematic or stratified, got {self.resampling!r}")
+
+    @property
+    def uses_database(self) -> bool:
+        return self.method == "physics" or self.prior == "mocap"
+
+    @property
+    def reports_map(self) -> bool:
+        return self.method == "physics" and self.noise == "plausible"
+
+
+def subject_from_init(init_joints, fps: float, body_name: str = "vondrak18"):
+    """Body model scaled to the 15 initial markers and the initial pose q0 (inverse
+    kinematics, `mocap.retarget.retarget_points`): (BodyModel, q0 (ndof,), mean marker
+    fit error (m), per-part scale (B, 3) relative to the height-scaled model)."""
+    from physcap_jax.mocap.retarget import retarget_points
+
+    res = retarget_points(body_name, {}, np.asarray(init_joints, float)[None], fps)
+    return (res.body, np.asarray(res.q[0]), float(res.marker_error.mean()),
+            np.asarray(res.body_scale))
+
+
+def pose_arrays(body, q) -> dict:
+    """motion.npz arrays of poses q (T, ndof): joints, body_pos, body_quat, com."""
+    from physcap_jax.math.rotations import mat_to_quat_np
+
+    kin = Kinematics(body)
+    pos, mats = kin.forward_np(np.asarray(q, float))
+    joints = pos[:, kin.markers_part] + np.einsum("tkij,kj->tki", mats[:, kin.markers_part],
+                                                  kin.markers_local)
+    masses = np.array([p.mass for p in body.parts])
+    com = np.einsum("tbi,b->ti", pos, masses) / masses.sum()
+    return {"joints": joints, "body_pos": pos, "body_quat": mat_to_quat_np(mats), "com": com}
+
+
+def mpjpe(joints, truth) -> tuple[float, float]:
+    """Mean per-joint position error (mm), absolute and pelvis-relative (marker 0)."""
+    joints, truth = np.asarray(joints, float), np.asarray(truth, float)
+    a = np.linalg.norm(joints - truth, axis=-1).mean()
+    r = np.linalg.norm((joints - joints[:, :1]) - (truth - truth[:, :1]), axis=-1).mean()
+    return 1000.0 * float(a), 1000.0 * float(r)
+
+
+@dataclass(eq=False)
+class Tracker:
+    """A set-up tracking run (see :func:`build_tracker`); `run` filters the frames."""
+
+    settings: TrackSettings
+    body: object
+    q0: np.ndarray
+    fps: float
+    steps: int
+    obs: Observations
+    motion: object  # PhysicsModel or KinematicModel
+    init: object  # callable(key) -> particles
+    propagate: object  # jitted (key, particles, logw, t) -> (particles, ancestors)
+    loglik: object  # jitted (particles, t) -> (P,)
+    record: object
+    timings: dict = field(default_factory=dict)
+
+    def update(self, key, particles, logw, t):
+        """One frame: motion model (with resampling), then the likelihood."""
+        t0 = time.perf_counter()
+        parts, anc = self.propagate(key, particles, logw, t)
+        jax.block_until_ready(parts)
+        t1 = time.perf_counter()
+        ll = self.loglik(parts, t)
+        ll.block_until_ready()
+        t2 = time.perf_counter()
+        self.timings.setdefault("motion_s", []).append(t1 - t0)
+        self.timings.setdefault("likelihood_s", []).append(t2 - t1)
+        return parts, ll, anc
+
+    def run(self, progress=None) -> FilterResult:
+        """Filters all frames of the observations (deterministic for the seed)."""
+        key = jax.random.PRNGKey(self.settings.seed)
+        k_init, k_run = jax.random.split(key)
+        parts = self.init(k_init)
+        self.timings.clear()
+        return run_filter(self.update, k_run, parts, self.obs.n_frames, self.record,
+                          first_loglik=self.loglik, progress=progress)
+
+
+def lift_out_of_ground(check, q0, clearance: float = 0.0):
+    """q0 raised so that no collision candidate of the body is below the ground (an
+    initial pose fitted to markers may put a toe a few centimetres into it)."""
+    from physcap_jax.sim.collision import collide_bodies
+
+    q0 = np.asarray(q0, float).copy()
+    pos, mats = check.kin.forward_mats(jnp.asarray(q0, jnp.float32))
+    con = collide_bodies(check.model, pos, mats)
+    low = float(jnp.min(con.dist))
+    if low < clearance:
+        q0[2] += clearance - low
+    return q0
+
+
+def _devices(P: int, devices):
+    """The local devices the particles are split over ([] for one)."""
+    if devices is None:
+        return []
+    devs = list(jax.local_devices()) if devices == "auto" else list(devices)
+    if len(devs) < 2 or P % len(devs):
+        return []
+    return devs
+
+
+def _shard(fn, devs, keyed: bool):
+    """`fn(key?, parts, t)` split over devices along the particle axis (shard_map); the
+    key is folded with the shard index so that shards draw different numbers."""
+    if not devs:
+        return fn
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as Ps
+
+    mesh = Mesh(np.asarray(devs), ("p",))
+    if keyed:
+        def local(key, parts, t):
+            return fn(jax.random.fold_in(key, jax.lax.axis_index("p")), parts, t)
+
+        specs = (Ps(), Ps("p"), Ps())
+    else:
+        local = fn
+        specs = (Ps("p"), Ps())
+    return jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=Ps("p"),
+                         check_vma=False)
+
+
+def _loglik_fn(rast, obs: Observations, s: TrackSettings, fps: float, kinematic: bool):
+    def ll(parts, t):
+        if kinematic:
+            q_next = parts.q + pose_delta(parts.q, parts.qprev)
+        else:
+            q_next = jax.vmap(lambda a, b: predict_pose(a, b, 1.0 / fps))(parts.q, parts.qdot)
+        out = dynamic_pose_log_likelihood(rast, obs, parts.q, q_next, t,
+                                          scale=s.likelihood_scale,
+                                          weight_next=s.weight_next, chunk=s.chunk)
+        return jnp.where(parts.valid, out, -jnp.inf)
+
+    return ll
+
+
+def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
+                  prior: PriorData | None = None, devices="auto") -> Tracker:
+    """Sets up a run.
+
+    Args:
+        settings: the run's settings.
+        masks: (T, V, H, W) float observed silhouettes in [0, 1] (T >= 1).
+        cameras: the V `io.camera.Camera` views at the masks' size.
+        fps: frame rate of the masks.
+        q0: (ndof,) initial pose; body: the scaled body model (`subject_from_init`).
+        prior: training data (required for the physics method and the mocap prior).
+        devices: "auto" (split the particles over every local device when P divides
+            evenly; `sim.parallel.use_cpu_cores` gives one CPU device per core), None
+            (one device) or a list of devices.
+
+    Returns:
+        The :class:`Tracker` (functions compile on first use).
+    """
+    from physcap_jax.control.tracking import default_tracking_params, tracking_layout
+    from physcap_jax.mocap.exemplars import build_database
+    from physcap_jax.sim.compile import jit as sim_jit
+    from physcap_jax.sim.model import SolverOptions, build_model
+    from physcap_jax.vision.camera import stack_cameras
+    from physcap_jax.vision.raster import Rasterizer
+
+    s = settings
+    s.check()
+    if s.uses_database and prior is None:
+        raise ValueError(f"--prior-data: the {s.method} method"
+                         + (" with the mocap prior" if s.method != "physics" else "")
+                         + " needs training clips (motion.npz of the same body, or .bvh/.amc)")
+    steps = max(1, int(round(SIM_RATE / fps)))
+    dt = 1.0 / (fps * steps)
+    masks = jnp.asarray(masks, jnp.float32)
+    obs = Observations(masks, stack_cameras(list(cameras)))
+    ndof = Kinematics(body).ndof
+    if prior is not None:
+        sigma, qdot_std = prior.sigma, prior.qdot_std
+    else:
+        sigma, qdot_std = default_noise(ndof, fps)
+    sigma = jnp.asarray(s.noise_scale * np.asarray(sigma), jnp.float32)
+    db = build_database(prior.clips, seed=s.seed) if s.uses_database else None
+    q0j = jnp.asarray(q0, jnp.float32)
+    rast = Rasterizer(body)
+    model, _ = build_model(body, None, dt=dt, options=SolverOptions(root_motor=s.root_magic))
+    check = validity_check(model, body)
+    q0 = lift_out_of_ground(check, q0)
+    q0j = jnp.asarray(q0, jnp.float32)
+    P = s.particles
+    devs = _devices(P, devices)
+    if s.method == "physics":
+        pm = PhysicsModel(model, tracking_layout(body), check, db,
+                          default_tracking_params(root_magic=s.root_magic), sigma, steps,
+                          float(fps), hybrid=s.noise == "hybrid", rho=s.rho,
+                          velocity_noise=s.velocity_noise, p_active=s.p_active,
+                          p_active_impact=s.p_active_impact, impact_speed=s.impact_speed,
+                          k=s.k)
+
+        move = _shard(functools.partial(physics_propagate, pm), devs, keyed=True)
+
+        def prop(key, parts, logw, t):
+            k_res, k_prop = jax.random.split(key)
+            anc = resample(k_res, logw, s.resampling)
+            return move(k_prop, take(parts, anc), t), anc
+
+        init = functools.partial(initial_physics_particles, pm, q0=q0j, n=P,
+                                 qdot_std=jnp.asarray(qdot_std, jnp.float32),
+                                 spread=s.init_spread)
+        loglik = jax.jit(_shard(_loglik_fn(rast, obs, s, fps, kinematic=False), devs,
+                                keyed=False))
+        return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, pm,
+                       lambda key: init(key), sim_jit(prop), loglik, physics_record)
+
+    km = KinematicModel(s.prior, sigma, check, float(fps), db, s.k)
+    ll_fn = _shard(_loglik_fn(rast, obs, s, fps, kinematic=True), devs, keyed=False)
+    if s.method == "pf":
+        move = _shard(functools.partial(kinematic_propagate, km), devs, keyed=True)
+
+        def prop(key, parts, logw, t):
+            k_res, k_prop = jax.random.split(key)
+            anc = resample(k_res, logw, s.resampling)
+            return move(k_prop, take(parts, anc), t), anc
+
+        tr = Tracker(s, body, np.asarray(q0), float(fps), steps, obs, km,
+                     lambda key: initial_kinematic_particles(km, key, q0j, P, s.init_spread),
+                     jax.jit(prop), jax.jit(ll_fn),
+                     lambda p: kinematic_record(p, float(fps)))
+        return tr
+
+    # APF: the layers need the likelihood inside the frame update: one compiled function
+    # for the annealing (prior, layers), then the last layer's likelihood
+    def prop_apf(key, parts, logw, t):
+        p, _, anc = apf_frame(km, key, parts, logw, t, ll_fn, layers=s.layers,
+                              shrink=s.shrink, survival=s.survival,
+                              resampling=s.resampling)
+        return p, anc
+
+    return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, km,
+                   lambda key: initial_kinematic_particles(km, key, q0j, P, s.init_spread),
+                   jax.jit(prop_apf), jax.jit(ll_fn),
+                   lambda p: kinematic_record(p, float(fps)))
+
+
+def _expected_q(q, loglik):
+    """Weighted mean poses (T, ndof) of q (T, P, ndof), angles averaged as wrapped
+    offsets from each frame's most likely particle."""
+    w = np.asarray(jax.vmap(normalized_weights)(jnp.asarray(loglik)), np.float64)
+    best = np.argmax(w, 1)
+    ref = q[np.arange(q.shape[0]), best]
+    d = q - ref[:, None]
+    d[..., 3:] = np.arctan2(np.sin(d[..., 3:]), np.cos(d[..., 3:]))
+    return ref + np.einsum("tp,tpd->td", w, d), w
+
+
+def estimates(tracker: Tracker, result: FilterResult) -> dict:
+    """The reported trajectories of a run: MAP and expected poses and their markers,
+    per-frame ESS, log-likelihoods, active-policy fraction and contacts.
+
+    Returns a dict with q, joints (the method's estimate: MAP for physics + plausible,
+    else expected), q_map, q_expected, joints_map, joints_expected, ess, loglik (weighted
+    mean log-likelihood per frame), loglik_map (along the MAP lineage), policy_active
+    (weighted fraction of active particles; physics only, else zeros), contact (T, B),
+    valid_fraction (T,), estimate ("map" | "expected").
+    """
+    from physcap_jax.mocap.retarget import contacts as geometric_contacts
+
+    rec = result.records
+    q = np.asarray(rec["q"], np.float64)
+    T = q.shape[0]
+    path = lineage(result.ancestors, map_index(result))
+    q_map = q[np.arange(T), path]
+    q_exp, w = _expected_q(q, result.loglik)
+    ll = np.where(np.isfinite(result.loglik), result.loglik, np.nan)
+    loglik = np.nansum(np.where(np.isfinite(ll), w * np.nan_to_num(ll), 0.0), 1)
+    body = tracker.body
+    use_map = tracker.settings.reports_map
+    q_est = q_map if use_map else q_exp
+    est = pose_arrays(body, q_est)
+    out = {"q": q_est, "q_map": q_map, "q_expected": q_exp,
+           "joints_map": pose_arrays(body, q_map)["joints"],
+           "joints_expected": pose_arrays(body, q_exp)["joints"],
+           "ess": np.asarray(result.ess), "loglik": loglik,
+           "loglik_map": result.loglik[np.arange(T), path],
+           "valid_fraction": np.asarray(rec["valid"]).mean(1),
+           "estimate": "map" if use_map else "expected"}
+    out.update(est)
+    if "active" in rec:
+        act = np.asarray(rec["active"], np.float64)
+        out["policy_active"] = np.einsum("tp,tp->t", w, act)
+        con = np.asarray(rec["contact"], np.float64)
+        out["contact"] = (con[np.arange(T), path] > 0.5) if use_map else (
+            np.einsum("tp,tpb->tb", w, con) > 0.5)
+    else:
+        out["policy_active"] = np.zeros(T)
+        out["contact"] = geometric_contacts(body, est["body_pos"], est["body_quat"],
+                                            tracker.fps)
+    return out
