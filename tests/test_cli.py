@@ -148,7 +148,7 @@ def test_help_names_formats_and_defaults(capsys):
                  "1,64,1024,4096", "--json", "passive_after"):
         assert word in text
     # commands of the format that are not implemented yet are not offered
-    for cmd in ("track", "capture", "replay"):
+    for cmd in ("capture",):
         assert f"    {cmd} " not in text
 
 

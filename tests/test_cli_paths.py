@@ -34,6 +34,7 @@ DIR_COMMANDS = {
     "export --out": ["export", "{d}/motion.npz", "--out", "{out}"],
     "replay": ["replay", "{d}/controller.json", "--out", "{out}"],
     "push-test": ["push-test", "{d}/controller.json", "--out", "{out}"],
+    "track": ["track", "{d}/capture", "--out", "{out}"],
 }
 FILE_COMMANDS = {
     "export --bvh": ["export", "{d}/motion.npz", "--bvh", "{out}.bvh"],
