@@ -166,3 +166,24 @@ def test_pass_two_motors_track_the_desired_rates(world, stepper):
     assert float(jnp.max(jnp.abs(ctrlp.active))) == 0.0
     movedp = np.asarray(wrap_angle(joint_angles(w.model, s3) - joint_angles(w.model, state)))
     assert np.abs(movedp).max() < 0.1 * np.abs(moved).max()
+
+
+def test_chain_markers_match_full_kinematics_and_states(world):
+    """The markers of the leg-chain forward kinematics equal those of the whole body's
+    forward kinematics and of the simulator state built from the pose."""
+    w, lay = world
+    from physcap_jax.sim.model import initial_state
+
+    q = jnp.asarray(_pose(world, 7, 0.3), jnp.float32)
+    pos, mats = lay.kin.forward_mats(q)
+    part = np.asarray(lay.marker_part)
+    full = pos[part] + jnp.einsum("mij,mj->mi", mats[part],
+                                  jnp.asarray(np.asarray(lay.marker_local), jnp.float32))
+    np.testing.assert_allclose(np.asarray(marker_positions(lay, q)), np.asarray(full),
+                               atol=1e-6)
+    state = initial_state(w.model, w.info, q)
+    from physcap_jax.math.rotations import quat_to_mat
+
+    st = state.xpos[part] + jnp.einsum("mij,mj->mi", quat_to_mat(state.xquat[part]),
+                                       jnp.asarray(np.asarray(lay.marker_local), jnp.float32))
+    np.testing.assert_allclose(np.asarray(st), np.asarray(full), atol=1e-5)

@@ -47,7 +47,7 @@ import numpy as np
 
 from physcap_jax.body.kinematics import ROOT_ORDER, Kinematics
 from physcap_jax.body.models import BOX, CAPSULE, BodyModel
-from physcap_jax.math.rotations import euler_to_mat, mat_to_quat
+from physcap_jax.math.rotations import euler_to_mat, mat_to_euler, mat_to_quat, quat_to_mat
 from physcap_jax.sim.model import Control, Model, State, joint_angles
 
 __all__ = ["ALPHA_DOF", "ALPHA_MARKER", "TrackingCommand", "TrackingLayout", "TrackingParams",
@@ -73,6 +73,8 @@ class TrackingLayout:
             toe box / the lower end of the shin capsule).
         marker_dofs: indices (into the joint angles) of the DOFs that move the markers
             (the leg chains); the others have zero columns in the marker Jacobian.
+        chain: the parts from the root to the marker parts, parents first (forward
+            kinematics of the markers runs over these only).
     """
 
     kin: Kinematics
@@ -82,6 +84,7 @@ class TrackingLayout:
     marker_part: tuple
     marker_local: tuple
     marker_dofs: tuple
+    chain: tuple
 
 
 def _bottom_point(part) -> np.ndarray:
@@ -116,7 +119,8 @@ def tracking_layout(body: BodyModel) -> TrackingLayout:
             i = int(kin.parent[i])
     dofs = tuple(d - 6 for i in sorted(chain) for d in range(kin.slices[i].start,
                                                              kin.slices[i].stop))
-    return TrackingLayout(kin, len(body.parts), kin.ndof, kin.ndof - 6, idx, local, dofs)
+    return TrackingLayout(kin, len(body.parts), kin.ndof, kin.ndof - 6, idx, local, dofs,
+                          (0,) + tuple(sorted(chain)))
 
 
 class TrackingParams(eqx.Module):
@@ -181,17 +185,27 @@ def _markers_from(layout, pos, mats):
 
 
 def marker_positions(layout: TrackingLayout, q):
-    """World toe-marker positions (2, 3) of the pose q (ndof,)."""
-    pos, mats = layout.kin.forward_mats(q)
-    return _markers_from(layout, pos, mats)
+    """World toe-marker positions (2, 3) of the pose q (ndof,): forward kinematics of
+    the leg chains only (`body.kinematics.Kinematics.forward_mats` restricted to them)."""
+    kin = layout.kin
+    pos, mats = {0: q[0:3]}, {0: euler_to_mat(q[3:6], ROOT_ORDER)}
+    for i in layout.chain[1:]:
+        p = int(kin.parent[i])
+        r = mats[p] @ euler_to_mat(q[kin.slices[i]], kin.orders[i])
+        pos[i] = pos[p] + mats[p] @ jnp.asarray(kin.anchor_parent[i], q.dtype) - r @ jnp.asarray(
+            kin.anchor_child[i], q.dtype)
+        mats[i] = r
+    out = []
+    for part, local in zip(layout.marker_part, layout.marker_local):
+        out.append(pos[part] + mats[part] @ jnp.asarray(local, q.dtype))
+    return jnp.stack(out)
 
 
-def _marker_velocity(layout, q, qdot):
-    pos, mats = layout.kin.forward_mats(q)
-    lin, ang = layout.kin.forward_velocity(q, qdot)
+def _state_markers(layout, state: State):
+    """Toe markers (2, 3) of a simulator state (its body positions and orientations)."""
     part = np.asarray(layout.marker_part)
-    r = _markers_from(layout, pos, mats) - pos[part]
-    return lin[part] + jnp.cross(ang[part], r)
+    local = jnp.asarray(np.asarray(layout.marker_local), state.xpos.dtype)
+    return state.xpos[part] + jnp.einsum("mij,mj->mi", quat_to_mat(state.xquat[part]), local)
 
 
 def correct_marker_targets(model: Model, z_d):
@@ -205,7 +219,7 @@ def correct_marker_targets(model: Model, z_d):
 
 
 def desired_velocities(layout: TrackingLayout, params: TrackingParams, model: Model, q, qdot,
-                       q_d):
+                       q_d, z=None):
     """Pass 1 of Algorithm 2: joint angle rates u (nang,) for eqs. (4.6)-(4.9).
 
     Args:
@@ -214,6 +228,8 @@ def desired_velocities(layout: TrackingLayout, params: TrackingParams, model: Mo
         q, qdot: (ndof,) current pose and velocity; the root velocity qdot[:6] is kept
             (eq. 4.8).
         q_d: (ndof,) desired pose.
+        z: (2, 3) current toe markers if known (the simulator's body states); None:
+            forward kinematics of q.
 
     Returns:
         (nang,) desired joint angle rates.
@@ -221,14 +237,14 @@ def desired_velocities(layout: TrackingLayout, params: TrackingParams, model: Mo
     dt = model.dt
     ang = q[6:]
     v_dof = -params.alpha_dof / dt * wrap_angle(ang - q_d[6:])  # eq. (4.7)
-    z = marker_positions(layout, q)
+    z = marker_positions(layout, q) if z is None else z
     z_d = correct_marker_targets(model, marker_positions(layout, q_d))
     v_m = (-params.alpha_marker / dt * (z - z_d)).reshape(-1)  # eq. (4.6)
 
     # toe-marker velocities with the root velocity fixed (eq. 4.8): zdot = zdot_0 + J u,
-    # zdot_0 from the root's motion alone, J = dz/dq_ang (only the leg DOFs move them)
-    z0 = _marker_velocity(layout, q, jnp.concatenate([qdot[:6], jnp.zeros_like(ang)])
-                          ).reshape(-1)
+    # zdot_0 = v_root + omega_root x (z - x_root) the root's motion alone, J = dz/dq_ang
+    # (only the leg DOFs move them)
+    z0 = (qdot[None, 0:3] + jnp.cross(qdot[None, 3:6], z - q[None, 0:3])).reshape(-1)
     idx = np.asarray(layout.marker_dofs, int)
 
     def z_of(a):
@@ -278,13 +294,19 @@ def tracking_control(layout: TrackingLayout, model: Model, state: State, cmd: Tr
                      ) -> Control:
     """Algorithm 2 for one world and one simulation step: the `Control` that moves the
     character from `state` towards `cmd.q_d` (passive when `cmd.active` is 0)."""
-    q, qdot = pose_from_state(layout, state)
-    u = desired_velocities(layout, cmd.params, model, q, qdot, cmd.q_d)
+    # the parts of [q, qdot] that pass 1 needs, straight from the body states: the root
+    # pose and velocity (eq. 4.8) and the joint angles as the motor rows measure them
+    angles = joint_angles(model, state)
+    root = mat_to_euler(quat_to_mat(state.xquat[0]), ROOT_ORDER)
+    q = jnp.concatenate([state.xpos[0], root, angles])
+    qdot = jnp.concatenate([state.vel[0], state.angvel[0], jnp.zeros_like(angles)])
+    u = desired_velocities(layout, cmd.params, model, q, qdot, cmd.q_d,
+                           _state_markers(layout, state))
     u = u * cmd.active
     rq = None
     if model.topo.root_motor:
         rq = mat_to_quat(euler_to_mat(cmd.q_d[3:6], ROOT_ORDER))
-    return velocity_control(model, cmd.params, joint_angles(model, state), u, cmd.active, rq)
+    return velocity_control(model, cmd.params, angles, u, cmd.active, rq)
 
 
 def tracking_policy(layout: TrackingLayout):
