@@ -1,0 +1,101 @@
+"""The bundled walking controller configs/controllers/walk.json (thesis 5.4,
+SIMBICON-style): its file is what scripts/build_walk.py writes, its structure is the
+thesis' 4-state cycle with mirrored sides, and a short `physcap replay` walks forward
+without falling. The 40 s checks in the changed worlds of configs/envs/ are
+`@pytest.mark.slow` (scripts/walk_robustness.py prints them as a table)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from physcap_jax.app.controller import controller_from_file
+from physcap_jax.app.replay import replay
+from physcap_jax.body.models import get_body_model
+from physcap_jax.io.controller import controller_to_dict, load_controller
+
+ROOT = Path(__file__).resolve().parents[1]
+WALK = ROOT / "configs" / "controllers" / "walk.json"
+ENVS = ("slope_up5", "slope_down5", "friction03", "step_down10", "carry13kg")
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return load_controller(WALK)
+
+
+def test_file_is_what_the_build_script_writes(walk):
+    _, _, cf = _script("build_walk").controller()
+    built = json.loads(json.dumps(controller_to_dict(cf)))
+    on_disk = json.loads(WALK.read_text())
+    assert built == on_disk
+
+
+def _mirror(names, v):
+    """Swap r_/l_ DOFs; x and z angles change sign (the sagittal plane is x-z)."""
+    idx = {n: i for i, n in enumerate(names)}
+    out = np.empty_like(v)
+    for n, i in idx.items():
+        m = "l_" + n[2:] if n.startswith("r_") else "r_" + n[2:] if n.startswith("l_") else n
+        sign = 1.0 if n.endswith("_y") else -1.0
+        out[idx[m]] = sign * v[i]
+    return out
+
+
+def test_structure_is_the_thesis_cycle_with_mirrored_sides(walk):
+    st, p = controller_from_file(walk)
+    assert st.kinds == ("time", "left", "time", "right")
+    assert st.stance == ("right", "right", "left", "left")
+    assert st.loop == 0 and st.encoding == "angles"
+    names = get_body_model("vondrak18").dof_names()[6:]
+    t = np.asarray(p.target, float)
+    # the non-sagittal DOFs of the spine, neck, clavicle are 0, so mirroring is exact
+    np.testing.assert_allclose(t[2], _mirror(names, t[0]), atol=1e-6)
+    np.testing.assert_allclose(t[3], _mirror(names, t[1]), atol=1e-6)
+    for k in ("alpha", "softness", "balance", "root_target"):
+        a = np.asarray(getattr(p, k))
+        np.testing.assert_array_equal(a[0], a[2], err_msg=k)
+        np.testing.assert_array_equal(a[1], a[3], err_msg=k)
+    d = np.asarray(p.duration)
+    assert d[0] == d[2] and 0.1 <= d[0] <= 0.6
+    # it starts moving forward (+x, the way the body faces)
+    assert np.asarray(p.qdot0)[0] > 0.3
+
+
+@pytest.fixture(scope="module")
+def short_walk(tmp_path_factory):
+    out = tmp_path_factory.mktemp("walk")
+    replay(WALK, out, seconds=5.0, preview=False, progress=False)
+    with np.load(out / "motion.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_short_replay_walks_forward_without_falling(short_walk):
+    m = short_walk
+    com = m["com"]
+    head = m["body_pos"][:, get_body_model("vondrak18").part_names.index("head")]
+    assert np.isfinite(com).all()
+    assert head[:, 2].min() > 0.6 * head[0, 2]  # the push test's fall criterion
+    assert com[-1, 0] - com[0, 0] >= 4.0  # >= 4 m in 5 s
+    assert abs(com[-1, 1] - com[0, 1]) < 0.5  # roughly straight
+    # it steps: the FSM goes through all four states, both feet take turns
+    assert set(np.unique(m["controller_state"])) == {0, 1, 2, 3}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("world", ("flat",) + ENVS)
+def test_walks_40_s_in_changed_worlds(world):
+    rob = _script("walk_robustness")
+    env = None if world == "flat" else ROOT / "configs" / "envs" / f"{world}.yaml"
+    row = rob.run_world(WALK, env, 40.0)
+    assert row["up"], row
+    assert row["distance_m"] > 10.0, row  # still walking, not standing
