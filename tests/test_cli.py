@@ -98,7 +98,7 @@ def test_simulate_fps_subsamples(tmp_path):
 @pytest.mark.parametrize("text, field", [
     ("body: vondrak13\ninitial: {q: [0, 0, 1]}\n", "initial.q"),
     ("body: vondrak13\nmass: -3\n", "mass"),
-    ("controller: {file: c.json}\n", "controller.file"),
+    ("controller: {type: bogus}\n", "controller.type"),
     ("body: vondrak13\nduration: 0.1\nbogus: 1\n", "bogus"),
     ("body: none\n", "objects"),
 ])
