@@ -42,6 +42,16 @@ def register(bench_sub, fmt) -> None:
             "physcap_jax/bench/render.py for the method."))
     add_render_arguments(br)
     br.set_defaults(handler=lambda args: run_render(args)[1])
+    bt = bench_sub.add_parser(
+        "track", formatter_class=fmt, help="tracking frames per second (thesis ch. 4)",
+        description=_paragraphs(
+            "Frames per second of physcap track's methods (physics-based particle filter, "
+            "PF, APF 5) at 160x90 on an in-memory synthetic capture, with the split between "
+            "motion model (control, simulation) and rendering + likelihood, compile time "
+            "apart and peak RSS. Rows track/<method>/<views>v, batch = particles. See "
+            "physcap_jax/bench/track.py for the method."))
+    add_track_arguments(bt)
+    bt.set_defaults(handler=lambda args: run_track(args)[1])
     bp = bench_sub.add_parser(
         "replay", formatter_class=fmt, help="controlled steps per second (the walk)",
         description=_paragraphs(
@@ -212,3 +222,57 @@ def run_replay(args) -> tuple[list[dict], str]:
     return rows, (f"bench replay: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; best "
                   f"{best['per_s']:.0f} controlled steps/s at batch {best['batch']} "
                   f"({best['ratio']:.2f}x the passive humanoid)")
+
+
+def add_track_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of `physcap bench track`."""
+    from physcap_jax.bench import track as btrack
+
+    parser.add_argument("--json", action="store_true",
+                        help="print the JSON list of rows on stdout; default: a table")
+    parser.add_argument("--methods", default=",".join(btrack.DEFAULT_METHODS),
+                        metavar="M1,M2", help="methods among physics, pf, apf (default: "
+                        "%(default)s)")
+    parser.add_argument("--particles", type=_batches_arg,
+                        default=list(btrack.DEFAULT_PARTICLES), metavar="P1,P2",
+                        help="particle counts (default: "
+                        f"{','.join(str(b) for b in btrack.DEFAULT_PARTICLES)})")
+    parser.add_argument("--views", type=_batches_arg, default=list(btrack.DEFAULT_VIEWS),
+                        metavar="V1,V2", help="camera counts (default: "
+                        f"{','.join(str(b) for b in btrack.DEFAULT_VIEWS)})")
+    parser.add_argument("--frames", type=_positive_int, default=3, metavar="N",
+                        help="timed frames per configuration (default: %(default)s)")
+    parser.add_argument("--prior", choices=("smooth", "constvel", "mocap"), default="smooth",
+                        help="prior of pf / apf (default: %(default)s)")
+    parser.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                        help="JAX CPU devices to split the particles over (default: one per "
+                             "core)")
+
+
+def track_table(rows: list[dict]) -> str:
+    """A readable table of the rows."""
+    head = ("name", "particles", "frames/s", "motion s", "render+lik s", "control s",
+            "sim s", "compile s", "RSS MB")
+    f = lambda r, k: "-" if r.get(k) is None else f"{r[k]:.3f}"  # noqa: E731
+    lines = [(r["name"], str(r["batch"]), f"{r['per_s']:.2f}", f(r, "motion_s"),
+              f(r, "render_likelihood_s"), f(r, "control_s"), f(r, "sim_s"),
+              f"{r['compile_s']:.0f}", f"{r['peak_rss_mb']:.0f}") for r in rows]
+    return text_table(head, lines)
+
+
+def run_track(args) -> tuple[list[dict], str]:
+    """Run `bench track` for parsed arguments; print the rows; return them and a summary."""
+    from physcap_jax.bench import track as btrack
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in ("physics", "pf", "apf")]
+    if bad or not methods:
+        raise ValueError(f"--methods: expected physics, pf or apf, got {args.methods!r}")
+    t0 = time.perf_counter()
+    rows = btrack.bench_track(methods, args.particles, args.views, frames=args.frames,
+                              prior=args.prior, progress=sys.stderr)
+    print(json.dumps(rows, indent=1) if args.json else track_table(rows))
+    best = max(rows, key=lambda r: r["per_s"])
+    return rows, (f"bench track: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; "
+                  f"fastest {best['per_s']:.2f} frames/s ({best['name']}, {best['batch']} "
+                  "particles)")

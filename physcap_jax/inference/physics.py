@@ -48,7 +48,7 @@ from physcap_jax.mocap.exemplars import ExemplarDB, predict
 from physcap_jax.sim.model import Model, State
 from physcap_jax.sim.step import rollout_batch
 
-__all__ = ["PhysicsModel", "PhysicsParticles", "initial_physics_particles",
+__all__ = ["PhysicsModel", "PhysicsParticles", "exemplar_velocities", "initial_physics_particles",
            "physics_propagate", "physics_record", "states_from_poses"]
 
 
@@ -120,16 +120,37 @@ def states_from_poses(pm: PhysicsModel, q, qdot, like: State | None = None) -> S
     return State(xpos, xquat, lin, ang, time, lam)
 
 
+def exemplar_velocities(db: ExemplarDB, key, q0, n: int, fps: float, k: int = 32):
+    """n initial velocities (n, ndof) for the pose q0 (ndof,), which carries none: the
+    velocities of the training exemplars nearest to q0 (eq. 4.5 distance with zero query
+    velocity), one drawn per particle with the kernel weights, from their successors'
+    displacements times fps, turned into q0's heading (root linear velocity, yaw rate
+    about z, joint angle rates)."""
+    from physcap_jax.mocap.exemplars import query
+
+    idx, _, wgt = query(db, q0[None], jnp.zeros_like(q0)[None], k)
+    pick = jax.random.categorical(key, jnp.log(wgt[0]), shape=(n,))
+    ex = idx[0][pick]
+    out, cur = db.out[ex], db.cur[ex]
+    c, s = jnp.cos(q0[3]), jnp.sin(q0[3])
+    d = out[:, 0:3]
+    lin = jnp.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
+    yaw = jnp.stack([jnp.zeros(n), jnp.zeros(n), out[:, 3]], -1)
+    joints = jnp.arctan2(jnp.sin(out[:, 4:] - cur), jnp.cos(out[:, 4:] - cur))[:, 2:]
+    return fps * jnp.concatenate([lin, yaw, joints], -1).astype(q0.dtype)
+
+
 def initial_physics_particles(pm: PhysicsModel, key, q0, n: int, qdot_std,
                               spread: float = 1.0) -> PhysicsParticles:
-    """n particles around the initial pose q0 (ndof,): q ~ N(q0, (spread sigma)^2),
-    qdot ~ N(0, (qdot_std / 2)^2) (the coupled likelihood of the first frames picks the
-    velocities; the initial pose carries none), policies active with p_active."""
-    k1, k2, k3 = jax.random.split(key, 3)
+    """n particles around the initial pose q0 (ndof,): q ~ N(q0, (spread sigma)^2);
+    velocities from the exemplars nearest to q0 (:func:`exemplar_velocities`) plus
+    N(0, (qdot_std / 4)^2) (the coupled likelihood of the first frames picks among them),
+    policies active with probability p_active."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
     nd = q0.shape[0]
     q = q0[None] + spread * pm.sigma[None] * jax.random.normal(k1, (n, nd), q0.dtype)
-    qdot = 0.5 * jnp.asarray(qdot_std, q0.dtype)[None] * jax.random.normal(k2, (n, nd),
-                                                                             q0.dtype)
+    qdot = exemplar_velocities(pm.db, k4, q0, n, pm.fps) + 0.25 * jnp.asarray(
+        qdot_std, q0.dtype)[None] * jax.random.normal(k2, (n, nd), q0.dtype)
     state = states_from_poses(pm, q, qdot)
     active = (jax.random.uniform(k3, (n,)) < pm.p_active).astype(q0.dtype)
     valid = valid_poses(pm.check, q)

@@ -36,6 +36,7 @@ from physcap_jax.inference.checks import validity_check
 from physcap_jax.inference.kinematic import (
     PRIORS,
     KinematicModel,
+    KinematicParticles,
     apf_frame,
     initial_kinematic_particles,
     kinematic_propagate,
@@ -56,6 +57,7 @@ from physcap_jax.inference.pf import (
 )
 from physcap_jax.inference.physics import (
     PhysicsModel,
+    exemplar_velocities,
     initial_physics_particles,
     physics_propagate,
     physics_record,
@@ -323,7 +325,7 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
     else:
         sigma, qdot_std = default_noise(ndof, fps)
     sigma = jnp.asarray(s.noise_scale * np.asarray(sigma), jnp.float32)
-    db = build_database(prior.clips, seed=s.seed) if s.uses_database else None
+    db = build_database(prior.clips, seed=s.seed) if prior is not None else None
     q0j = jnp.asarray(q0, jnp.float32)
     rast = Rasterizer(body)
     model, _ = build_model(body, None, dt=dt, options=SolverOptions(root_motor=s.root_magic))
@@ -366,8 +368,7 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
             return move(k_prop, take(parts, anc), t), anc
 
         tr = Tracker(s, body, np.asarray(q0), float(fps), steps, obs, km,
-                     lambda key: initial_kinematic_particles(km, key, q0j, P, s.init_spread),
-                     jax.jit(prop), jax.jit(ll_fn),
+                     _kin_init(km, q0j, P, s.init_spread, fps), jax.jit(prop), jax.jit(ll_fn),
                      lambda p: kinematic_record(p, float(fps)))
         return tr
 
@@ -380,9 +381,24 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
         return p, anc
 
     return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, km,
-                   lambda key: initial_kinematic_particles(km, key, q0j, P, s.init_spread),
-                   jax.jit(prop_apf), jax.jit(ll_fn),
+                   _kin_init(km, q0j, P, s.init_spread, fps), jax.jit(prop_apf),
+                   jax.jit(ll_fn),
                    lambda p: kinematic_record(p, float(fps)))
+
+
+def _kin_init(km: KinematicModel, q0, P: int, spread: float, fps: float):
+    """Initial kinematic particles; with training data their previous poses are set back
+    by the velocities of the exemplars nearest to q0 (as the physics tracker's initial
+    velocities, `inference.physics.exemplar_velocities`), else they start at rest."""
+    def init(key):
+        k1, k2 = jax.random.split(key)
+        parts = initial_kinematic_particles(km, k1, q0, P, spread)
+        if km.db is None:
+            return parts
+        qd = exemplar_velocities(km.db, k2, q0, P, fps)
+        return KinematicParticles(parts.q, parts.q - qd / fps, parts.valid)
+
+    return init
 
 
 def _expected_q(q, loglik):
