@@ -451,3 +451,34 @@ def test_object_lands_on_attachment():
     assert np.asarray(infos.pair_pushed)[:, hand].any()
     k = [i for i, pr in enumerate(model.topo.obj_pairs) if pr[1] == hand]
     assert len(k) == 2  # the hand's own box and the tray
+
+
+def test_scene_with_attachments_writes_the_body_models_frames(tmp_path):
+    """`physcap simulate` of a scene with a weight in the right hand and skis: motion.npz
+    holds the body model's own part frames (body_pos = each part's centre of mass, q and
+    joints consistent with them through the body model's kinematics), com includes the
+    loads, the feet stand on the skis."""
+    from physcap_jax.app.simulate import simulate_scene
+    from physcap_jax.io.motion import load_motion
+    from physcap_jax.io.scene import parse_scene
+
+    text = {"body": "vondrak18", "duration": 0.05,
+            "attachments": [dict(body="r_hand", shape="box", size=[0.12, 0.06, 0.2],
+                                 mass=13.0, offset=[0, 0, -0.15])]
+            + [dict(body=f"{s}_foot", shape="box", size=[1.6, 0.1, 0.02], mass=1.75,
+                    offset=[0, 0, -0.045]) for s in "lr"]}
+    scene = parse_scene(text, "skis.yaml")
+    simulate_scene(scene, tmp_path / "out", progress=False, preview=False)
+    m = load_motion(tmp_path / "out" / "motion.npz")
+    body = get_body_model("vondrak18")
+    kin = Kinematics(body)
+    pos, _ = jax.vmap(kin.forward)(jnp.asarray(m["q"], jnp.float32))
+    # (the forward kinematics ignore the joint gaps of the loaded arm: 0.25 mm)
+    np.testing.assert_allclose(np.asarray(pos), m["body_pos"], atol=1e-3)
+    hand = body.part_index("r_hand")
+    # standing on the skis: every part 2 cm above its rest height
+    np.testing.assert_allclose(m["body_pos"][0, :, 2] - np.array([p.com[2] for p in body.parts]),
+                               0.02, atol=2e-3)
+    assert m["body_pos"][0, hand, 1] == pytest.approx(body.parts[hand].com[1], abs=1e-4)
+    assert m["com"][0, 1] == pytest.approx(13.0 * body.parts[hand].com[1] / 91.5, abs=2e-3)
+    assert m["contact"][:, [body.part_index("l_foot"), body.part_index("r_foot")]].all()
