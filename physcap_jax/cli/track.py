@@ -71,7 +71,7 @@ def register(sub, fmt) -> None:
     t.add_argument("--noise-scale", type=_positive_float, default=1.0,
                    help="noise std in units of the training data's per-frame change "
                         "(default: %(default)s)")
-    t.add_argument("--likelihood-scale", type=_positive_float, default=20.0,
+    t.add_argument("--likelihood-scale", type=_positive_float, default=10.0,
                    help="likelihood sharpness: log p = -scale x energy (default: "
                         "%(default)s)")
     t.add_argument("--magic-root", action="store_true",

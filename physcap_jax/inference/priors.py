@@ -10,8 +10,8 @@ From them come
 
 - the exemplar database of the active policy / kinematic mocap prior (eq. 4.4-4.5,
   `mocap.exemplars.build_database`);
-- the noise scale: the per-DOF standard deviation of the frame-to-frame change of q in
-  the training data (the "maximum expected difference" the thesis sets Sigma
+- the noise scale: the per-DOF root-mean-square frame-to-frame change of q in the
+  training data (the "maximum expected difference" the thesis sets Sigma
   proportional to, 4.2.4.1), with floors of 5 mm and 0.01 rad; the yaw change is wrapped;
 - the velocity spread of the initial particles (per-DOF standard deviation of qdot).
 """
@@ -102,7 +102,7 @@ def prior_data(paths, body_name: str, fps: float) -> PriorData:
     d = np.concatenate([np.diff(q, axis=0) for q, _ in clips])
     d[:, 3] = _wrap(d[:, 3])
     d[:, 4:] = _wrap(d[:, 4:])
-    sigma = d.std(0)
+    sigma = np.sqrt(np.mean(d * d, 0))  # RMS: the expected size of a frame's change
     floor = np.full(sigma.shape, ANG_FLOOR)
     floor[:3] = POS_FLOOR
     sigma = np.maximum(sigma, floor)

@@ -114,7 +114,7 @@ class TrackSettings:
     layers: int = 5
     shrink: float = 0.5
     survival: float = 0.5
-    likelihood_scale: float = 20.0
+    likelihood_scale: float = 10.0
     weight_next: float = 1.0
     resampling: str = "systematic"
     root_magic: bool = False
