@@ -231,16 +231,19 @@ def test_sphere_resting_on_capsule():
 
 BALL = FreeObject("sphere", (0.11,), 5.0, friction=0.5)
 BOX = FreeObject("box", (0.2, 0.2, 0.2), 1.0, friction=0.5)
+TRAY = Attachment("r_hand", "box", (0.3, 0.3, 0.02), mass=0.5, offset=(0.0, 0.0, -0.1))
 N_HUMANOID = 48
 
 
 @pytest.fixture(scope="module")
 def humanoid():
-    """vondrak18 standing with hold motors, a 5 kg ball and a 1 kg box (parked far away
-    unless a test places them); one compiled rollout for every placement and control."""
+    """vondrak18 standing with hold motors, a tray (a thin box) attached under the right
+    hand, a 5 kg ball and a 1 kg box (parked far away unless a test places them); one
+    compiled rollout for every placement, control and traced parameter (friction,
+    gravity)."""
     objs = (replace(BALL, pos=(-3.0, 0.0, 0.11)), replace(BOX, pos=(3.0, 0.0, 0.1)))
     body = get_body_model("vondrak18")
-    model, info = build_model(body, None, objs, options=ON)
+    model, info = build_model(body, None, objs, options=ON, attachments=[TRAY])
     world = start_world(model, info)
     run = jit(lambda m, s, c: rollout(m, s, c, N_HUMANOID))
     return world, run
@@ -429,28 +432,25 @@ def test_skis_support_the_body():
                                            body.part_index("l_foot")]].all()
 
 
-def test_object_lands_on_attachment():
-    """A sphere flies up into a tray (a thin box attached under the right hand) of a
-    passive body without gravity or ground: the body gains the momentum the sphere lost,
-    through the hand."""
-    body = get_body_model("vondrak18")
-    tray = Attachment("r_hand", "box", (0.3, 0.3, 0.02), mass=0.5, offset=(0.0, 0.0, -0.1))
-    ball = FreeObject("sphere", (0.05,), 0.5, pos=(0.0, -0.3, 0.3), vel=(0.0, 0.0, 2.0),
-                      friction=0.0)
-    model, info = build_model(body, Environment(ground=None), (ball,), gravity=(0, 0, 0),
-                              options=ON, attachments=[tray])
-    world = start_world(model, info, hold=False)
-    final, traj, infos = _run(model, world.state, world.ctrl, 30)
-    m = np.asarray(model.body_mass)
+def test_object_lands_on_attachment(humanoid):
+    """The 5 kg ball flies up into the tray under the right hand of the passive body
+    without gravity (the ground cannot pull it back): the body gains the vertical momentum
+    the ball lost, through the hand, which now has two geoms paired with each object."""
+    world, run = humanoid
+    model = replace(world.model, gravity=jnp.zeros(3))
     nb = model.topo.nchar
+    hand = world.info.body.part_index("r_hand")
+    s0 = _place(world.state, nb, (0.0, -0.3, 0.3), (0.0, 0.0, 2.0))
+    final, (traj, infos) = run(model, s0, passive_control(model))
+    m = np.asarray(model.body_mass)
     p = lambda s: np.einsum("b,bi->i", m[:nb], np.asarray(s.vel[:nb], np.float64))
     ball_loss = m[nb] * (2.0 - float(final.vel[nb, 2]))
-    assert ball_loss > 0.3
-    assert p(final)[2] - p(world.state)[2] == pytest.approx(ball_loss, abs=1e-3)
-    hand = body.part_index("r_hand")
-    assert np.asarray(infos.pair_pushed)[:, hand].any()
-    k = [i for i, pr in enumerate(model.topo.obj_pairs) if pr[1] == hand]
-    assert len(k) == 2  # the hand's own box and the tray
+    assert ball_loss > 3.0
+    assert p(final)[2] - p(s0)[2] == pytest.approx(ball_loss, abs=2e-3)
+    pushed = np.asarray(infos.pair_pushed)
+    assert pushed[:, hand].any() and not pushed[:, :nb].any(0)[np.arange(nb) != hand].any()
+    k = [i for i, pr in enumerate(model.topo.obj_pairs) if pr[1] == hand and pr[0] == nb]
+    assert len(k) == 2  # the ball against the hand's own box and against the tray
 
 
 def test_scene_with_attachments_writes_the_body_models_frames(tmp_path):
