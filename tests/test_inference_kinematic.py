@@ -76,3 +76,40 @@ def test_anneal_beta_hits_the_survival_rate():
     assert float(ess(beta * ll)) == np.float32(250.0) or abs(float(ess(beta * ll)) - 250) < 2
     # a flat likelihood keeps every particle at beta = 1
     assert float(anneal_beta(jnp.zeros(100), 0.5)) == 1.0
+
+
+def test_apf_layers_concentrate_on_the_peak():
+    """With a Gaussian likelihood around a target pose, 5 annealing layers bring the
+    particles closer to it than one layer (the plain PF step); ancestors index the
+    previous frame's particles."""
+    from physcap_jax.inference.checks import validity_check
+    from physcap_jax.inference.kinematic import apf_frame
+    from physcap_jax.sim.setup import standing_world
+
+    w = standing_world("vondrak18")
+    check = validity_check(w.model, w.info.body, self_collision=False)
+    q0 = np.asarray(w.q, np.float32)
+    target = q0.copy()
+    target[6:] += 0.08
+    sig = np.full(len(q0), 0.05, np.float32)
+    sig[:6] = 0.0
+    km = KinematicModel("smooth", jnp.asarray(sig), check, 30.0)
+    P = 400
+    parts = KinematicParticles(jnp.tile(q0, (P, 1)), jnp.tile(q0, (P, 1)),
+                               jnp.ones(P, bool))
+
+    def ll(p, t):
+        return -0.5 * jnp.sum((p.q - target) ** 2, -1) / 0.03 ** 2
+
+    dist = {1: 0.0, 5: 0.0}
+    for seed in range(3):
+        for layers in (1, 5):
+            new, lik, anc = apf_frame(km, jax.random.PRNGKey(seed), parts, jnp.zeros(P), 0,
+                                      ll, layers=layers)
+            anc = np.asarray(anc)
+            assert anc.shape == (P,) and anc.min() >= 0 and anc.max() < P
+            w_ = np.exp(np.asarray(lik) - np.asarray(lik).max())
+            mean = (w_[:, None] * np.asarray(new.q)).sum(0) / w_.sum()
+            dist[layers] += np.linalg.norm(mean[6:] - target[6:]) / 3
+    # 37 DOFs, 400 particles: the layers' gain is modest but systematic
+    assert dist[5] < 0.95 * dist[1]

@@ -147,14 +147,19 @@ def apf_frame(km: KinematicModel, key, parts: KinematicParticles, logw, t, log_l
     """One frame of the annealed particle filter (module docstring).
 
     Returns (particles, log-likelihoods (P,), composed ancestors (P,))."""
-    keys = jax.random.split(key, 2 * layers + 2)
-    anc = resample(keys[0], logw, resampling)
-    parts = kinematic_propagate(km, keys[1], take(parts, anc), t)
+    k0, k1, k_layers = jax.random.split(key, 3)
+    anc = resample(k0, logw, resampling)
+    parts = kinematic_propagate(km, k1, take(parts, anc), t)
     ll = log_likelihood(parts, t)
-    for m in range(1, layers):
+
+    def layer(m, carry):  # one annealing layer (compiled once, looped layers - 1 times)
+        parts, ll, anc = carry
+        ka, kb = jax.random.split(jax.random.fold_in(k_layers, m))
         beta = anneal_beta(ll, survival)
-        a = resample(keys[2 * m], beta * ll, resampling)
-        anc = anc[a]
-        parts = _diffuse(km, keys[2 * m + 1], take(parts, a), shrink ** m)
-        ll = log_likelihood(parts, t)
+        a = resample(ka, beta * ll, resampling)
+        parts = _diffuse(km, kb, take(parts, a), jnp.asarray(shrink, ll.dtype) ** m)
+        return parts, log_likelihood(parts, t), anc[a]
+
+    if layers > 1:
+        parts, ll, anc = jax.lax.fori_loop(1, layers, layer, (parts, ll, anc))
     return parts, ll, anc
