@@ -74,6 +74,9 @@ def register(sub, fmt) -> None:
     t.add_argument("--likelihood-scale", type=_positive_float, default=10.0,
                    help="likelihood sharpness: log p = -scale x energy (default: "
                         "%(default)s)")
+    t.add_argument("--knn-delta", action="store_true",
+                   help="exemplar regression of pose changes added to the particle's pose "
+                        "(an extension; default: eq. 4.4, the exemplars' next poses)")
     t.add_argument("--magic-root", action="store_true",
                    help="the thesis' magic root torques (default: off; recorded)")
     t.add_argument("--image-width", type=_positive_int, default=160,
@@ -99,7 +102,7 @@ def _track(args) -> str:
                       image_width=args.image_width, video=not args.no_video,
                       progress=not args.no_progress, rho=args.rho, p_active=args.p_active,
                       noise_scale=args.noise_scale, likelihood_scale=args.likelihood_scale,
-                      root_magic=args.magic_root)
+                      root_magic=args.magic_root, knn_delta=args.knn_delta)
     what = r["method"] + (f" ({r['noise']})" if r["method"] == "physics" else
                           f" ({args.prior} prior)")
     tm = r["timing"]

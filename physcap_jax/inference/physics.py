@@ -86,6 +86,9 @@ class PhysicsModel:
         p_active, p_active_impact: p(v' = A | e = 0), p(v' = A | e = 1).
         impact_speed: impact threshold (m/s).
         k: neighbours of the kernel regression.
+        delta: regress the exemplars' pose changes and add them to the particle's own
+            pose (`mocap.exemplars.predict(delta=True)`, an extension) instead of eq. 4.4's
+            weighted mean of their next poses.
     """
 
     model: Model
@@ -103,6 +106,7 @@ class PhysicsModel:
     p_active_impact: float = 0.0
     impact_speed: float = 1.0
     k: int = 8
+    delta: bool = False
 
 
 def states_from_poses(pm: PhysicsModel, q, qdot, like: State | None = None) -> State:
@@ -168,7 +172,7 @@ def physics_propagate(pm: PhysicsModel, key, parts: PhysicsParticles, t) -> Phys
     sd = pm.sigma.astype(dtype)
     sd_d = sd * (jnp.sqrt(pm.rho) if pm.hybrid else 1.0)
     # line 4: desired pose from the kernel regression (eq. 4.4); line 5: its noise
-    q_pred = predict(pm.db, parts.q, parts.qdot, pm.k)
+    q_pred = predict(pm.db, parts.q, parts.qdot, pm.k, delta=pm.delta)
     q_d = q_pred + sd_d[None] * jax.random.normal(k_d, (P, nd), dtype)
     params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (P,) + x.shape), pm.params)
     cmd = TrackingCommand(q_d, parts.active, params)

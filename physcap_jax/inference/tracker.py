@@ -90,6 +90,8 @@ class TrackSettings:
         init_spread: initial particle spread in units of Sigma.
         p_active, p_active_impact, impact_speed: policy switching (4.2.2.1).
         k: neighbours of the kernel regression (eq. 4.4).
+        knn_delta: regress pose changes instead of next poses (an extension; see
+            `mocap.exemplars.predict`).
         layers, shrink, survival: APF layers (5), noise shrink per layer, survival rate.
         likelihood_scale: sharpness of the likelihood (energies times this).
         weight_next: exponent of the second factor of eq. (4.15).
@@ -111,6 +113,7 @@ class TrackSettings:
     p_active_impact: float = 0.0
     impact_speed: float = 1.0
     k: int = 8
+    knn_delta: bool = False
     layers: int = 5
     shrink: float = 0.5
     survival: float = 0.5
@@ -340,7 +343,7 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
                           float(fps), hybrid=s.noise == "hybrid", rho=s.rho,
                           velocity_noise=s.velocity_noise, p_active=s.p_active,
                           p_active_impact=s.p_active_impact, impact_speed=s.impact_speed,
-                          k=s.k)
+                          k=s.k, delta=s.knn_delta)
 
         move = _shard(functools.partial(physics_propagate, pm), devs, keyed=True)
 
@@ -357,7 +360,7 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
         return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, pm,
                        lambda key: init(key), sim_jit(prop), loglik, physics_record)
 
-    km = KinematicModel(s.prior, sigma, check, float(fps), db, s.k)
+    km = KinematicModel(s.prior, sigma, check, float(fps), db, s.k, s.knn_delta)
     ll_fn = _shard(_loglik_fn(rast, obs, s, fps, kinematic=True), devs, keyed=False)
     if s.method == "pf":
         move = _shard(functools.partial(kinematic_propagate, km), devs, keyed=True)
