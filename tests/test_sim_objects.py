@@ -339,6 +339,12 @@ def test_attach_merges_mass_com_inertia():
     for (bi, o0), (_, o1) in zip(body.markers, merged.markers):
         shift = off[bi]
         np.testing.assert_allclose(np.asarray(o1) - shift, o0, atol=1e-12)
+    # a push given at the hand's own centre of mass acts there, off the merged one
+    from physcap_jax.io.scene import Push
+
+    model, _ = build_model(body, pushes=[Push("r_hand", (0, 1, 0), 0.0, 1.0)],
+                           attachments=[att])
+    np.testing.assert_allclose(np.asarray(model.push_point[0]), -com, atol=1e-7)
     for bad, field in ((replace(att, body="tail"), "body"), (replace(att, body="pelvis"), "body"),
                        (replace(att, mass=0.0), "mass"), (replace(att, size=(0.1, 0.1)), "size"),
                        (replace(att, shape="cone"), "shape")):

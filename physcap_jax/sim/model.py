@@ -100,7 +100,8 @@ class Topology:
     # object contacts (`SolverOptions.object_contacts`): per pair of geoms of two dynamic
     # bodies (body X, body Y, kind, contact slots); kind "ss" sphere/capsule against
     # sphere/capsule, "sb" sphere/capsule (X) against a box (Y), "bb" box against box (its
-    # `slots` deepest corners); 3 rows per slot after the self-collision rows
+    # `slots` deepest corner and edge points, sim.rows.object_contacts); 3 rows per slot
+    # after the self-collision rows
     obj_pairs: tuple = ()
 
     @property
@@ -354,8 +355,8 @@ class SolverOptions:
     # pair is a block of its own that shares the object, so an object adds about one solver
     # colour per character geom (docs/design.md, "Contacts between dynamic bodies")
     object_contacts: bool = False
-    # static; corners that get contact rows in a box-box pair of an object and a part (its
-    # deepest of 16; two objects' box pairs get box_contacts): each slot lengthens the
+    # static; contact slots of a box-box pair of an object and a part (its deepest corner
+    # and edge points; two objects' box pairs get box_contacts): each slot lengthens the
     # object's chain of rows in every sweep
     object_box_contacts: int = 1
 
@@ -771,10 +772,10 @@ def _object_pairs(bodies: _Bodies, surfaces, joints, box_contacts,
     """Geom pairs of the object contacts: every free object's geom against every geom of
     the character (attachments included) and against every other object's geom, except
     bodies joined by an extra joint. Sphere/capsule pairs and sphere/capsule-box pairs get
-    one contact slot, box-box pairs the deepest of their 16 corners (8 of each box against
-    the other): `box_contacts` of them between two objects, `part_box_contacts` between an
-    object and a part; friction is the smaller of the two surfaces' values, restitution
-    the larger."""
+    one contact slot, box-box pairs the deepest of their 40 candidates (the corners and
+    edge points of each box against the other, `sim.rows.object_contacts`): `box_contacts`
+    of them between two objects, `part_box_contacts` between an object and a part;
+    friction is the smaller of the two surfaces' values, restitution the larger."""
     nchar, nbody = bodies.nchar, bodies.nbody
     jointed = {frozenset((js.child, js.parent)) for js in joints}
     fric, rest = surfaces
@@ -1105,6 +1106,7 @@ def build_model(
         root_motor=bool(options.root_motor), obj_pairs=tuple(obj.pairs))
     nj, npair, npush, ncand = len(jnt.child), len(pairs), len(pushes), len(cand.body)
     nop = len(obj.pairs)
+    onehot = _push_onehot(body, pushes, nbody)
     arr = functools.partial(_array, dtype=dtype)
     model = Model(
         topo=topo,
@@ -1121,10 +1123,11 @@ def build_model(
         cp_friction=arr(cand.friction), cp_restitution=arr(cand.restitution),
         cp_slide=tuple(cand.slide), cp_seg=arr(cand.seg, shape=(len(cand.slide), 2, 3)),
         **_environment_arrays(planes, boxes, dtype),
-        push_onehot=arr(_push_onehot(body, pushes, nbody), shape=(npush, nbody)),
+        push_onehot=arr(onehot, shape=(npush, nbody)),
         push_force=arr([p.force for p in pushes], shape=(npush, 3)),
-        push_point=arr([getattr(p, "point", (0.0, 0.0, 0.0)) for p in pushes],
-                       shape=(npush, 3)),
+        # a push point is given from the part's own centre of mass (moved by attachments)
+        push_point=arr(np.reshape([getattr(p, "point", (0.0, 0.0, 0.0)) for p in pushes],
+                                  (npush, 3)) + onehot @ com_offset, shape=(npush, 3)),
         push_start=arr([p.start for p in pushes]),
         push_duration=arr([p.duration for p in pushes]),
         **_option_arrays(options, dtype),
