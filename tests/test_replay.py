@@ -55,7 +55,7 @@ def test_replay_is_bit_identical_and_matches_simulate(stand_file, tmp_path):
     a = replay(stand_file, tmp_path / "a", seconds=SECONDS, preview=False, progress=False)
     b = replay(stand_file, tmp_path / "b", seconds=SECONDS, preview=False, progress=False)
     ma, mb = _motion(tmp_path / "a"), _motion(tmp_path / "b")
-    assert a["incomplete"] is None and a["frames"] == 31
+    assert a["incomplete"] is None and a["frames"] == 31 and b["frames"] == 31
     for k in ma:
         np.testing.assert_array_equal(ma[k], mb[k], err_msg=k)
     assert set(ma) >= {"controller_state", "stance", "root_torque", "contact", "com", "grf",
