@@ -205,6 +205,10 @@ def track_capture(capture, out, *, method: str = "physics", prior: str = "mocap"
     s = TrackSettings(method=method, prior=prior, noise=noise, particles=int(particles),
                       seed=int(seed), **settings)
     s.check()
+    if s.uses_database and not prior_data:
+        raise ValueError(f"--prior-data: the {s.method} method"
+                         + (" with the mocap prior" if s.method != "physics" else "")
+                         + " needs training clips (motion.npz of vondrak18, or .bvh/.amc)")
     # ---- everything read and checked before anything is written
     from physcap_jax.io.capture import load_capture
 
