@@ -184,6 +184,32 @@ def test_sphere_hits_free_box_closed_form(e):
     np.testing.assert_allclose(np.asarray(ffinal.vel[:, 0]), [v, 0.0], atol=1e-6)
 
 
+def test_impact_gradient_and_batch():
+    """d (box velocity after the impact) / d (sphere mass) = (1 + e) v m2 / (m1 + m2)^2
+    through the object contact rows (e = 1); a batch of worlds (batch-last solver) gives
+    the single world's result."""
+    m1, m2, v = 1.0, 3.0, 2.0
+    objs = (FreeObject("sphere", (0.1,), m1, pos=(0, 0, 0.5), vel=(v, 0, 0), friction=0.0,
+                       restitution=1.0),
+            FreeObject("box", (0.2, 0.2, 0.2), m2, pos=(0.5, 0, 0.5), friction=0.0))
+    model, info = build_model(None, Environment(ground=None), objs, gravity=(0, 0, 0),
+                              options=ON)
+    s0, ctrl = initial_state(model, info), passive_control(model)
+
+    def box_speed(mass1):
+        mm = replace(model, body_mass=model.body_mass.at[0].set(mass1))
+        return rollout(mm, s0, ctrl, 40)[0].vel[1, 0]
+
+    g = float(jax.jit(jax.grad(box_speed))(jnp.float32(m1)))
+    assert g == pytest.approx(2 * v * m2 / (m1 + m2) ** 2, rel=2e-3)
+    from physcap_jax.sim.step import rollout_batch
+
+    states = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), s0)
+    final, _ = jax.jit(lambda s: rollout_batch(model, s, ctrl, 40, devices=None))(states)
+    one = rollout(model, s0, ctrl, 40)[0]
+    np.testing.assert_allclose(np.asarray(final.vel[1]), np.asarray(one.vel), atol=1e-5)
+
+
 @pytest.mark.parametrize("top", [((0.2, 0.2, 0.2), 2.0), ((0.4, 0.4, 0.2), 5.0),
                                  ((0.7, 0.25, 0.08), 3.0)],
                          ids=["small", "same_size", "plank_across"])
