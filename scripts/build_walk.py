@@ -41,25 +41,41 @@ OUT = ROOT / "configs" / "controllers" / "walk.json"
 DT = 1.0 / 120.0
 NAMES = ("right_stance_early", "right_stance_late", "left_stance_early", "left_stance_late")
 
-# The tuned parameter vector (angles in rad, vondrak18 conventions: hip_y < 0 flexes the
-# thigh forward, knee > 0 bends, ankle_y > 0 points the toes down).
+# The tuned parameter vector, found by --search (flat ground first, then --worlds with all
+# six worlds of scripts/walk_robustness.py). Angles in rad, vondrak18 conventions: hip_y < 0
+# flexes the thigh forward, knee > 0 bends, ankle_y > 0 points the toes down.
 THETA = {
-    "phi_early": 0.30,  # s in each early state
-    "swh0": -0.60, "swk0": 1.00, "swa0": -0.20,  # early swing hip, knee, ankle
-    "swh1": -0.35, "swk1": 0.10, "swa1": 0.00,  # late swing
-    "sth0": 0.10, "stk0": 0.05, "sta0": 0.00,  # early stance hip, knee, ankle
-    "sth1": 0.35, "stk1": 0.05, "sta1": 0.10,  # late stance
-    "hipx": 0.0,  # both hips' abduction (mirrored; > 0 moves the right leg outwards)
-    "pitch": 0.05,  # root pitch target (forward lean), every state
-    "spine": 0.0,  # spine_y (forward bend)
-    "arm": 0.25,  # shoulder swing amplitude (opposite to the legs)
-    "elbow": -0.3,  # elbow flexion
-    "b1_0": 0.0, "b2_0": 0.25, "b3_0": 0.5,  # early balance vartheta
-    "b1_1": 0.0, "b2_1": 0.25, "b3_1": 0.5,  # late balance vartheta
-    "a_root": 0.2, "a_hip": 0.2, "a_knee": 0.3, "a_ankle": 0.3,  # alphas
-    "s_hip": -4.0,  # log10 softness of the hip group
-    "s_root": 0.0,  # log10 softness of the root rows
-    "vx0": 1.0,  # initial forward velocity (m/s)
+    "phi_early": 0.181,  # s in each early state
+    "swh0": -0.9374,  # early swing hip, knee, ankle
+    "swk0": 1.0627,
+    "swa0": -0.5604,
+    "swh1": -0.3921,  # late swing
+    "swk1": 0.1935,
+    "swa1": 0.131,
+    "sth0": -0.0243,  # early stance hip, knee, ankle
+    "stk0": 0.0481,
+    "sta0": 0.0206,
+    "sth1": 0.0293,  # late stance
+    "stk1": -0.2087,
+    "sta1": -0.0423,
+    "hipx": 0.0806,  # hip abduction (mirrored; > 0 moves the legs outwards)
+    "pitch": 0.2069,  # root pitch target (> 0 leans forward), every state
+    "spine": 0.0929,  # spine_y
+    "arm": 0.1278,  # shoulder swing (the swing side's arm goes back)
+    "elbow": -0.5606,  # elbow flexion
+    "b1_0": 0.1475,  # early balance vartheta (COM-COP, velocity, slerp weight)
+    "b2_0": 0.417,
+    "b3_0": 0.3397,
+    "b1_1": 0.091,  # late balance vartheta
+    "b2_1": 0.2709,
+    "b3_1": 0.4092,
+    "a_root": 0.148,  # alphas of the root rows and leg groups
+    "a_hip": 0.1261,
+    "a_knee": 0.2201,
+    "a_ankle": 0.1324,
+    "s_hip": -1.6179,  # log10 softness of the hip group
+    "s_root": -2.3146,  # log10 softness of the root rows
+    "vx0": 0.9354,  # initial forward velocity (m/s)
 }
 KEYS = tuple(THETA)
 
@@ -253,7 +269,8 @@ def score(res, seconds: float, target_speed: float = 1.0) -> np.ndarray:
     drift = np.abs(path[:, -1, 1] - path[:, 0, 1])
     alive = np.isinf(res["t_fall"])
     s = -10.0 * t_fall / seconds - 3.0 * np.clip(x_end / (seconds * target_speed), -1, 1)
-    return s + np.where(alive, 2.0 * np.abs(speed - target_speed) + drift / seconds, 0.0)
+    s = s + np.minimum(drift / (0.1 * seconds), 3.0)  # 1 per 0.1 m/s of lateral drift
+    return s + np.where(alive, 2.0 * np.abs(speed - target_speed), 0.0)
 
 
 def world_file(name: str):
@@ -300,10 +317,10 @@ def search(rounds: int, popsize: int, seconds: float, sigma: float, seed: int,
         if worlds:
             scores = []
             for w in worlds:
-                r = simulate_batch(thetas, seconds, world_file(w), chunk_s=0.25)
-                scores.append(score(r, seconds))
+                rw = simulate_batch(thetas, seconds, world_file(w), chunk_s=0.25)
+                scores.append(score(rw, seconds))
                 if w == worlds[0]:
-                    res = r
+                    res = rw
             scores = np.stack(scores)
             sc = scores.mean(0) + 0.5 * scores.max(0)
         else:

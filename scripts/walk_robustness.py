@@ -164,8 +164,12 @@ def main(argv=None):
         from physcap_jax.app.pushtest import push_test
         from physcap_jax.io.controller import load_controller
 
-        push = push_test(load_controller(a.controller), log=lambda m: print(m, flush=True))
-        print(json.dumps({k: v for k, v in push.items() if k != "history"}), flush=True)
+        try:
+            push = push_test(load_controller(a.controller),
+                             log=lambda m: print(m, flush=True))
+            print(json.dumps({k: v for k, v in push.items() if k != "history"}), flush=True)
+        except ValueError as e:  # it falls without any push: nothing to test
+            print(f"push test: {e}", flush=True)
     print()
     print(table(rows, push))
     if a.json:
