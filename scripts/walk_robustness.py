@@ -60,7 +60,8 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
     model, info = controller_world(cf)
     structure, params = controller_from_file(cf, info)
     s = initial_world_state(model, info, params)
-    ps = initial_policy_state(structure, model, s, record=1)
+    nsteps = int(round(seconds / float(model.dt)))
+    ps = initial_policy_state(structure, model, s, record=nsteps)  # FSM state per step
     inf = zero_info(model)
     facing = facing_direction(info, np.asarray(cf.q0))
     side = np.cross([0.0, 0.0, 1.0], facing)
@@ -70,9 +71,9 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
 
     @jit
     def run(s, ps, inf, t0):
-        final, flags, ps, last = rollout(model, s, None, n, policy=policy, params=params,
-                                         policy_state=ps, info=inf, t0=t0)
-        return final, flags, ps, last
+        final, _, ps, last = rollout(model, s, None, n, policy=policy, params=params,
+                                     policy_state=ps, info=inf, t0=t0)
+        return final, ps, last
 
     names = info.body.part_names
     head = names.index("head")
@@ -85,24 +86,20 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
     # the fall thresholds count from the ground the walk ends on (the step-down world's
     # lower ground is 0.1 m below the start)
     drop = STEP_DROP.get(Path(env).stem, 0.0) if env is not None else 0.0
-    nsteps = int(round(seconds / dt))
-    done, steps, prev = 0, 0, int(ps.index)
+    done = 0
     t_fall = None
     c1 = None
     path = []
     t_wall = time.perf_counter()
     while done < nsteps:
-        s, flags, ps, inf = run(s, ps, inf, jnp.asarray(done, jnp.int32))
+        s, ps, inf = run(s, ps, inf, jnp.asarray(done, jnp.int32))
         done += n
         x = np.asarray(s.xpos)
-        idx = int(ps.index)
-        steps += int(idx != prev and idx % 2 == 0)
-        prev = idx
         c = com(x)
         path.append(c)
         if abs(done * dt - 1.0) < 0.5 * n * dt:
             c1 = c
-        fell = (not np.isfinite(x).all() or bool(np.asarray(flags).any())
+        fell = (not np.isfinite(x).all()
                 or x[head, 2] < FALL_FRACTION * h_head0 - drop
                 or x[0, 2] < FALL_FRACTION * h_pel0 - drop)
         if fell:
@@ -110,6 +107,9 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
             break
     jax.block_until_ready(s.xpos)
     wall = time.perf_counter() - t_wall
+    trace = np.asarray(ps.trace_index)[:done]
+    # a step: entering an early state (0 or 2) from another state
+    steps = int(np.sum((trace[1:] != trace[:-1]) & (trace[1:] % 2 == 0)))
     c_end = path[-1]
     dist = float((c_end - c0) @ facing)
     t_end = done * dt
