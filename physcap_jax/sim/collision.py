@@ -34,6 +34,8 @@ from physcap_jax.math.rotations import safe_norm, safe_normalize
 __all__ = [
     "BOX_EDGES",
     "BOX_SIGNS",
+    "SEARCH_LEVELS",
+    "SEARCH_POINTS",
     "SLIDE_ITERS",
     "SLIDE_TIE",
     "Contacts",
@@ -252,14 +254,46 @@ def point_box_distance(pts, center, rot, half):
     return d[0], n[0]
 
 
-def segment_box_points(a, b, center, rot, half, iters=SLIDE_ITERS):
+# the search of `segment_box_points`: levels of a grid of SEARCH_POINTS intervals, each
+# level's grid spanning two intervals of the last around its best point
+SEARCH_LEVELS = 5
+SEARCH_POINTS = 8
+
+
+def segment_box_points(a, b, center, rot, half):
     """Point of segment [a, b] (m, 3) of least signed distance to box i (centre (m, 3),
-    rotation (m, 3, 3), half extents (m, 3)), segment i against box i: `segment_box_closest`
-    pairwise (its golden-section search; a zero-length segment gives its point).
-    Returns (m, 3)."""
-    one = lambda a_, b_, c_, r_, h_: segment_box_closest(
-        a_[None], b_[None], c_[None], r_[None], h_[None], iters)[0, 0]
-    return jax.vmap(one)(a, b, center, rot, half)
+    rotation box -> world (m, 3, 3), half extents (m, 3)), segment i against box i.
+
+    The signed distance of a convex set is convex along the segment, so a grid search
+    that narrows to the two grid intervals around its best point keeps the minimum in its
+    bracket: SEARCH_LEVELS levels of SEARCH_POINTS intervals leave a final spacing of
+    8^-1 4^-4 = 1/2048 of the segment (the distance is within half that times the segment
+    length of its minimum; exact where the distance is flat or smooth at the minimum). All
+    grids are evaluated at once per level, without a loop: unlike the golden-section loop
+    of `segment_box_closest` (used against static boxes) it adds next to nothing to the
+    compile time of a batched rollout. The tie-break of `segment_box_closest` picks the
+    point nearest the middle where the distance is flat; a zero-length segment gives its
+    point. The parameter carries no gradient (envelope theorem, as there). Returns (m, 3)."""
+    sa, sb, c, r, h = (jax.lax.stop_gradient(x) for x in (a, b, center, rot, half))
+    la = jnp.einsum("mji,mj->mi", r, sa - c)  # segment start in the box frame
+    ld = jnp.einsum("mji,mj->mi", r, sb - sa)
+    grid = jnp.arange(SEARCH_POINTS + 1, dtype=a.dtype) / SEARCH_POINTS
+
+    def f(t):  # (m, k) -> signed distance plus tie-break
+        q = jnp.abs(la[:, None, :] + t[..., None] * ld[:, None, :]) - h[:, None, :]
+        out = jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2, -1))
+        inner = jnp.minimum(jnp.max(q, -1), 0.0)
+        return out + inner + SLIDE_TIE * (t - 0.5) ** 2
+
+    lo = jnp.zeros(a.shape[:1], a.dtype)
+    width = jnp.ones_like(lo)
+    for _ in range(SEARCH_LEVELS):
+        ts = lo[:, None] + width[:, None] * grid
+        t = jnp.take_along_axis(ts, jnp.argmin(f(ts), -1)[:, None], 1)[:, 0]
+        step = width / SEARCH_POINTS
+        lo = jnp.clip(t - step, 0.0, 1.0)
+        width = jnp.clip(t + step, 0.0, 1.0) - lo
+    return a + t[:, None] * (b - a)
 
 
 # the 12 edges of a box as sign patterns of their two ends (12, 2, 3): 4 along each axis
