@@ -10,9 +10,16 @@ because with both feet planted it can only tilt one leg against the other: measu
 lowers the push the preset survives from the front from 65 N to 55 N (vartheta = (0.3,
 0.1, 0.05)), and both upper legs moved together fall at 55 N.
 
-Measured limits (`scripts`-free: see the control tests and the final report): pushes of
-0.4 s at the thorax's centre of mass, 1 s after the start, survived when the head is above
-1.4 m after 4 s.
+Measured limits of `stand()` on vondrak18 (1.75 m, 75 kg), bisection to 5 N: a 0.4 s push
+at the thorax's centre of mass 1 s after the start is survived (head above 1.4 m at 4 s)
+up to 65 N from the front, 65 N from the rear, 160 N from the left and 160 N from the
+right (`tests/test_control_presets.py` checks 60 / 150 N and that twice those fell).
+Front and rear are bounded by the feet: the centre of pressure can move at most about
+0.14 m from the centre of mass (heel to toe tip is 0.275 m), and a push F at the thorax
+(1.28 m) balances the ankle torque only for F < 0.14 m g / 1.28 m = 80 N; for 0.4 s
+the capture point of the linear inverted pendulum stays on the foot up to about 110 N.
+A 150 N push from the front or rear needs a step, which a one-state standing controller
+does not take.
 """
 
 from __future__ import annotations
