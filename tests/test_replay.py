@@ -161,3 +161,27 @@ def test_bad_input(stand_file, tmp_path, capsys, argv, msg):
     err = capsys.readouterr().err.strip()
     assert msg in err and "\n" not in err, err
     assert not out.exists()
+
+
+BUNDLED = __import__("pathlib").Path(__file__).resolve().parents[1] / "configs" / "controllers"
+
+
+def test_bundled_stand_is_the_preset():
+    """configs/controllers/stand.json is what scripts/build_stand.py writes from
+    control.presets.stand (regenerating it changes nothing)."""
+    from physcap_jax.control.presets import stand
+
+    st, p = stand("vondrak18")
+    cf = load_controller(BUNDLED / "stand.json")
+    assert controller_file(st, p, WorldSpec(), names=["stand"], source=cf.source) == cf
+
+
+@pytest.mark.slow
+def test_bundled_stand_stands_and_takes_pushes(tmp_path):
+    """stand.json stands 10 s and takes 0.4 s torso pushes of 60 N from the front and
+    150 N from the left (control/presets.py has the measured limits)."""
+    r = replay(BUNDLED / "stand.json", tmp_path / "s", seconds=10.0, preview=False,
+               progress=False, pushes=[(2.0, 60.0, "front", 0.4), (6.0, 150.0, "left", 0.4)])
+    m = _motion(tmp_path / "s")
+    head = m["body_pos"][:, 3, 2]
+    assert r["incomplete"] is None and head.min() > 1.4, head.min()
