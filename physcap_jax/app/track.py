@@ -182,7 +182,7 @@ def track_capture(capture, out, *, method: str = "physics", prior: str = "mocap"
                   noise: str = "hybrid", particles: int = 1000, views: str | None = None,
                   frames: str | None = None, prior_data=(), seed: int = 0,
                   image_width: int | None = 160, video: bool = True, plot: bool = True,
-                  progress: bool = True, devices="auto", **settings) -> dict:
+                  progress: bool = True, devices=None, **settings) -> dict:
     """Tracks a capture directory (module docstring).
 
     Args:
@@ -194,7 +194,9 @@ def track_capture(capture, out, *, method: str = "physics", prior: str = "mocap"
         image_width: track at this image width (masks area-resized; None: as captured).
         video, plot: write overlay.mp4 / track.png.
         progress: a tqdm bar per frame on stderr.
-        devices: split the particles over the local devices ("auto") or not (None).
+        devices: None (one device, the default) or "auto": split the particles over the
+            local devices (shard_map); "auto" hangs in the motion model on a 2-device
+            CPU (a deadlock not yet understood), so it is off.
         **settings: further `TrackSettings` fields (rho, p_active, likelihood_scale, ...).
 
     Returns:

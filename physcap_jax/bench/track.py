@@ -110,7 +110,7 @@ def _physics_split(tr, P: int, motion_s: float) -> dict:
 
 
 def bench_track(methods=DEFAULT_METHODS, particles=DEFAULT_PARTICLES, views=DEFAULT_VIEWS,
-                frames: int = 3, prior: str = "smooth", seed: int = 0, devices="auto",
+                frames: int = 3, prior: str = "smooth", seed: int = 0, devices=None,
                 progress=None) -> list[dict]:
     """Measures every (method, views, particles) configuration; benchmark rows."""
     import jax

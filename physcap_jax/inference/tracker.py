@@ -288,7 +288,7 @@ def _loglik_fn(rast, obs: Observations, s: TrackSettings, fps: float, kinematic:
 
 
 def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
-                  prior: PriorData | None = None, devices="auto") -> Tracker:
+                  prior: PriorData | None = None, devices=None) -> Tracker:
     """Sets up a run.
 
     Args:
@@ -298,9 +298,10 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
         fps: frame rate of the masks.
         q0: (ndof,) initial pose; body: the scaled body model (`subject_from_init`).
         prior: training data (required for the physics method and the mocap prior).
-        devices: "auto" (split the particles over every local device when P divides
-            evenly; `sim.parallel.use_cpu_cores` gives one CPU device per core), None
-            (one device) or a list of devices.
+        devices: None (one device, the default), "auto" (split the particles over every
+            local device when P divides evenly, with shard_map) or a list of devices. The
+            split physics motion model hangs on a 2-device CPU (observed, not yet
+            understood), hence off by default.
 
     Returns:
         The :class:`Tracker` (functions compile on first use).
