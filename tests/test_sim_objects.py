@@ -73,7 +73,8 @@ def test_segment_points_match_brute_force_with_points():
 
 def test_segment_box_points_pairwise_match_sampling():
     """Segment i against box i: the deepest point's signed distance equals the least
-    sampled one; a zero-length segment gives its point."""
+    sampled one within the search's resolution; a zero-length segment gives its point; a
+    broken search (the segment's middle) is far off."""
     rng = np.random.default_rng(2)
     m = 40
     a = rng.uniform(-0.6, 0.6, (m, 3))
@@ -91,9 +92,14 @@ def test_segment_box_points_pairwise_match_sampling():
         ds, _ = point_box_distance(jnp.asarray(samp, jnp.float32),
                                    *(jnp.broadcast_to(x[i], (len(s),) + x.shape[1:])
                                      for x in args))
-        step = np.linalg.norm(b[i] - a[i]) / 2000  # the sampling's own error (slope <= 1)
-        assert float(jnp.min(ds)) - step - 1e-6 <= float(d[i]) <= float(jnp.min(ds)) + 1e-5
+        # the sampling's own error and the search's (half its final spacing, 1/1024 of
+        # the segment; the distance's slope along the segment is at most 1)
+        length = np.linalg.norm(b[i] - a[i])
+        lo, hi = float(jnp.min(ds)) - length / 2000, float(jnp.min(ds)) + length / 2048
+        assert lo - 1e-6 <= float(d[i]) <= hi + 1e-6
     np.testing.assert_allclose(np.asarray(pts[:5]), a[:5], atol=1e-6)
+    mid, _ = point_box_distance(jnp.asarray(0.5 * (a + b), jnp.float32), *args)
+    assert float(jnp.max(mid - d)) > 0.05
 
 
 def test_box_pair_normal_face_and_coincident_corners():
@@ -143,8 +149,9 @@ def test_pairs_layout_and_unchanged_worlds():
     kinds = [p[2] for p in t1.obj_pairs]
     n_box_parts = sum(g.type == BOX_GEOM for p in body.parts for g in p.geoms)
     assert kinds.count("bb") == n_box_parts and all(p[3] == 1 for p in t1.obj_pairs)
+    assert kinds.count("pb") == n_box_parts + 1  # the ball against the box parts and the box
     nb = t1.nchar
-    k = t1.obj_pairs.index((nb, nb + 1, "sb", 1))  # ball (X) against the box (Y)
+    k = t1.obj_pairs.index((nb, nb + 1, "pb", 1))  # ball (X) against the box (Y)
     assert float(m1.obj_friction[k]) == pytest.approx(0.3)
     assert float(m1.obj_restitution[k]) == pytest.approx(0.6)
     # two capsules joined by a ball joint: no pair between them, one pair with the third

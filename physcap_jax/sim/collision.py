@@ -14,12 +14,13 @@ linear, so the two cap centres already hold its minimum).
 
 Contacts between two dynamic bodies (free objects against character parts and against
 each other, `SolverOptions.object_contacts`) use pairwise geometry, one pair of geoms per
-entry (`segment_points`, `segment_box_points`, `box_corners`, `box_edges`,
+entry (`segment_points`, `segment_box_points`, `box_corners`, `facing_edges`,
 `box_pair_normal`, `point_box_distance`): sphere/capsule against sphere/capsule at the
 closest points of their segments, sphere/capsule against a box at the point of the segment
-of least signed distance to the box, box against box at the corners and the deepest point
-of every edge of each box against the other, with one normal per pair from the separating
-axis test (docs/physics_collision.md, "Contacts between dynamic bodies").
+of least signed distance to the box, box against box at the corners of each box and the
+deepest points of the edges of its face towards the other box, with one normal per pair
+from the separating axis test (docs/physics_collision.md, "Contacts between dynamic
+bodies").
 """
 
 from __future__ import annotations
@@ -39,12 +40,14 @@ __all__ = [
     "SLIDE_ITERS",
     "SLIDE_TIE",
     "Contacts",
+    "FACE_EDGES",
     "box_corners",
     "box_edges",
     "box_pair_normal",
     "candidate_geometry",
     "collide",
     "collide_bodies",
+    "facing_edges",
     "point_box_distance",
     "segment_box_closest",
     "segment_box_points",
@@ -256,8 +259,8 @@ def point_box_distance(pts, center, rot, half):
 
 # the search of `segment_box_points`: levels of a grid of SEARCH_POINTS intervals, each
 # level's grid spanning two intervals of the last around its best point
-SEARCH_LEVELS = 5
-SEARCH_POINTS = 8
+SEARCH_LEVELS = 3
+SEARCH_POINTS = 16
 
 
 def segment_box_points(a, b, center, rot, half):
@@ -267,7 +270,7 @@ def segment_box_points(a, b, center, rot, half):
     The signed distance of a convex set is convex along the segment, so a grid search
     that narrows to the two grid intervals around its best point keeps the minimum in its
     bracket: SEARCH_LEVELS levels of SEARCH_POINTS intervals leave a final spacing of
-    8^-1 4^-4 = 1/2048 of the segment (the distance is within half that times the segment
+    16^-1 8^-2 = 1/1024 of the segment (the distance is within half that times the segment
     length of its minimum; exact where the distance is flat or smooth at the minimum). All
     grids are evaluated at once per level, without a loop: unlike the golden-section loop
     of `segment_box_closest` (used against static boxes) it adds next to nothing to the
@@ -277,23 +280,25 @@ def segment_box_points(a, b, center, rot, half):
     sa, sb, c, r, h = (jax.lax.stop_gradient(x) for x in (a, b, center, rot, half))
     la = jnp.einsum("mji,mj->mi", r, sa - c)  # segment start in the box frame
     ld = jnp.einsum("mji,mj->mi", r, sb - sa)
-    grid = jnp.arange(SEARCH_POINTS + 1, dtype=a.dtype) / SEARCH_POINTS
+    # per axis (m, 1) columns: elementwise work vectorises better than reductions over 3
+    la, ld, h = ([x[:, i:i + 1] for i in range(3)] for x in (la, ld, h))
+    grid = jnp.arange(SEARCH_POINTS + 1, dtype=a.dtype)[None] / SEARCH_POINTS
 
     def f(t):  # (m, k) -> signed distance plus tie-break
-        q = jnp.abs(la[:, None, :] + t[..., None] * ld[:, None, :]) - h[:, None, :]
-        out = jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2, -1))
-        inner = jnp.minimum(jnp.max(q, -1), 0.0)
+        q = [jnp.abs(la[i] + t * ld[i]) - h[i] for i in range(3)]
+        out = jnp.sqrt(sum(jnp.maximum(qi, 0.0) ** 2 for qi in q))
+        inner = jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
         return out + inner + SLIDE_TIE * (t - 0.5) ** 2
 
-    lo = jnp.zeros(a.shape[:1], a.dtype)
+    lo = jnp.zeros((a.shape[0], 1), a.dtype)
     width = jnp.ones_like(lo)
     for _ in range(SEARCH_LEVELS):
-        ts = lo[:, None] + width[:, None] * grid
-        t = jnp.take_along_axis(ts, jnp.argmin(f(ts), -1)[:, None], 1)[:, 0]
+        best = jnp.argmin(f(lo + width * grid), -1)[:, None].astype(a.dtype)
+        t = lo + width * best / SEARCH_POINTS
         step = width / SEARCH_POINTS
         lo = jnp.clip(t - step, 0.0, 1.0)
         width = jnp.clip(t + step, 0.0, 1.0) - lo
-    return a + t[:, None] * (b - a)
+    return a + t * (b - a)
 
 
 # the 12 edges of a box as sign patterns of their two ends (12, 2, 3): 4 along each axis
@@ -303,10 +308,31 @@ BOX_EDGES = np.array([[[(-1.0 if k == a else s1 if k == b else s2) for k in rang
                       for s1 in (-1.0, 1.0) for s2 in (-1.0, 1.0)])
 
 
+# the 4 edges (indices into BOX_EDGES) of each face 2 k + (sign > 0) (outward normal
+# sign * axis k): the edges along the other two axes whose coordinate k is sign
+FACE_EDGES = np.array([[e for e in range(12) if BOX_EDGES[e, 0, k] == BOX_EDGES[e, 1, k] == sg]
+                       for k in range(3) for sg in (-1.0, 1.0)])
+
+
 def box_edges(center, rot, half):
     """World end points (m, 12, 2, 3) of the edges of boxes (centre (m, 3), rotation
     (m, 3, 3), half extents (m, 3)), in the order of `BOX_EDGES`."""
     local = half[:, None, None, :] * jnp.asarray(BOX_EDGES, half.dtype)[None]
+    return center[:, None, None, :] + jnp.einsum("mij,mekj->meki", rot, local)
+
+
+def facing_edges(center, rot, half, direction):
+    """World end points (m, 4, 2, 3) of the 4 edges of each box's face whose outward
+    normal is closest to `direction` (m, 3) (boxes: centre (m, 3), rotation (m, 3, 3),
+    half extents (m, 3)). Against a box on that side, these hold the box's deepest edge
+    points: at a face contact the edges that bound it, at an edge or corner contact the
+    face holds the deepest edge or corner."""
+    c = jnp.einsum("mji,mj->mi", rot, direction)  # direction in the box frame
+    k = jnp.argmax(jnp.abs(c), -1)
+    face = 2 * k + (jnp.take_along_axis(c, k[:, None], 1)[:, 0] > 0)
+    idx = jnp.asarray(FACE_EDGES)[face]  # (m, 4)
+    ends = jnp.asarray(BOX_EDGES, half.dtype)[idx]  # (m, 4, 2, 3)
+    local = half[:, None, None, :] * ends
     return center[:, None, None, :] + jnp.einsum("mij,mekj->meki", rot, local)
 
 

@@ -99,9 +99,9 @@ class Topology:
     root_motor: bool = False  # three root-orientation rows at the end of the flat layout
     # object contacts (`SolverOptions.object_contacts`): per pair of geoms of two dynamic
     # bodies (body X, body Y, kind, contact slots); kind "ss" sphere/capsule against
-    # sphere/capsule, "sb" sphere/capsule (X) against a box (Y), "bb" box against box (its
-    # `slots` deepest corner and edge points, sim.rows.object_contacts); 3 rows per slot
-    # after the self-collision rows
+    # sphere/capsule, "pb" a sphere (X) against a box (Y), "sb" a capsule (X) against a box
+    # (Y), "bb" box against box (its `slots` deepest corner and edge points,
+    # sim.rows.object_contacts); 3 rows per slot after the self-collision rows
     obj_pairs: tuple = ()
 
     @property
@@ -772,8 +772,8 @@ def _object_pairs(bodies: _Bodies, surfaces, joints, box_contacts,
     """Geom pairs of the object contacts: every free object's geom against every geom of
     the character (attachments included) and against every other object's geom, except
     bodies joined by an extra joint. Sphere/capsule pairs and sphere/capsule-box pairs get
-    one contact slot, box-box pairs the deepest of their 40 candidates (the corners and
-    edge points of each box against the other, `sim.rows.object_contacts`): `box_contacts`
+    one contact slot, box-box pairs the deepest of their 24 candidates (the corners and
+    facing edge points of each box against the other, `sim.rows.object_contacts`): `box_contacts`
     of them between two objects, `part_box_contacts` between an object and a part;
     friction is the smaller of the two surfaces' values, restitution the larger."""
     nchar, nbody = bodies.nchar, bodies.nbody
@@ -791,6 +791,8 @@ def _object_pairs(bodies: _Bodies, surfaces, joints, box_contacts,
         keep = part_box_contacts if min(bodies.g_body[ga], bodies.g_body[gb]) < nchar \
             else box_contacts
         kind, slots = (("ss", 1), ("sb", 1), ("bb", int(keep)))[boxes]
+        if kind == "sb" and bodies.g_type[ga] == SPHERE:
+            kind = "pb"  # a sphere's centre against the box: no search along a segment
         bx, by = bodies.g_body[ga], bodies.g_body[gb]
         out.pairs.append((bx, by, kind, slots))
         out.pos.append([bodies.g_pos[ga], bodies.g_pos[gb]])

@@ -35,9 +35,9 @@ from physcap_jax.math.rotations import (
 )
 from physcap_jax.sim.collision import (
     box_corners,
-    box_edges,
     box_pair_normal,
     collide_bodies,
+    facing_edges,
     point_box_distance,
     segment_box_points,
     segment_points,
@@ -392,17 +392,17 @@ def self_rows(model, state, vel, angvel, mats):
 def _obj_plan(topo):
     """Static index plan of the object contacts: the pairs of each kind ("bb" pairs
     grouped by their number of slots), and where each computed slot (the "ss" slots, then
-    "sb", then the kept candidates of each group of "bb" pairs) goes in the flat pair-by-pair
-    slot order."""
+    "pb", "sb", then the kept candidates of each group of "bb" pairs) goes in the flat
+    pair-by-pair slot order."""
     pairs = topo.obj_pairs
-    kinds = {k: [i for i, p in enumerate(pairs) if p[2] == k] for k in ("ss", "sb")}
+    kinds = {k: [i for i, p in enumerate(pairs) if p[2] == k] for k in ("ss", "pb", "sb")}
     bb = {}  # slots -> pairs
     for i, p in enumerate(pairs):
         if p[2] == "bb":
             bb.setdefault(p[3], []).append(i)
     pos = {}  # pair -> first index in the concatenated slot order
     off = 0
-    for i in kinds["ss"] + kinds["sb"] + [i for v in bb.values() for i in v]:
+    for i in kinds["ss"] + kinds["pb"] + kinds["sb"] + [i for v in bb.values() for i in v]:
         pos[i] = off
         off += pairs[i][3]
     src = [pos[i] + j for i, p in enumerate(pairs) for j in range(p[3])]
@@ -413,43 +413,35 @@ def _obj_plan(topo):
             bx, by)
 
 
-def _edge_queries(cx, rx, hx, cy, ry, hy):
-    """The segment-box queries of box pairs X, Y (centres (m, 3), rotations (m, 3, 3), half
-    extents (m, 3)) for `segment_box_points`: the 12 edges of X against Y, then the 12
-    edges of Y against X (segment ends (24 m, 2, 3), box centres, rotations, halves)."""
-    ex, ey = box_edges(cx, rx, hx), box_edges(cy, ry, hy)  # (m, 12, 2, 3)
-    rep = lambda a: jnp.repeat(a, 12, 0)
-    return (jnp.concatenate([ex.reshape(-1, 2, 3), ey.reshape(-1, 2, 3)], 0),
-            jnp.concatenate([rep(cy), rep(cx)]), jnp.concatenate([rep(ry), rep(rx)]),
-            jnp.concatenate([rep(hy), rep(hx)]))
-
-
-def _box_pair_slots(cx, rx, hx, cy, ry, hy, epts, keep):
-    """The `keep` deepest of the 40 contact candidates of box pairs X, Y (centres (m, 3),
-    rotations (m, 3, 3), half extents (m, 3)): the 8 corners of each box against the other,
-    then the point of each of the 12 edges of each box of least signed distance to the other
-    (`epts` (24 m, 3), `segment_box_points` of `_edge_queries`; so an edge crossing a face
-    or an edge, a plank across a box, is seen), in that order, earlier candidates winning
-    ties by 1e-6 m per group. All slots of a pair share the separating-axis normal
-    (`box_pair_normal`); a slot's distance is its point's signed distance to the other box.
-    Returns n, px, py (m * keep, 3) and dist (m * keep,)."""
+def _box_pair_slots(cx, rx, hx, cy, ry, hy, n, epts, keep):
+    """The `keep` deepest of the 24 contact candidates of box pairs X, Y (centres (m, 3),
+    rotations (m, 3, 3), half extents (m, 3); normal n (m, 3) from Y towards X,
+    `box_pair_normal`): the 8 corners of each box against the other, then the point of
+    each of the 4 edges of each box's face towards the other of least signed distance to
+    it (`epts` (8 m, 3): X's edges, then Y's, `segment_box_points` of `facing_edges`; so
+    an edge crossing a face or an edge, a plank across a box, is seen), in that order,
+    earlier candidates winning ties by 1e-6 m per group. All slots of a pair share the
+    normal; a slot's distance is its point's signed distance to the other box. Returns n,
+    px, py (m * keep, 3) and dist (m * keep,)."""
     m = cx.shape[0]
-    n = box_pair_normal(cx, rx, hx, cy, ry, hy)  # from Y towards X
     rep = lambda a, k: jnp.repeat(a, k, 0)
-    pts_x = jnp.concatenate([box_corners(cx, rx, hx), epts[:12 * m].reshape(m, 12, 3)], 1)
-    pts_y = jnp.concatenate([box_corners(cy, ry, hy), epts[12 * m:].reshape(m, 12, 3)], 1)
-    dx, _ = point_box_distance(pts_x.reshape(-1, 3), rep(cy, 20), rep(ry, 20), rep(hy, 20))
-    dy, _ = point_box_distance(pts_y.reshape(-1, 3), rep(cx, 20), rep(rx, 20), rep(hx, 20))
-    dx, dy = dx.reshape(m, 20), dy.reshape(m, 20)
+    pts_x = jnp.concatenate([box_corners(cx, rx, hx), epts[:4 * m].reshape(m, 4, 3)], 1)
+    pts_y = jnp.concatenate([box_corners(cy, ry, hy), epts[4 * m:].reshape(m, 4, 3)], 1)
+    dx, _ = point_box_distance(pts_x.reshape(-1, 3), rep(cy, 12), rep(ry, 12), rep(hy, 12))
+    dy, _ = point_box_distance(pts_y.reshape(-1, 3), rep(cx, 12), rep(rx, 12), rep(hx, 12))
+    dx, dy = dx.reshape(m, 12), dy.reshape(m, 12)
     nn = n[:, None, :]
     # candidate order: X corners, Y corners, X edges, Y edges
     order = lambda a, b: jnp.concatenate([a[:, :8], b[:, :8], a[:, 8:], b[:, 8:]], 1)
     px = order(pts_x, pts_y + dy[..., None] * nn)
     py = order(pts_x - dx[..., None] * nn, pts_y)
     dist = order(dx, dy)
-    bias = np.repeat(np.arange(4) * 1e-6, [8, 8, 12, 12])
-    _, top = jax.lax.top_k(-jax.lax.stop_gradient(dist + jnp.asarray(bias, dist.dtype)), keep)
-    top = jnp.sort(top, -1)  # (m, keep)
+    bias = np.repeat(np.arange(4) * 1e-6, [8, 8, 4, 4])
+    rank = jax.lax.stop_gradient(dist + jnp.asarray(bias, dist.dtype))
+    if keep == 1:  # (an argmin is several times cheaper than top_k on a CPU)
+        top = jnp.argmin(rank, -1)[:, None]
+    else:
+        top = jnp.sort(jax.lax.top_k(-rank, keep)[1], -1)  # (m, keep)
     pick_pt = lambda a: jnp.take_along_axis(a, top[..., None], 1).reshape(m * keep, 3)
     return (jnp.repeat(n, keep, 0), pick_pt(px), pick_pt(py),
             jnp.take_along_axis(dist, top, 1).reshape(-1))
@@ -462,11 +454,12 @@ def object_contacts(model, xpos, mats):
     two surfaces (negative: penetration), in the flat slot order.
 
     sphere/capsule pairs ("ss"): the closest points of the two segments (a sphere's is
-    its centre) offset by the radii; sphere/capsule against a box ("sb"): the point of
-    X's segment of least signed distance to the box (`segment_box_points`); box against
-    box ("bb"): the corners and the deepest edge points of each box against the other with
-    the pair's separating-axis normal, the `slots` deepest kept in candidate order (so a
-    resting pair keeps its slots and their warm-start impulses; `_box_pair_slots`)."""
+    its centre) offset by the radii; a sphere against a box ("pb"): its centre's signed
+    distance; a capsule against a box ("sb"): the point of X's segment of least signed
+    distance to the box (`segment_box_points`); box against box ("bb"): the corners and the
+    deepest points of the facing edges of each box against the other with the pair's
+    separating-axis normal, the `slots` deepest kept in candidate order (so a resting pair
+    keeps its slots and their warm-start impulses; `_box_pair_slots`)."""
     t = model.topo
     kinds, bb_groups, src, bx, by = _obj_plan(t)
     # world geom frames: centre (np, 2, 3), rotation (np, 2, 3, 3)
@@ -482,6 +475,12 @@ def object_contacts(model, xpos, mats):
         c, ax = centre[i, side], rot[i, side][:, :, 2] * size[i, side, 1:2]
         return c + ax, c - ax
 
+    def against_box(i, pt):
+        """Slots of spheres/capsules X of pairs i with their axis points pt (m, 3)."""
+        d, n = point_box_distance(pt, centre[i, 1], rot[i, 1], size[i, 1])  # n towards X
+        ra = size[i, 0, 0]
+        return n, pt - ra[:, None] * n, pt - d[:, None] * n, d - ra
+
     i = kinds["ss"]
     if i.size:
         ca, cb = segment_points(*segment(i, 0), *segment(i, 1))
@@ -491,29 +490,33 @@ def object_contacts(model, xpos, mats):
         ra, rb_ = size[i, 0, 0], size[i, 1, 0]
         dist = jnp.sum(diff * n, -1) - ra - rb_
         out.append((n, ca - ra[:, None] * n, cb + rb_[:, None] * n, dist))
-    # every segment-box query (sphere/capsule segments, box edges) in one search
-    queries, counts = [], []
+    if kinds["pb"].size:
+        out.append(against_box(kinds["pb"], centre[kinds["pb"], 0]))
+    # every segment-box query (capsule segments, box edges) in one search
+    queries, normals = [], []
     i = kinds["sb"]
     if i.size:
-        a, b = segment(i, 0)
-        queries.append((jnp.stack([a, b], 1), centre[i, 1], rot[i, 1], size[i, 1]))
+        queries.append((jnp.stack(segment(i, 0), 1), centre[i, 1], rot[i, 1], size[i, 1]))
     for _, j in bb_groups:
-        queries.append(_edge_queries(centre[j, 0], rot[j, 0], size[j, 0], centre[j, 1],
-                                     rot[j, 1], size[j, 1]))
+        cx, rx, hx, cy, ry, hy = (centre[j, 0], rot[j, 0], size[j, 0], centre[j, 1],
+                                  rot[j, 1], size[j, 1])
+        n = box_pair_normal(cx, rx, hx, cy, ry, hy)  # from Y towards X
+        normals.append(n)
+        ex = facing_edges(cx, rx, hx, -n).reshape(-1, 2, 3)
+        ey = facing_edges(cy, ry, hy, n).reshape(-1, 2, 3)
+        r4 = lambda a: jnp.repeat(a, 4, 0)
+        queries.append((jnp.concatenate([ex, ey], 0), jnp.concatenate([r4(cy), r4(cx)]),
+                        jnp.concatenate([r4(ry), r4(rx)]), jnp.concatenate([r4(hy), r4(hx)])))
     if queries:
         counts = np.cumsum([0] + [q[0].shape[0] for q in queries])
         seg, c, r, h = (jnp.concatenate([q[k] for q in queries], 0) for k in range(4))
         found = segment_box_points(seg[:, 0], seg[:, 1], c, r, h)
         found = [found[counts[k]:counts[k + 1]] for k in range(len(queries))]
     if i.size:
-        pt = found.pop(0)
-        c, r, h = centre[i, 1], rot[i, 1], size[i, 1]
-        d, n = point_box_distance(pt, c, r, h)  # n: outward from the box, towards X
-        ra = size[i, 0, 0]
-        out.append((n, pt - ra[:, None] * n, pt - d[:, None] * n, d - ra))
-    for keep, j in bb_groups:
+        out.append(against_box(i, found.pop(0)))
+    for (keep, j), n in zip(bb_groups, normals):
         out.append(_box_pair_slots(centre[j, 0], rot[j, 0], size[j, 0], centre[j, 1],
-                                   rot[j, 1], size[j, 1], found.pop(0), keep))
+                                   rot[j, 1], size[j, 1], n, found.pop(0), keep))
     n, px, py, dist = (jnp.concatenate([o[k] for o in out], 0)[src] for k in range(4))
     return n, px, py, dist
 
