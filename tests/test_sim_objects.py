@@ -240,6 +240,27 @@ def test_box_resting_on_box(top):
     assert fz == pytest.approx(mass * G, rel=0.05)
 
 
+@pytest.mark.parametrize("axis, angle, z", [((1, 1, 0), 0.5, 0.42),
+                                            ((1, 0, 0), float(np.arctan(1 / np.sqrt(2))), 0.45)],
+                         ids=["tilted", "edge_down"])
+def test_tilted_box_dropped_on_box_comes_to_rest(axis, angle, z):
+    """A cube dropped tilted (or edge first) onto a larger box tumbles onto a face and
+    comes to rest on it within 1.5 s: flat, still, no penetration (a contact set that
+    rocks it between two edges every step would keep it moving)."""
+    ax = np.asarray(axis, float) / np.linalg.norm(axis)
+    q = (np.cos(angle / 2), *(np.sin(angle / 2) * ax))
+    objs = (FreeObject("box", (0.4, 0.4, 0.2), 5.0, pos=(0, 0, 0.1)),
+            FreeObject("box", (0.2, 0.2, 0.2), 2.0, pos=(0, 0, z), quat=q))
+    model, info = build_model(None, Environment(ground=Ground()), objs, options=ON)
+    final, traj, _ = _run(model, initial_state(model, info), passive_control(model), 240)
+    last = slice(180, None)
+    assert np.abs(np.asarray(traj.vel[last, 1])).max() < 1e-3
+    assert np.abs(np.asarray(traj.angvel[last, 1])).max() < 1e-2
+    np.testing.assert_allclose(np.asarray(traj.xpos[last, 1, 2]), 0.3, atol=1e-3)
+    rot = np.asarray(quat_to_mat(final.xquat[1]))
+    assert np.abs(rot[2]).max() > 1.0 - 1e-3  # face down: one box axis is vertical
+
+
 def test_sphere_resting_on_capsule():
     """A sphere dropped onto the middle of a free capsule lying on the ground rests on it
     at z = r_capsule + r_capsule + r_sphere (within 2 mm), and both stay put."""

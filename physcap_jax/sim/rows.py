@@ -46,6 +46,8 @@ from physcap_jax.sim.model import dof_axes, joint_angles
 from physcap_jax.sim.projection import limit_correction
 
 __all__ = [
+    "BOX_PAIR_BIAS",
+    "FACE_MARGIN",
     "INF",
     "Rows",
     "build_rows",
@@ -413,6 +415,37 @@ def _obj_plan(topo):
             bx, by)
 
 
+# ranking offsets (m) of the box-pair candidate groups: X's corners, Y's corners, X's
+# edge points, Y's edge points
+BOX_PAIR_BIAS = (0.0, 1e-3, 2e-3, 2e-3 + 1e-6)
+# a point counts as over a box's face within this margin (m) of its edges (`_face_depth`)
+FACE_MARGIN = 1e-3
+
+
+def _face_depth(pts, c, r, h, side):
+    """Signed distances (m, k) of the points pts (m, k, 3) of one box to the other box
+    (centre c (m, 3), rotation r (m, 3, 3), half extents h (m, 3)), which they lie beside
+    in the direction `side` (m, 3) (the pair normal, oriented from the box to the points).
+
+    Where `side` is one of the box's face normals and a point lies over that face (within
+    FACE_MARGIN of its edges), the distance is the point's height over the face plane:
+    a corner that coincides with an edge or corner of the box (two boxes of one size
+    stacked) then still measures its depth, where the signed distance is 0 on the box's
+    side faces. Elsewhere it is the signed distance (`point_box_distance`)."""
+    m, k = pts.shape[:2]
+    rep = lambda a: jnp.repeat(a, k, 0)
+    sd, _ = point_box_distance(pts.reshape(-1, 3), rep(c), rep(r), rep(h))
+    sd = sd.reshape(m, k)
+    local = jnp.einsum("mji,mkj->mki", r, pts - c[:, None, :])  # (m, k, 3)
+    sl = jnp.einsum("mji,mj->mi", r, side)  # the direction in the box frame (m, 3)
+    axis = jnp.argmax(jnp.abs(sl), -1)
+    on_face = jnp.max(jnp.abs(sl), -1) > 1.0 - 1e-6
+    tangent = jnp.abs(local) <= h[:, None, :] + FACE_MARGIN  # (m, k, 3)
+    over = jnp.all(tangent | (jnp.arange(3) == axis[:, None])[:, None, :], -1)
+    height = jnp.sum(local * sl[:, None, :], -1) - jnp.sum(h * jnp.abs(sl), -1)[:, None]
+    return jnp.where(on_face[:, None] & over, height, sd)
+
+
 def _box_pair_slots(cx, rx, hx, cy, ry, hy, n, epts, keep):
     """The `keep` deepest of the 24 contact candidates of box pairs X, Y (centres (m, 3),
     rotations (m, 3, 3), half extents (m, 3); normal n (m, 3) from Y towards X,
@@ -420,23 +453,24 @@ def _box_pair_slots(cx, rx, hx, cy, ry, hy, n, epts, keep):
     each of the 4 edges of each box's face towards the other of least signed distance to
     it (`epts` (8 m, 3): X's edges, then Y's, `segment_box_points` of `facing_edges`; so
     an edge crossing a face or an edge, a plank across a box, is seen), in that order,
-    earlier candidates winning ties by 1e-6 m per group. All slots of a pair share the
-    normal; a slot's distance is its point's signed distance to the other box. Returns n,
-    px, py (m * keep, 3) and dist (m * keep,)."""
+    ranked by depth plus `BOX_PAIR_BIAS` per group: a box resting face down holds on the
+    corners of one box (not on coinciding corners of both, or edge points on one line,
+    which rock it from step to step), and edge points count only where the corners are
+    2 mm shallower. All slots of a pair share the normal; a slot's distance is its
+    point's signed distance to the other box, or its depth under the other box's face
+    (`_face_depth`). Returns n, px, py (m * keep, 3) and dist (m * keep,)."""
     m = cx.shape[0]
-    rep = lambda a, k: jnp.repeat(a, k, 0)
     pts_x = jnp.concatenate([box_corners(cx, rx, hx), epts[:4 * m].reshape(m, 4, 3)], 1)
     pts_y = jnp.concatenate([box_corners(cy, ry, hy), epts[4 * m:].reshape(m, 4, 3)], 1)
-    dx, _ = point_box_distance(pts_x.reshape(-1, 3), rep(cy, 12), rep(ry, 12), rep(hy, 12))
-    dy, _ = point_box_distance(pts_y.reshape(-1, 3), rep(cx, 12), rep(rx, 12), rep(hx, 12))
-    dx, dy = dx.reshape(m, 12), dy.reshape(m, 12)
+    dx = _face_depth(pts_x, cy, ry, hy, n)  # X lies on the +n side of Y
+    dy = _face_depth(pts_y, cx, rx, hx, -n)
     nn = n[:, None, :]
     # candidate order: X corners, Y corners, X edges, Y edges
     order = lambda a, b: jnp.concatenate([a[:, :8], b[:, :8], a[:, 8:], b[:, 8:]], 1)
     px = order(pts_x, pts_y + dy[..., None] * nn)
     py = order(pts_x - dx[..., None] * nn, pts_y)
     dist = order(dx, dy)
-    bias = np.repeat(np.arange(4) * 1e-6, [8, 8, 4, 4])
+    bias = np.repeat(BOX_PAIR_BIAS, [8, 8, 4, 4])
     rank = jax.lax.stop_gradient(dist + jnp.asarray(bias, dist.dtype))
     if keep == 1:  # (an argmin is several times cheaper than top_k on a CPU)
         top = jnp.argmin(rank, -1)[:, None]
