@@ -194,7 +194,7 @@ def test_sphere_hits_free_box_closed_form(e):
 def test_impact_gradient_and_batch():
     """d (box velocity after the impact) / d (sphere mass) = (1 + e) v m2 / (m1 + m2)^2
     through the object contact rows (e = 1); a batch of worlds (batch-last solver) gives
-    the single world's result."""
+    the closed-form velocities too."""
     m1, m2, v = 1.0, 3.0, 2.0
     objs = (FreeObject("sphere", (0.1,), m1, pos=(0, 0, 0.5), vel=(v, 0, 0), friction=0.0,
                        restitution=1.0),
@@ -205,16 +205,18 @@ def test_impact_gradient_and_batch():
 
     def box_speed(mass1):
         mm = replace(model, body_mass=model.body_mass.at[0].set(mass1))
-        return rollout(mm, s0, ctrl, 40)[0].vel[1, 0]
+        return rollout(mm, s0, ctrl, 24)[0].vel[1, 0]
 
-    g = float(jax.jit(jax.grad(box_speed))(jnp.float32(m1)))
+    g = float(jax.jit(jax.jacfwd(box_speed))(jnp.float32(m1)))  # (forward mode: half the
+    # compile time of jax.grad, which gives the same 0.7499 here)
     assert g == pytest.approx(2 * v * m2 / (m1 + m2) ** 2, rel=2e-3)
     from physcap_jax.sim.step import rollout_batch
 
     states = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), s0)
-    final, _ = jax.jit(lambda s: rollout_batch(model, s, ctrl, 40, devices=None))(states)
-    one = rollout(model, s0, ctrl, 40)[0]
-    np.testing.assert_allclose(np.asarray(final.vel[1]), np.asarray(one.vel), atol=1e-5)
+    final, _ = jax.jit(lambda s: rollout_batch(model, s, ctrl, 24, devices=None))(states)
+    np.testing.assert_allclose(np.asarray(final.vel[:, :, 0]),
+                               [[(m1 - m2) * v / (m1 + m2), 2 * m1 * v / (m1 + m2)]] * 2,
+                               atol=1e-3)
 
 
 @pytest.mark.parametrize("top", [((0.2, 0.2, 0.2), 2.0), ((0.4, 0.4, 0.2), 5.0),
@@ -406,29 +408,44 @@ def test_attach_merges_mass_com_inertia():
             attach(body, [bad])
 
 
-def _weight_world(attachments):
+def _skis(body):
+    """Skis (1.6 x 0.1 x 0.02 m, 1.75 kg each) under both feet of `body`, 1 cm below the
+    soles."""
+    foot = body.parts[body.part_index("r_foot")]
+    z = -(foot.geoms[0].size[2] - foot.geoms[0].pos[2]) - 0.01
+    return [Attachment(f"{s}_foot", "box", (1.6, 0.1, 0.02), mass=1.75, offset=(0.0, 0.0, z))
+            for s in ("r", "l")]
+
+
+@pytest.fixture(scope="module")
+def loaded():
+    """vondrak18 with hold motors standing on skis with a 13 kg weight in the right hand,
+    1 s; the same body without attachments (not stepped)."""
     body = get_body_model("vondrak18")
-    model, info = build_model(body, attachments=attachments)
-    return start_world(model, info)
-
-
-def test_weight_in_the_right_hand():
-    """A 13 kg weight in the right hand: total mass + 13 kg, the standing body's centre of
-    mass (with the weight) shifts towards the right hand by 13 kg x its lateral offset /
-    88 kg and stays there for 1 s of standing; the weight stays at its offset from the hand
-    (the hand's own frame from the body model's kinematics, error < 1 mm)."""
-    plain = _weight_world(())
-    world = _weight_world([WEIGHT])
-    model, info = world.model, world.info
-    assert float(jnp.sum(model.body_mass)) == pytest.approx(75.0 + 13.0, abs=1e-3)
-    assert info.base_body.parts == plain.info.body.parts
+    plain = start_world(*build_model(body))
+    model, info = build_model(body, attachments=[WEIGHT] + _skis(body))
+    world = start_world(model, info)
     _, traj, infos = _run(model, world.state, world.ctrl, 120)
+    return plain, world, traj, infos
+
+
+def test_weight_in_the_right_hand(loaded):
+    """A 13 kg weight in the right hand (and 3.5 kg of skis): total mass + 16.5 kg, the
+    standing body's centre of mass (with the loads) shifts towards the right hand by 13 kg
+    x its lateral offset / 91.5 kg and stays there for 1 s of standing; the weight stays at
+    its offset from the hand (exactly: it is part of the hand's rigid body), the loaded
+    wrist opens < 1 mm, and the hand's own centre of mass follows the body model's
+    kinematics of the simulated pose."""
+    plain, world, traj, infos = loaded
+    model, info = world.model, world.info
+    assert float(jnp.sum(model.body_mass)) == pytest.approx(75.0 + 16.5, abs=1e-3)
+    assert info.base_body.parts == plain.info.body.parts
     m = np.asarray(model.body_mass)
     com = np.einsum("b,tbi->ti", m, np.asarray(traj.xpos)) / m.sum()
     m0 = np.asarray(plain.model.body_mass)
     com0 = np.einsum("b,bi->i", m0, np.asarray(plain.state.xpos)) / m0.sum()
     hand = info.body.part_index("r_hand")
-    expect = 13.0 * info.base_body.parts[hand].com[1] / 88.0  # the plain CoM is at y = 0
+    expect = 13.0 * info.base_body.parts[hand].com[1] / 91.5  # the plain CoM is at y = 0
     assert com0[1] == pytest.approx(0.0, abs=1e-4)
     np.testing.assert_allclose(com[:, 1], expect, atol=5e-3)
     assert expect < -0.02
@@ -449,25 +466,18 @@ def test_weight_in_the_right_hand():
     assert np.linalg.norm(wrist_h - wrist_f, axis=-1).max() < 1e-3
     # the hand's own centre of mass from the body model's kinematics of the simulated pose
     base = Kinematics(info.base_body)
-    q = jax.vmap(info.kin.inverse)(traj.xpos, traj.xquat)
-    pos, _ = jax.vmap(base.forward)(q)
+    fk = jax.jit(jax.vmap(lambda x, q: base.forward(info.kin.inverse(x, q))[0]))
+    pos = fk(traj.xpos, traj.xquat)
     assert np.abs(np.asarray(pos[:, hand]) - own).max() < 3e-3
-    assert np.asarray(infos.supported)[:, [12, 16]].all()
 
 
-def test_skis_support_the_body():
-    """Skis (1.6 x 0.1 x 0.02 m, 1.75 kg each) under both feet: the body stands on them,
-    2 cm higher than without; the skis' corners carry the weight, the feet's own boxes
-    do not touch the ground, the ski corners sink < 2 mm; the feet count as supported."""
-    body = get_body_model("vondrak18")
-    foot = body.parts[body.part_index("r_foot")]
-    z = -(foot.geoms[0].size[2] - foot.geoms[0].pos[2]) - 0.01
-    skis = [Attachment(f"{s}_foot", "box", (1.6, 0.1, 0.02), mass=1.75, offset=(0.0, 0.0, z))
-            for s in ("r", "l")]
-    plain = _weight_world(())
-    world = _weight_world(skis)
+def test_skis_support_the_body(loaded):
+    """Skis under both feet: the body stands on them, 2 cm higher than without; the skis'
+    corners carry the weight, the feet's own boxes do not touch the ground, the ski
+    corners sink < 2 mm; the feet count as supported."""
+    plain, world, traj, infos = loaded
     model, info = world.model, world.info
-    _, traj, infos = _run(model, world.state, world.ctrl, 120)
+    body = info.base_body
     lift = float(traj.xpos[-1, 0, 2] - plain.state.xpos[0, 2])
     assert lift == pytest.approx(0.02, abs=3e-3)
     # which contact slot belongs to which geom (a group per geom, in geom order)
