@@ -139,12 +139,16 @@ def controller_file(structure: Structure, params: ControllerParams, world: World
         pca_sincos=structure.pca_sincos, pca_root=structure.pca_root, source=source)
 
 
-def facing_direction(info, q0) -> np.ndarray:
+def facing_direction(body, q0) -> np.ndarray:
     """(3,) unit horizontal direction the character faces in pose q0: from the midpoint
     of the feet to the midpoint of the toes (the toes point forward), on the ground
-    plane."""
-    names = info.body.part_names
-    xpos = info.kin.forward_np(np.asarray(q0, float)[None])[0][0]
+    plane. `body`: a BodyModel, or anything with `.body` (a HostInfo)."""
+    from physcap_jax.body.kinematics import Kinematics
+    from physcap_jax.body.models import BodyModel
+
+    body = body if isinstance(body, BodyModel) else body.body
+    names = body.part_names
+    xpos = Kinematics(body).forward_np(np.asarray(q0, float)[None])[0][0]
     mid = lambda a, b: 0.5 * (xpos[names.index(a)] + xpos[names.index(b)])
     d = mid("r_toes", "l_toes") - mid("r_foot", "l_foot")
     d[2] = 0.0

@@ -63,9 +63,7 @@ def _world(cf, n_push: int, period: float, duration: float):
     from physcap_jax.control.policy import initial_policy_state, initial_world_state
 
     body = get_body_model(cf.body, cf.height, cf.mass)
-    fake = dataclasses.replace(cf, pushes=())
-    model0, info0 = controller_world(fake)
-    facing = facing_direction(info0, np.asarray(cf.q0))
+    facing = facing_direction(body, np.asarray(cf.q0))
     pushes = tuple(torso_push(body, "front", 1.0, period * (k + 1), duration, facing)
                    for k in range(n_push))
     model, info = controller_world(dataclasses.replace(cf, pushes=tuple(cf.pushes) + pushes))
@@ -207,10 +205,11 @@ def push_test(cf, seconds: float = 40.0, period: float = 4.0, duration: float = 
     if candidates < 1:
         raise ValueError(f"--candidates: must be >= 1, got {candidates}")
     t0 = time.perf_counter()
-    from physcap_jax.app.controller import controller_world, facing_direction
+    from physcap_jax.app.controller import facing_direction
+    from physcap_jax.body.models import get_body_model
 
-    _, info = controller_world(cf)
-    unit = push_directions(facing_direction(info, np.asarray(cf.q0)))
+    body = get_body_model(cf.body, cf.height, cf.mass)
+    unit = push_directions(facing_direction(body, np.asarray(cf.q0)))
     lo = {d: 0.0 for d in directions}  # survived (0 N: assumed, checked by the baseline)
     hi = {d: float(max_force) for d in directions}  # not known to be survived
     top_checked = {d: False for d in directions}

@@ -68,7 +68,6 @@ def replay_scene(controller, env=None, pushes=(), seconds: float = DEFAULT_SECON
         ValueError: a bad controller, environment file or push ("<file>: <field>: ...").
     """
     from physcap_jax.app.controller import facing_direction, torso_push
-    from physcap_jax.body.kinematics import Kinematics
     from physcap_jax.body.models import get_body_model
 
     cf = load_controller(controller) if isinstance(controller, (str, Path)) else controller
@@ -77,7 +76,7 @@ def replay_scene(controller, env=None, pushes=(), seconds: float = DEFAULT_SECON
     if not (np.isfinite(seconds) and seconds > 0):
         raise ValueError(f"--seconds: must be > 0, got {seconds}")
     body = get_body_model(cf.body, cf.height, cf.mass)
-    facing = facing_direction(_Info(body, Kinematics(body)), np.asarray(cf.q0))
+    facing = facing_direction(body, np.asarray(cf.q0))
     extra = tuple(torso_push(body, d, f, t, dur, facing) for t, f, d, dur in pushes)
     cf = dataclasses.replace(cf, pushes=tuple(cf.pushes) + extra)
     scene = Scene(body=cf.body, height=cf.height, mass=cf.mass, dt=cf.dt, duration=seconds,
@@ -85,12 +84,6 @@ def replay_scene(controller, env=None, pushes=(), seconds: float = DEFAULT_SECON
                   attachments=cf.attachments,
                   controller=ControllerSpec(type="file", file=cf.source), source=cf.source)
     return scene, cf
-
-
-@dataclasses.dataclass(frozen=True)
-class _Info:
-    body: object
-    kin: object
 
 
 def replay(controller, out_dir, env=None, pushes=(), seconds: float = DEFAULT_SECONDS,
