@@ -7,6 +7,12 @@ render. Cameras are :class:`physcap_jax.io.camera.Camera` records (docs/formats.
 "Cameras"): OpenCV pinhole, ``x_cam = R @ x_world + t``, x right, y down, z forward;
 world z up, metres; the renderer does not apply lens distortion.
 
+Camera modes (:data:`CAMERA_MODES`): "follow" (the default of :func:`render_preview`)
+moves the camera with the body's centre of mass: its horizontal position smoothed by
+:func:`follow_track` (a critically damped low-pass filter run forwards and backwards, so
+without lag and without the jitter of the steps), the camera's orientation and distance
+kept; "fixed" keeps one camera for the whole video.
+
 Geometry input (``geoms``) is a dict of numpy arrays, G primitives:
     type (G,) int: 0 sphere, 1 capsule, 2 box.
     size (G, 3): sphere [r, 0, 0]; capsule [r, half_length, 0] (axis = local z);
@@ -35,9 +41,13 @@ from physcap_jax.math.rotations import quat_to_mat_np
 
 __all__ = [
     "BOX",
+    "CAMERA_MODES",
     "CAPSULE",
+    "FOLLOW_TIME_CONSTANT",
     "SPHERE",
     "default_camera",
+    "follow_cameras",
+    "follow_track",
     "geoms_from_model",
     "geoms_from_objects",
     "project_points",
@@ -47,6 +57,8 @@ __all__ = [
 
 
 NEAR = 0.05  # m; geometry closer than this to the camera plane is clipped
+CAMERA_MODES = ("follow", "fixed")
+FOLLOW_TIME_CONSTANT = 0.5  # s; 1 / natural frequency of the follow camera's filter
 
 # Colours are BGR (OpenCV).
 _BACKGROUND = (232, 222, 208)
@@ -129,6 +141,95 @@ def project_points(camera: Camera, pts) -> tuple[np.ndarray, np.ndarray]:
     uv = xy @ camera.K[:2, :2].T + camera.K[:2, 2]
     uv[depth <= 0] = np.nan
     return uv, depth
+
+
+# --------------------------------------------------------------------------- follow camera
+
+
+def _fill_nonfinite(x: np.ndarray) -> np.ndarray:
+    """(T, D): non-finite entries linearly interpolated from the finite ones of their column
+    (held at the ends); a column without finite entries becomes 0."""
+    x = np.array(x, dtype=np.float64)
+    t = np.arange(len(x))
+    for d in range(x.shape[1]):
+        ok = np.isfinite(x[:, d])
+        if not ok.all():
+            x[:, d] = np.interp(t, t[ok], x[ok, d]) if ok.any() else 0.0
+    return x
+
+
+def _damped_pass(u: np.ndarray, h: float, w: float) -> np.ndarray:
+    """One causal pass of the critically damped filter p'' = w^2 (u - p) - 2 w p' over
+    (n, D) samples ``h`` apart (exact discretisation for u held over each interval),
+    starting at rest at u[0]."""
+    e = math.exp(-w * h)  # the state transition of the double pole at -w, closed form
+    ad = e * np.array([[1.0 + w * h, h], [-w * w * h, 1.0 - w * h]])
+    bd = np.array([1.0 - (1.0 + w * h) * e, w * w * h * e])
+    p, v = u[0].copy(), np.zeros(u.shape[1])
+    out = np.empty_like(u)
+    for i in range(len(u)):
+        out[i] = p
+        p, v = ad[0, 0] * p + ad[0, 1] * v + bd[0] * u[i], \
+            ad[1, 0] * p + ad[1, 1] * v + bd[1] * u[i]
+    return out
+
+
+def follow_track(points, fps: float, time_constant: float = FOLLOW_TIME_CONSTANT
+                 ) -> np.ndarray:
+    """The smoothed horizontal path a follow camera looks along.
+
+    A critically damped second-order low-pass filter (natural frequency
+    1 / ``time_constant``) run forwards and then backwards over the frames: zero phase
+    (no lag behind a steady walk), fourth order overall, so the sway of the steps
+    (about 1-2 Hz) is attenuated about 100-fold at the default 0.5 s while a fall or a
+    start is followed within about a second. The ends are extended by odd reflection
+    (a steady motion continues straight) so that the filter starts without a transient;
+    non-finite frames (a diverged simulation) are interpolated from their neighbours.
+
+    Args:
+        points: (T, 2) or (T, 3) positions (world, m), e.g. the centre of mass; only x
+            and y are used.
+        fps: Frame rate (> 0).
+        time_constant: 1 / natural frequency of the filter (s, > 0).
+
+    Returns:
+        (T, 2) smoothed x, y.
+    """
+    x = _fill_nonfinite(np.asarray(points, dtype=np.float64).reshape(len(points), -1)[:, :2])
+    if not (fps > 0 and time_constant > 0):
+        raise ValueError(f"follow_track: fps and time_constant must be > 0, got {fps}, "
+                         f"{time_constant}")
+    T = len(x)
+    if T < 2:
+        return x
+    n = min(T - 1, int(math.ceil(6.0 * time_constant * fps)))
+    padded = np.concatenate([2 * x[0] - x[n:0:-1], x, 2 * x[-1] - x[-2:-n - 2:-1]])
+    h, w = 1.0 / fps, 1.0 / time_constant
+    y = _damped_pass(padded, h, w)
+    y = _damped_pass(y[::-1], h, w)[::-1]
+    return y[n:n + T]
+
+
+def follow_cameras(camera: Camera, targets) -> list[Camera]:
+    """The cameras of a follow view: ``camera`` translated (same orientation, distance
+    and intrinsics) so that it looks at ``targets[i]`` in frame i.
+
+    The point of ``camera``'s optical axis nearest to ``targets[0]`` is the point it is
+    taken to look at; frame i moves the camera by ``targets[i]`` minus that point.
+
+    Args:
+        camera: The view of frame 0 (before it is moved onto ``targets[0]``).
+        targets: (T, 3) points looked at (world, m).
+
+    Returns:
+        T :class:`physcap_jax.io.camera.Camera` records.
+    """
+    targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
+    eye, fwd = camera.center, camera.forward
+    look = eye + fwd * float(np.dot(targets[0] - eye, fwd))
+    return [Camera(camera.width, camera.height, camera.K, camera.R,
+                   camera.t - camera.R @ (p - look), camera.dist, camera.name)
+            for p in targets]
 
 
 # --------------------------------------------------------------------------- geometry input
@@ -365,29 +466,65 @@ def _plane_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(n, u)
 
 
-def _ground_layer(view: _View, env: Environment | None, center: np.ndarray,
-                  extent: float = 12.0, spacing: float = 0.5) -> np.ndarray:
-    img = np.empty((view.h, view.w, 3), np.uint8)
-    img[:] = _BACKGROUND
-    if env is None or env.ground is None:
+class _GroundGrid:
+    """The ground plane and its grid lines, fixed in the world: a quad and lines every
+    ``spacing`` metres covering ``extent`` metres around every point in ``centres`` (all the
+    points a follow camera looks at), so that nothing slides or pops as the camera moves.
+    The grid lines through the world origin are drawn thicker."""
+
+    def __init__(self, env: Environment | None, centres: np.ndarray, extent: float = 12.0,
+                 spacing: float = 0.5):
+        self.ground = None if env is None else env.ground
+        if self.ground is None:
+            return
+        n = np.asarray(self.ground.normal, dtype=np.float64)
+        u, v = _plane_basis(n)
+        origin = self.ground.offset * n
+        c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+        c = c[np.isfinite(c).all(-1)]
+        if not len(c):
+            c = np.zeros((1, 3))
+        cu, cv_ = c @ u, c @ v
+        lo_u = math.floor((cu.min() - extent) / spacing)
+        hi_u = math.ceil((cu.max() + extent) / spacing)
+        lo_v = math.floor((cv_.min() - extent) / spacing)
+        hi_v = math.ceil((cv_.max() + extent) / spacing)
+        a_u, b_u, a_v, b_v = lo_u * spacing, hi_u * spacing, lo_v * spacing, hi_v * spacing
+        self.quad = np.array([origin + su * u + sv * v
+                              for su, sv in ((a_u, a_v), (b_u, a_v), (b_u, b_v), (a_u, b_v))])
+        iu = np.arange(lo_u, hi_u + 1)
+        iv = np.arange(lo_v, hi_v + 1)
+        su, sv = iu[:, None] * spacing, iv[:, None] * spacing
+        start = np.concatenate([origin + su * u + a_v * v, origin + sv * v + a_u * u])
+        end = np.concatenate([origin + su * u + b_v * v, origin + sv * v + b_u * u])
+        self.segments = np.stack([start, end], 1)  # (L, 2, 3)
+        self.axis = np.concatenate([iu == 0, iv == 0])  # (L,) the lines through the origin
+
+    def draw(self, view: _View) -> np.ndarray:
+        img = np.empty((view.h, view.w, 3), np.uint8)
+        img[:] = _BACKGROUND
+        if self.ground is None:
+            return img
+        _fill_poly(img, view, self.quad, _GROUND)
+        pc = view.to_cam(self.segments)  # (L, 2, 3)
+        za, zb = pc[:, 0, 2], pc[:, 1, 2]
+        keep = (za >= NEAR) | (zb >= NEAR)
+        a, b = pc[keep, 0], pc[keep, 1]
+        za, zb = za[keep], zb[keep]
+        with np.errstate(divide="ignore", invalid="ignore"):  # one end behind: clip it
+            sa = ((NEAR - za) / (zb - za))[:, None]
+            sb = ((NEAR - zb) / (za - zb))[:, None]
+            a, b = (np.where((za < NEAR)[:, None], a + sa * (b - a), a),
+                    np.where((zb < NEAR)[:, None], b + sb * (a - b), b))
+        axis = self.axis[keep]
+        for thick in (False, True):
+            sel = axis == thick
+            if not sel.any():
+                continue
+            uv = _fix(view.proj(np.stack([a[sel], b[sel]], 1)))  # (L', 2, 2)
+            cv2.polylines(img, list(uv.reshape(-1, 2, 1, 2)), False, _GRID, 2 if thick else 1,
+                          cv2.LINE_AA, _SHIFT)
         return img
-    n = np.asarray(env.ground.normal, dtype=np.float64)
-    u, v = _plane_basis(n)
-    origin = env.ground.offset * n
-    # Grid anchored to the world (not the camera) so that it does not slide between runs.
-    cu = round(float(np.dot(center, u)) / spacing) * spacing
-    cv_ = round(float(np.dot(center, v)) / spacing) * spacing
-    o = origin + cu * u + cv_ * v
-    quad = np.array([o + sx * extent * u + sy * extent * v
-                     for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
-    _fill_poly(img, view, quad, _GROUND)
-    k = int(round(extent / spacing))
-    for i in range(-k, k + 1):
-        s = i * spacing
-        th = 2 if i == 0 else 1
-        _line(img, view, o + s * u - extent * v, o + s * u + extent * v, _GRID, th)
-        _line(img, view, o + s * v - extent * u, o + s * v + extent * u, _GRID, th)
-    return img
 
 
 def _world_geoms(pos: np.ndarray, quat: np.ndarray, g: dict[str, np.ndarray]
@@ -428,17 +565,91 @@ def _shadow(img, view: _View, ground, kind: int, c, rot, size) -> None:
     cv2.fillPoly(img, [hull], (0, 0, 0), cv2.LINE_AA, _SHIFT)
 
 
+_TEXT_INK = (20, 20, 20)
+_TEXT_HALO = (255, 255, 255)
+
+
 def _text(img, text: str, org: tuple[int, int], scale: float) -> None:
+    """Dark text with a light halo, drawn in place.
+
+    The halo is the text's own coverage grown by one pixel (a dilation), not the text
+    drawn again with a thicker pen: OpenCV's glyph advance grows with the pen thickness,
+    so a thicker copy runs ahead of the text and leaves stray glyphs after it.
+    """
     th = max(1, int(round(scale * 2)))
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), th + 2,
-                cv2.LINE_AA)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (20, 20, 20), th, cv2.LINE_AA)
+    mask = np.zeros(img.shape[:2], np.uint8)
+    cv2.putText(mask, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, 255, th, cv2.LINE_AA)
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return
+    y0, y1 = max(0, ys.min() - 2), ys.max() + 3
+    x0, x1 = max(0, xs.min() - 2), xs.max() + 3
+    ink = mask[y0:y1, x0:x1].astype(np.float32) / 255.0
+    halo = cv2.dilate(ink, np.ones((3, 3), np.uint8))
+    roi = img[y0:y1, x0:x1].astype(np.float32)
+    for alpha, colour in ((halo, _TEXT_HALO), (ink, _TEXT_INK)):
+        roi += alpha[..., None] * (np.asarray(colour, np.float32) - roi)
+    img[y0:y1, x0:x1] = np.round(roi).astype(np.uint8)
+
+
+def _follow_targets(follow, body_pos: np.ndarray, obj_pos: np.ndarray, center: np.ndarray,
+                    env: Environment | None, fps: float) -> np.ndarray:
+    """(T, 3) points a follow camera looks at: the smoothed horizontal position of
+    ``follow`` (default: the mean of the part positions, else of the objects), at the
+    height of ``center`` plus the rise of a tilted ground under them."""
+    T = len(body_pos)
+    if follow is None:
+        src = body_pos if body_pos.shape[1] else obj_pos
+        if src.shape[1]:
+            with np.errstate(invalid="ignore"):
+                ok = np.isfinite(src).all(-1, keepdims=True)
+                n = ok.sum(1)
+                follow = np.where(n > 0, np.where(ok, src, 0.0).sum(1) / np.maximum(n, 1),
+                                  np.nan)
+        else:
+            follow = np.repeat(center[None], T, 0)
+    follow = np.asarray(follow, dtype=np.float64)
+    if follow.shape != (T, 3):
+        raise ValueError(f"follow: expected shape ({T}, 3), got {follow.shape}")
+    xy = follow_track(follow, fps)
+    z = np.full(T, float(center[2]))
+    ground = None if env is None else env.ground
+    if ground is not None and abs(ground.normal[2]) > 0.1:
+        n = np.asarray(ground.normal, dtype=np.float64)
+        h = (ground.offset - xy @ n[:2]) / n[2]  # ground height under the path
+        z += h - h[0]
+    return np.concatenate([xy, z[:, None]], 1)
+
+
+def _follow_default_camera(targets: np.ndarray, body_pos: np.ndarray, W: int, H: int
+                           ) -> Camera:
+    """The view of a follow camera: :func:`default_camera` at the first target, turned
+    across the main direction of travel (a walk crosses the image), at a distance that
+    keeps the largest extent of the body in any frame in view."""
+    direction = np.array([0.8, -1.0, 0.4])
+    travel = targets[-1, :2] - targets[0, :2]
+    if np.linalg.norm(travel) > 0.25:
+        perp = np.array([-travel[1], travel[0]]) / np.linalg.norm(travel)
+        if perp @ direction[:2] < 0:  # of the two sides, the one nearer the default view
+            perp = -perp
+        direction = np.array([perp[0], perp[1], 0.45])
+    ok = np.isfinite(body_pos).all(-1)  # (T, B)
+    extent = 0.0
+    for t in np.flatnonzero(ok.any(1)):
+        p = body_pos[t][ok[t]]
+        extent = max(extent, float(np.max(p.max(0) - p.min(0))))
+    distance = max(4.0, 1.3 * extent / math.tan(math.radians(30.0)))
+    return default_camera(targets[0], W, H, distance=distance, direction=direction)
 
 
 class _Scene:
     """Everything a frame needs, prepared once per video."""
 
-    def __init__(self, body_pos, body_quat, geoms, env, camera, size, objects, colors, contact):
+    def __init__(self, body_pos, body_quat, geoms, env, camera, size, objects, colors, contact,
+                 camera_mode: str = "fixed", fps: float = 30.0, follow=None):
+        if camera_mode not in CAMERA_MODES:
+            raise ValueError(f"camera_mode: must be one of {', '.join(CAMERA_MODES)}, got "
+                             f"{camera_mode!r}")
         body_pos, body_quat = _check_frames(body_pos, body_quat, "body")
         T, B = body_pos.shape[:2]
         if T < 1:
@@ -466,6 +677,7 @@ class _Scene:
         self.n_body_geoms = len(g["type"])
 
         pts0 = [body_pos[0]]
+        obj_pos = np.zeros((T, 0, 3))
         if objects is not None:
             opos, oquat = _check_frames(objects["pos"], objects["quat"], "objects")
             if opos.shape[0] != T:
@@ -481,6 +693,7 @@ class _Scene:
             self.rots.append(orot)
             self.colors.append(np.tile(_OBJECT, (len(og["type"]), 1)).astype(np.float64))
             pts0.append(opos[0])
+            obj_pos = opos
         self.kinds = np.concatenate(self.kinds)
         self.sizes = np.concatenate(self.sizes)
         self.centres = np.concatenate(self.centres, axis=1)
@@ -491,21 +704,29 @@ class _Scene:
         pts = pts[np.isfinite(pts).all(-1)]
         center = pts.mean(0) if len(pts) else np.array([0.0, 0.0, 1.0])
         W, H = int(size[0]), int(size[1])
-        if camera is None:
-            camera = default_camera(center, W, H)
-        self.view = _View(camera, (W, H))
+        if camera_mode == "fixed":
+            if camera is None:
+                camera = default_camera(center, W, H)
+            cameras = [camera]
+            looked_at = center[None]
+        else:
+            looked_at = _follow_targets(follow, body_pos, obj_pos, center, env, fps)
+            if camera is None:
+                camera = _follow_default_camera(looked_at, body_pos, W, H)
+            cameras = follow_cameras(camera, looked_at)
+        self.views = [_View(c, (W, H)) for c in cameras]
         self.env = env
-        self.background = _ground_layer(self.view, env, center)
+        self.grid = _GroundGrid(env, looked_at)
+        self.background = self.grid.draw(self.views[0]) if len(self.views) == 1 else None
         self.boxes = []
         if env is not None:
             for b in env.boxes:
-                c = np.asarray(b.center, dtype=np.float64)
-                self.boxes.append((float(self.view.to_cam(c)[2]), c, b.rotation(),
+                self.boxes.append((np.asarray(b.center, dtype=np.float64), b.rotation(),
                                    0.5 * np.asarray(b.size, dtype=np.float64)))
 
     def frame(self, i: int, label: str | None) -> np.ndarray:
-        view = self.view
-        img = self.background.copy()
+        view = self.views[i if len(self.views) > 1 else 0]
+        img = self.background.copy() if self.background is not None else self.grid.draw(view)
         c_all, r_all = self.centres[i], self.rots[i]
         ok = np.isfinite(c_all).all(-1) & np.isfinite(r_all).all((-1, -2))
         if self.env is not None and self.env.ground is not None:
@@ -521,11 +742,11 @@ class _Scene:
         for k in np.flatnonzero(ok):
             items.append((float(depth[k]), 1, k))
         for j, box in enumerate(self.boxes):
-            items.append((box[0], 0, j))
+            items.append((float(view.to_cam(box[0])[2]), 0, j))
         items.sort(key=lambda it: -it[0])
         for _, is_geom, k in items:
             if not is_geom:
-                _, c, rot, half = self.boxes[k]
+                c, rot, half = self.boxes[k]
                 _draw_box(img, view, c, rot, half, _STATIC_BOX)
                 continue
             color = tuple(float(c) for c in self.colors[k])
@@ -550,7 +771,7 @@ def render_frame(body_pos, body_quat, geoms, env: Environment | None,
                  camera: Camera | None = None,
                  size: tuple[int, int] = (640, 360), objects=None, colors=None, contact=None,
                  label: str | None = None) -> np.ndarray:
-    """Renders one frame (BGR uint8 image of shape (height, width, 3)).
+    """Renders one frame (BGR uint8 image of shape (height, width, 3)) with a fixed camera.
 
     Args:
         body_pos: (B, 3) part centre-of-mass positions.
@@ -572,6 +793,7 @@ def render_preview(path_mp4: str | os.PathLike, body_pos, body_quat, geoms,
                    env: Environment | None, fps: float, camera: Camera | None = None,
                    size: tuple[int, int] = (640, 360), objects: Mapping[str, Any] | None = None,
                    *, colors=None, contact=None, title: str | None = None,
+                   camera_mode: str = "follow", follow=None,
                    progress: Callable[[int, int], None] | None = None) -> Path:
     """Draws every frame with OpenCV and writes an mp4 (codec 'mp4v').
 
@@ -588,8 +810,12 @@ def render_preview(path_mp4: str | os.PathLike, body_pos, body_quat, geoms,
         camera: The view (:class:`physcap_jax.io.camera.Camera`; distortion is not
             applied). For a camera of another image size the rows of K are scaled by
             the width and height ratios (a principal point at the image centre
-            (width / 2, height / 2) stays there). Default: :func:`default_camera` at
-            the mean position of frame 0.
+            (width / 2, height / 2) stays there). With ``camera_mode="follow"`` it is
+            moved onto the followed point in every frame (:func:`follow_cameras`).
+            Default: "fixed": :func:`default_camera` at the mean position of frame 0;
+            "follow": :func:`default_camera` at the followed point, looking across the
+            main direction of travel, at least 4 m away (farther for a body whose
+            extent in some frame needs it).
         size: (width, height) of the video in pixels.
         objects: Free objects: ``{"pos": (T, N, 3), "quat": (T, N, 4),
             "geoms": geoms with body = object index}``; instead of ``geoms``,
@@ -597,6 +823,10 @@ def render_preview(path_mp4: str | os.PathLike, body_pos, body_quat, geoms,
         colors: Optional (G, 3) BGR colours of the body geoms.
         contact: Optional (T, B) bool; parts in contact are tinted red.
         title: Optional text shown before the frame counter.
+        camera_mode: "follow" (the camera moves with the smoothed horizontal position of
+            ``follow``, :func:`follow_track`) or "fixed" (one camera for all frames).
+        follow: Optional (T, 3) point a follow camera tracks, the body's centre of mass
+            (default: the mean of the part positions; of the objects without parts).
         progress: Optional callback ``progress(frames_done, T)``.
 
     Returns:
@@ -611,7 +841,8 @@ def render_preview(path_mp4: str | os.PathLike, body_pos, body_quat, geoms,
     W, H = (int(s) for s in size)
     if W < 2 or H < 2:
         raise ValueError(f"render_preview: size must be at least (2, 2), got {size!r}")
-    scene = _Scene(body_pos, body_quat, geoms, env, camera, (W, H), objects, colors, contact)
+    scene = _Scene(body_pos, body_quat, geoms, env, camera, (W, H), objects, colors, contact,
+                   camera_mode=camera_mode, fps=float(fps), follow=follow)
     path = Path(path_mp4)
     with atomic_path(path) as tmp:
         writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
