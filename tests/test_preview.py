@@ -190,3 +190,132 @@ def test_bad_input(tmp_path, kwargs, match):
     with pytest.raises(ValueError, match=match):
         render_preview(tmp_path / "x.mp4", size=(64, 48), **args)
     assert os.listdir(tmp_path) == []
+
+
+# --------------------------------------------------------------------------- overlay text
+
+
+def _ink_columns(img, background) -> np.ndarray:
+    """Columns of the top band holding anything but the background colour."""
+    diff = np.abs(img[:30].astype(int) - np.asarray(background)).max(-1)
+    return np.flatnonzero(diff.max(0) > 0)
+
+
+def test_overlay_text_leaves_nothing_after_it():
+    # Two frames with different text, the longer one first: everything to the right of the
+    # shorter text (its dark ink plus the one-pixel halo and anti-aliasing) is background.
+    size = (320, 48)
+    blank = render_frame(np.zeros((0, 3)), np.zeros((0, 4)), None, None, size=size)
+    bg = blank[0, 0]
+    assert (blank == bg).all()
+    long = render_frame(np.zeros((0, 3)), np.zeros((0, 4)), None, None, size=size,
+                        label="a_long_file_name.yaml  t =  10.00 s  frame 300/300")
+    short = render_frame(np.zeros((0, 3)), np.zeros((0, 4)), None, None, size=size,
+                         label="walk.yaml  t =   0.00 s  frame 1/30")
+    for img in (long, short):
+        dark = np.flatnonzero((img[:30].max(-1) < 100).any(0))  # the text's own ink
+        assert len(dark) > 20
+        ink = _ink_columns(img, bg)
+        # the halo reaches at most 2 pixels past the last dark column (dilation + AA)
+        assert ink.max() <= dark.max() + 2, (ink.max(), dark.max())
+        assert ink.min() >= dark.min() - 2
+    assert _ink_columns(long, bg).max() > _ink_columns(short, bg).max() + 50
+    after = _ink_columns(short, bg).max() + 1
+    assert (short[:, after:] == bg).all()
+    assert (short[30:] == bg).all()
+
+
+# --------------------------------------------------------------------------- follow camera
+
+
+def test_follow_track_has_no_lag_on_a_steady_walk():
+    from physcap_jax.app.preview import follow_track
+
+    fps = 60.0
+    t = np.arange(300) / fps
+    ramp = np.stack([1.3 * t - 0.5, -0.2 * t + 0.1, np.full_like(t, 0.9)], 1)
+    np.testing.assert_allclose(follow_track(ramp, fps), ramp[:, :2], atol=1e-5)  # 10 um
+    # a 2 Hz sway of 5 cm is attenuated like the zero-phase filter's |H|^2 =
+    # (1 + (W / w)^2)^-2 of the continuous critically damped pass (w = 1 / 0.5 s), measured
+    # 8-12 s into a 20 s walk, far from the ends (where the fitted lines meet the sway)
+    W, w = 2 * np.pi * 2.0, 2.0
+    t = np.arange(1201) / fps
+    ramp = np.stack([1.3 * t - 0.5, -0.2 * t + 0.1, np.full_like(t, 0.9)], 1)
+    sway = ramp.copy()
+    sway[:, 1] += 0.05 * np.sin(W * t)
+    res = follow_track(sway, fps)[:, 1] - ramp[:, 1]
+    mid = slice(480, 720)
+    expect = 0.05 / (1 + (W / w) ** 2) ** 2
+    got = np.max(np.abs(res[mid]))
+    assert 0.7 * expect < got < 1.3 * expect, (got, expect)
+    assert got < 1e-3 * 0.05 * 100  # the subject does not jitter: 0.1 % of the sway
+
+
+def test_follow_track_follows_a_fall_and_skips_nan():
+    from physcap_jax.app.preview import follow_track
+
+    fps = 30.0
+    x = np.zeros((120, 3))
+    x[45:, 0] = 1.0  # the body falls 1 m forward at t = 1.5 s
+    y = follow_track(x, fps)
+    assert np.all(np.diff(y[:, 0]) >= -1e-9)  # monotone: no overshoot of a critical filter
+    # zero phase: the response is symmetric about the step (y(t0 + s) + y(t0 - s) = 1)
+    k = np.arange(40)
+    np.testing.assert_allclose(y[45 + k, 0] + y[44 - k, 0], 1.0, atol=1e-3)
+    assert y[45 + 44, 0] > 0.93 and y[0, 0] < 0.07  # within 7 cm 1.5 s either side
+    np.testing.assert_allclose(y[:, 1], 0.0, atol=1e-12)
+    x[50:60] = np.nan
+    y2 = follow_track(x, fps)
+    assert np.isfinite(y2).all()
+    np.testing.assert_allclose(y2[-1], [1.0, 0.0], atol=0.02)
+
+
+def test_follow_cameras_keep_the_target_at_one_pixel():
+    from physcap_jax.app.preview import follow_cameras
+
+    cam = default_camera((0.0, 0.0, 1.0), 160, 90)
+    targets = np.array([[0.0, 0.0, 1.0], [1.0, 0.5, 1.0], [3.0, -2.0, 1.2]])
+    cams = follow_cameras(cam, targets)
+    for c, p in zip(cams, targets):
+        np.testing.assert_allclose(c.R, cam.R)
+        np.testing.assert_allclose(np.linalg.norm(c.center - p), 4.0)
+        uv, _ = project_points(c, p)
+        np.testing.assert_allclose(uv, [80.0, 45.0], atol=1e-9)
+
+
+def _orange_pixels(frame) -> int:
+    """Pixels of the torso capsule's colour (BGR (14, 127, 255), shaded or outlined)."""
+    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+    return int(((hsv[..., 0] > 8) & (hsv[..., 0] < 22) & (hsv[..., 1] > 150)
+                & (hsv[..., 2] > 120)).sum())
+
+
+def _frames(path):
+    cap = cv2.VideoCapture(str(path))
+    out = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        out.append(f)
+    cap.release()
+    return out
+
+
+def test_follow_camera_keeps_a_walk_in_the_picture(tmp_path):
+    T = 40
+    pos, quat, geoms = stick_figure(T)
+    x = np.linspace(0.0, 4.0, T)  # 4 m in 1.3 s at 30 frames/s
+    pos[:, :, 0] = pos[0, :, 0] + x[:, None]
+    counts = {}
+    for mode in ("fixed", "follow"):
+        out = tmp_path / f"{mode}.mp4"
+        render_preview(out, pos, quat, geoms, ENV, fps=30.0, size=(96, 64), camera_mode=mode)
+        frames = _frames(out)
+        assert len(frames) == T
+        counts[mode] = [_orange_pixels(f) for f in frames]
+    assert counts["fixed"][0] > 20 and counts["fixed"][-1] == 0  # the walk leaves the view
+    assert min(counts["follow"]) > 20  # the follow camera keeps it in every frame
+    with pytest.raises(ValueError, match="camera_mode"):
+        render_preview(tmp_path / "x.mp4", pos, quat, geoms, ENV, 30.0, size=(64, 48),
+                       camera_mode="orbit")

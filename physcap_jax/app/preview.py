@@ -158,14 +158,28 @@ def _fill_nonfinite(x: np.ndarray) -> np.ndarray:
     return x
 
 
+def _line_fit(x: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The least-squares line through the (m, D) samples ``x`` (at frames 0..m-1),
+    evaluated at frames ``at``."""
+    i = np.arange(len(x), dtype=np.float64)
+    ic = i - i.mean()
+    slope = (ic @ (x - x.mean(0))) / max(float(ic @ ic), 1e-300)
+    return x.mean(0) + (np.asarray(at, np.float64)[:, None] - i.mean()) * slope
+
+
 def _damped_pass(u: np.ndarray, h: float, w: float) -> np.ndarray:
     """One causal pass of the critically damped filter p'' = w^2 (u - p) - 2 w p' over
     (n, D) samples ``h`` apart (exact discretisation for u held over each interval),
-    starting at rest at u[0]."""
+    starting in the steady state of the straight line fitted to the first 6 / w seconds
+    (a critically damped filter trails a ramp of slope s by 2 s / w)."""
     e = math.exp(-w * h)  # the state transition of the double pole at -w, closed form
     ad = e * np.array([[1.0 + w * h, h], [-w * w * h, 1.0 - w * h]])
     bd = np.array([1.0 - (1.0 + w * h) * e, w * w * h * e])
-    p, v = u[0].copy(), np.zeros(u.shape[1])
+    k = int(min(len(u), max(2, round(6.0 / (w * h)))))
+    tk = (np.arange(k) - 0.5 * (k - 1)) * h
+    slope = (tk @ (u[:k] - u[:k].mean(0))) / max(float(tk @ tk), 1e-300)
+    # the held input trails the line by h / 2 more
+    p, v = u[:k].mean(0) + slope * (tk[0] - 2.0 / w - 0.5 * h), slope
     out = np.empty_like(u)
     for i in range(len(u)):
         out[i] = p
@@ -182,9 +196,10 @@ def follow_track(points, fps: float, time_constant: float = FOLLOW_TIME_CONSTANT
     1 / ``time_constant``) run forwards and then backwards over the frames: zero phase
     (no lag behind a steady walk), fourth order overall, so the sway of the steps
     (about 1-2 Hz) is attenuated about 100-fold at the default 0.5 s while a fall or a
-    start is followed within about a second. The ends are extended by odd reflection
-    (a steady motion continues straight) so that the filter starts without a transient;
-    non-finite frames (a diverged simulation) are interpolated from their neighbours.
+    start is followed within about a second. Each end is extended by the straight line
+    fitted to its ``2 * time_constant`` seconds (a steady motion continues straight), so the
+    filter starts without a transient; non-finite frames (a diverged simulation) are
+    interpolated from their neighbours.
 
     Args:
         points: (T, 2) or (T, 3) positions (world, m), e.g. the centre of mass; only x
@@ -202,8 +217,10 @@ def follow_track(points, fps: float, time_constant: float = FOLLOW_TIME_CONSTANT
     T = len(x)
     if T < 2:
         return x
-    n = min(T - 1, int(math.ceil(6.0 * time_constant * fps)))
-    padded = np.concatenate([2 * x[0] - x[n:0:-1], x, 2 * x[-1] - x[-2:-n - 2:-1]])
+    n = int(math.ceil(6.0 * time_constant * fps))
+    m = int(min(T, max(2, round(2.0 * time_constant * fps))))
+    padded = np.concatenate([_line_fit(x[:m], -np.arange(n, 0, -1)), x,
+                             _line_fit(x[::-1][:m], -np.arange(n, 0, -1))[::-1]])
     h, w = 1.0 / fps, 1.0 / time_constant
     y = _damped_pass(padded, h, w)
     y = _damped_pass(y[::-1], h, w)[::-1]
