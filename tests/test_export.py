@@ -214,3 +214,115 @@ def test_bvh_round_trip_segment_scaled_body(tmp_path):
     # a uniform-height reading of the same motion would be centimetres off
     uni = joint_positions(get_body_model("vondrak18", height=1.6), pos, quat)
     assert 1000 * np.linalg.norm(uni - ref, axis=-1).max() > 20
+
+
+# --------------------------------------------------------------------------- mp4 view
+
+
+def _walk_motion(T: int = 20, distance: float = 4.0) -> dict:
+    """One random pose carried ``distance`` metres along x over T frames at 30 fps."""
+    m = random_motion("vondrak18", T=1)
+    shift = np.zeros((T, 1, 3))
+    shift[:, 0, 0] = np.linspace(0.0, distance, T)
+    pos = m["body_pos"] - m["body_pos"][0, 0] * [1, 1, 0] + shift  # pelvis over the origin
+    return dict(m, joints=np.repeat(m["joints"], T, 0) + shift - m["body_pos"][0, 0] * [1, 1, 0],
+                q=np.repeat(m["q"], T, 0), body_pos=pos,
+                body_quat=np.repeat(m["body_quat"], T, 0),
+                contact=np.zeros((T, pos.shape[1]), bool), com=pos.mean(1))
+
+
+def _video(path):
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    cap.release()
+    return frames
+
+
+def _saturated(frame) -> int:
+    """Pixels of the body's palette colours (the ground, grid, background and static
+    boxes are all nearly grey)."""
+    import cv2
+
+    return int((cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)[..., 1] > 100).sum())
+
+
+def test_mp4_camera_follows_the_walk(tmp_path, capsys):
+    p = tmp_path / "walk.npz"
+    save_motion(p, **_walk_motion())
+    seen = {}
+    for mode in ("follow", "fixed"):
+        out = tmp_path / f"{mode}.mp4"
+        args = ["export", str(p), "--mp4", str(out), "--no-progress"]
+        assert main(args + (["--camera", "fixed"] if mode == "fixed" else [])) == 0
+        assert f"{mode} camera, ground plane only" in capsys.readouterr().out
+        frames = _video(out)
+        assert len(frames) == 20 and frames[0].shape == (360, 640, 3)
+        seen[mode] = [_saturated(f) for f in frames]
+    assert seen["fixed"][0] > 500 and seen["fixed"][-1] < 0.02 * seen["fixed"][0]  # left it
+    assert min(seen["follow"]) > 500  # in view throughout
+
+
+def test_mp4_draws_the_world_of_a_scene(tmp_path, capsys):
+    m = _walk_motion(T=6, distance=0.3)
+    ball = {"shape": "sphere", "size": [0.25], "pos": [0.5, -0.8, 0.25]}
+    m["objects_pos"] = np.tile([[0.5, -0.8, 0.25]], (6, 1, 1))
+    m["objects_quat"] = np.tile([[1.0, 0, 0, 0]], (6, 1, 1))
+    p = tmp_path / "run" / "motion.npz"
+    p.parent.mkdir()
+    save_motion(p, **m)
+    box = {"center": [0.6, 0.9, 0.4], "size": [0.8, 0.8, 0.8]}
+    env = tmp_path / "env.yaml"
+    env.write_text(f"environment:\n  boxes: [{box}]\nobjects: [{ball}]\n")
+    scene = tmp_path / "scene.yaml"
+    scene.write_text(f"duration: 1.0\nenvironment:\n  boxes: [{box}]\nobjects: [{ball}]\n")
+    videos = {}
+    for name, extra in (("plain", []), ("env", ["--scene", str(env)]),
+                        ("scene", ["--scene", str(scene)])):
+        out = tmp_path / f"{name}.mp4"
+        assert main(["export", str(p), "--mp4", str(out), "--no-progress"] + extra) == 0
+        msg = capsys.readouterr().out
+        assert ("ground plane only" in msg) == (name == "plain")
+        videos[name] = _video(out)[0].astype(int)
+    # the same world either way; the box and ball change many pixels of the plain view
+    assert np.abs(videos["env"] - videos["scene"]).max() <= 2
+    changed = (np.abs(videos["env"] - videos["plain"]).max(-1) > 30).sum()
+    assert changed > 3000, changed
+    # a scene.yaml beside the motion is used by default
+    (p.parent / "scene.yaml").write_text(scene.read_text())
+    out = tmp_path / "beside.mp4"
+    assert main(["export", str(p), "--mp4", str(out), "--no-progress"]) == 0
+    assert "world of " + str(p.parent / "scene.yaml") in capsys.readouterr().out
+    assert np.abs(_video(out)[0].astype(int) - videos["scene"]).max() <= 2
+
+
+def test_mp4_bad_world_exit_2_nothing_written(tmp_path, capsys):
+    m = _walk_motion(T=4, distance=0.2)
+    p = tmp_path / "m.npz"
+    save_motion(p, **m)
+    out = tmp_path / "o" / "v.mp4"
+    assert main(["export", str(p), "--mp4", str(out), "--scene",
+                 str(tmp_path / "none.yaml")]) == 2
+    assert "--scene" in capsys.readouterr().err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("environment:\n  boxes: [{center: [0, 0, 0]}]\n")
+    assert main(["export", str(p), "--mp4", str(out), "--scene", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "bad.yaml" in err and "size" in err
+    two = tmp_path / "two.yaml"
+    two.write_text("objects: [{shape: sphere}, {shape: sphere}]\n")
+    m1 = dict(m, objects_pos=np.zeros((4, 1, 3)), objects_quat=np.tile([1.0, 0, 0, 0],
+                                                                      (4, 1, 1)))
+    save_motion(p, **m1)
+    assert main(["export", str(p), "--mp4", str(out), "--scene", str(two)]) == 2
+    assert "objects_pos" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # argparse: choices
+        main(["export", str(p), "--mp4", str(out), "--camera", "orbit"])
+    assert e.value.code == 2 and "invalid choice: 'orbit'" in capsys.readouterr().err
+    assert not out.parent.exists()

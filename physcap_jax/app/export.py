@@ -22,8 +22,12 @@ glTF xyzw); times i / fps. The glTF JSON and binary buffer are written here with
 (trimesh writes no animations): float32 accessors with min/max, 4-byte aligned buffer
 views, GLB container version 2.
 
-MP4 (:func:`export_mp4`): the preview renderer (:func:`physcap_jax.app.preview.render_preview`)
-with the default ground, at most 60 frames/s (every k-th frame).
+MP4 (:func:`export_mp4`): the preview renderer (:func:`physcap_jax.app.preview.render_preview`),
+at most 60 frames/s (every k-th frame), by default with the camera following the motion's
+centre of mass (``com``). The world drawn is the one of a scene file, controller file or
+environment file (:func:`load_world`): the ground grid, the static boxes and the free
+objects (when the motion holds their states); without one, the ground plane z = 0 (at the
+motion's ``ground_height`` when it has one, e.g. a retargeted clip's floor).
 """
 
 from __future__ import annotations
@@ -39,9 +43,9 @@ import numpy as np
 
 from physcap_jax.math.rotations import quat_to_mat_np
 
-__all__ = ["BVH_JOINT_TOL", "GLB_MAGIC", "MAX_JOINT_GAP", "MAX_VIDEO_FPS", "accessor_array",
-           "assembled_body", "export_bvh", "export_glb", "export_mp4", "glb_bytes",
-           "joint_gaps", "part_mesh", "read_glb"]
+__all__ = ["BVH_JOINT_TOL", "GLB_MAGIC", "MAX_JOINT_GAP", "MAX_VIDEO_FPS", "WORLD_FILE_NAME",
+           "accessor_array", "assembled_body", "default_world", "export_bvh", "export_glb",
+           "export_mp4", "glb_bytes", "joint_gaps", "load_world", "part_mesh", "read_glb"]
 
 GLB_MAGIC = 0x46546C67  # "glTF"
 _JSON_CHUNK = 0x4E4F534A
@@ -51,6 +55,7 @@ _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 MAX_VIDEO_FPS = 60.0
 BVH_JOINT_TOL = 0.5e-3  # m: joints a rigid BVH would misplace by more get position channels
 MAX_JOINT_GAP = 0.05  # m: a larger gap between a joint's two sides means unassembled parts
+WORLD_FILE_NAME = "scene.yaml"  # a scene file beside a motion (physcap demo writes one)
 
 
 def assembled_body(motion: dict[str, Any], source: str = "<motion>"):
@@ -285,26 +290,99 @@ def accessor_array(gltf: dict, binary: bytes, index: int) -> np.ndarray:
     return a.reshape(acc["count"], n) if n > 1 else a
 
 
+def load_world(path: str | os.PathLike, body_model: str = "vondrak18"):
+    """The world of a scene file, a controller file or an environment file.
+
+    Args:
+        path: SCENE.yaml (:func:`physcap_jax.io.scene.load_scene`), CONTROLLER.json (its
+            own world) or ENV.yaml (the ``physcap replay --env`` schema: any of
+            ``environment``, ``objects``, ``pushes``, ``attachments``; what it leaves out
+            is the default: flat ground, no boxes, no objects).
+        body_model: The body model that names parts in an environment file's pushes.
+
+    Returns:
+        ``(environment, objects)``: a :class:`physcap_jax.io.scene.Environment` and a tuple
+        of :class:`physcap_jax.io.scene.FreeObject`.
+
+    Raises:
+        ValueError: The file's own one-line message (missing, unreadable, invalid).
+    """
+    import yaml
+
+    from physcap_jax.io.controller import WORLD_KEYS, load_controller, load_env_file
+    from physcap_jax.io.scene import Environment, load_scene
+
+    src = os.fspath(path)
+    if not os.path.isfile(src):
+        raise ValueError(f"{src}: world file not found (a scene .yaml, controller .json or "
+                         "environment .yaml)")
+    if src.lower().endswith(".json"):
+        cf = load_controller(src)
+        return cf.environment, tuple(cf.objects)
+    try:
+        with open(src, encoding="utf-8") as f:
+            data = yaml.safe_load(f)
+    except (OSError, yaml.YAMLError, UnicodeDecodeError):
+        data = None  # load_scene reports it
+    if isinstance(data, dict) and data and set(data) <= set(WORLD_KEYS):
+        env = load_env_file(src, body_model if body_model != "none" else "vondrak18")
+        return env.get("environment", Environment()), tuple(env.get("objects", ()))
+    scene = load_scene(src)
+    return scene.environment, tuple(scene.objects)
+
+
+def default_world(motion: dict[str, Any]):
+    """The world drawn without a world file: the ground plane z = 0, or z =
+    ``ground_height`` for a motion that has it (a retargeted clip's floor); no boxes."""
+    from physcap_jax.io.scene import Environment, Ground
+
+    h = motion.get("ground_height")
+    h = float(np.asarray(h)) if h is not None and np.size(h) == 1 else 0.0
+    return Environment(Ground(offset=h if math.isfinite(h) else 0.0)), ()
+
+
 def export_mp4(motion: dict[str, Any], path: str | os.PathLike, source: str = "<motion>",
-               size: tuple[int, int] = (640, 360), progress: bool = False) -> Path:
+               size: tuple[int, int] = (640, 360), progress: bool = False,
+               camera_mode: str = "follow", world=None) -> Path:
     """Renders the motion with the preview renderer (at most 60 frames/s).
 
     Args:
+        size: (width, height) in pixels.
         progress: Show a tqdm progress bar (stderr).
+        camera_mode: "follow" (the camera follows the smoothed horizontal position of the
+            motion's ``com``) or "fixed" (the view of the first frame throughout).
+        world: ``(environment, objects)`` as :func:`load_world` returns; default
+            :func:`default_world`. Objects are drawn when the motion's ``objects_pos``
+            and ``objects_quat`` hold one state per object.
+
+    Raises:
+        ValueError: A world whose objects do not match the motion's, or bad arguments.
     """
     from tqdm import tqdm
 
-    from physcap_jax.app.preview import geoms_from_model, render_preview
-    from physcap_jax.io.scene import Environment
+    from physcap_jax.app.preview import CAMERA_MODES, geoms_from_model, render_preview
 
+    if camera_mode not in CAMERA_MODES:
+        raise ValueError(f"camera: must be one of {', '.join(CAMERA_MODES)}, got "
+                         f"{camera_mode!r}")
     body = assembled_body(motion, source)
+    env, objects = world if world is not None else default_world(motion)
     fps = float(motion["fps"])
     stride = max(1, int(math.ceil(fps / MAX_VIDEO_FPS - 1e-6)))
     sl = slice(None, None, stride)
+    obj = None
+    n_obj = motion["objects_pos"].shape[1] if "objects_pos" in motion else 0
+    if objects and n_obj:
+        if n_obj != len(objects) or "objects_quat" not in motion:
+            raise ValueError(f"{source}: objects_pos: {n_obj} object(s), the world file has "
+                             f"{len(objects)}")
+        obj = {"pos": motion["objects_pos"][sl], "quat": motion["objects_quat"][sl],
+               "specs": tuple(objects)}
     n = len(motion["body_pos"][sl])
     with tqdm(total=n, desc="mp4", unit="frame", disable=not progress, leave=False) as bar:
         return render_preview(path, motion["body_pos"][sl], motion["body_quat"][sl],
-                              geoms_from_model(body), Environment(), fps / stride,
+                              geoms_from_model(body), env, fps / stride, objects=obj,
                               contact=motion["contact"][sl], size=size,
-                              title=Path(source).name,
+                              title=Path(source).name, camera_mode=camera_mode,
+                              follow=motion["com"][sl],
                               progress=lambda done, total: bar.update(done - bar.n))

@@ -36,7 +36,11 @@ def register(sub, fmt) -> None:
             "GLB: glTF 2.0, one node per part with its capsule/box/sphere mesh, under a root "
             "node turning z-up into glTF's y-up; one animation with LINEAR translation and "
             "rotation samplers per part (t = i / fps).",
-            "MP4: the preview renderer (OpenCV, mp4v), at most 60 frames/s.",
+            "MP4: the preview renderer (OpenCV, mp4v), at most 60 frames/s; the camera "
+            "follows the centre of mass (com) smoothly unless --camera fixed; the world "
+            "drawn (ground grid, static boxes, free objects) is that of --scene, else of a "
+            "scene.yaml beside MOTION.npz (physcap demo writes one), else the ground plane "
+            "z = 0 (z = ground_height for a retargeted motion).",
             "Files are written atomically; bad input exits with status 2 and writes nothing."))
     e.add_argument("motion", metavar="MOTION.npz", help="motion file (motion.npz)")
     e.add_argument("--bvh", metavar="OUT.bvh", default=None, help="write a BVH file")
@@ -45,6 +49,13 @@ def register(sub, fmt) -> None:
     e.add_argument("--bvh-rigid", action="store_true",
                    help="BVH: position channels on the root only (default: also on joints "
                         "a rigid skeleton would misplace by more than 0.5 mm)")
+    e.add_argument("--camera", choices=("follow", "fixed"), default="follow",
+                   help="mp4: a camera that follows the centre of mass, or the fixed view "
+                        "of the first frame (default: %(default)s)")
+    e.add_argument("--scene", metavar="WORLD", default=None,
+                   help="mp4: the world to draw: SCENE.yaml, CONTROLLER.json or ENV.yaml "
+                        "(default: scene.yaml beside MOTION.npz if there is one, else the "
+                        "ground plane)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar (mp4)")
     e.add_argument("--out", metavar="DIR", default=None,
                    help="directory for all three formats (names from MOTION; default: none)")
@@ -93,6 +104,8 @@ def _export_targets(args) -> dict[str, str | None]:
                 option[k] = "--out"
     if all(v is None for v in targets.values()):
         raise ValueError("nothing to write: give --bvh, --glb, --mp4 or --out DIR")
+    if args.scene is not None and not Path(args.scene).is_file():
+        raise ValueError(f"--scene {args.scene}: file not found")
     for k, v in targets.items():
         if v is not None:
             output_file(v, option[k])
@@ -102,7 +115,14 @@ def _export_targets(args) -> dict[str, str | None]:
 
 
 def _export(args) -> str:
-    from physcap_jax.app.export import assembled_body, export_bvh, export_glb, export_mp4
+    from physcap_jax.app.export import (
+        WORLD_FILE_NAME,
+        assembled_body,
+        export_bvh,
+        export_glb,
+        export_mp4,
+        load_world,
+    )
     from physcap_jax.io.motion import load_motion
 
     targets = _export_targets(args)
@@ -110,17 +130,29 @@ def _export(args) -> str:
         raise FileNotFoundError(f"{args.motion}: motion file not found")
     motion = load_motion(args.motion)
     body = assembled_body(motion, args.motion)  # validate before writing anything
+    world, world_src = None, None
+    if targets["mp4"] is not None:
+        beside = Path(args.motion).parent / WORLD_FILE_NAME
+        world_src = args.scene if args.scene is not None else (
+            str(beside) if beside.is_file() else None)
+        if world_src is not None:
+            world = load_world(world_src, motion["body_model"])
     done = []
     writers = {"bvh": export_bvh, "glb": export_glb, "mp4": export_mp4}
     for k, v in targets.items():
         if v is not None:
             extra = {"bvh": {"rigid": args.bvh_rigid},
-                     "mp4": {"progress": not args.no_progress}}.get(k, {})
+                     "mp4": {"progress": not args.no_progress, "camera_mode": args.camera,
+                             "world": world}}.get(k, {})
             writers[k](motion, v, source=args.motion, **extra)
             done.append(v)
     T = motion["body_pos"].shape[0]
+    drawn = ""
+    if targets["mp4"] is not None:
+        drawn = (f"; mp4: {args.camera} camera, world of {world_src}" if world_src else
+                 f"; mp4: {args.camera} camera, ground plane only")
     return (f"export: {T} frames ({T / motion['fps']:.2f} s) of {body.name} "
-            f"(height {body.height:.3f} m) -> {', '.join(done)}")
+            f"(height {body.height:.3f} m) -> {', '.join(done)}{drawn}")
 
 
 def _evaluate(args) -> str:
