@@ -207,7 +207,7 @@ def _camera_for(body_pos: np.ndarray, obj_pos: np.ndarray, com: np.ndarray, size
 
 def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bool = True,
                    preview: bool = True, preview_size=(640, 360), controller=None,
-                   stop_on_nonfinite: bool = False) -> dict:
+                   stop_on_nonfinite: bool = False, camera: str = "follow") -> dict:
     """Simulate a scene and write DIR/motion.npz (and DIR/preview.mp4).
 
     Args:
@@ -226,6 +226,9 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         stop_on_nonfinite: on a non-finite state, write what was simulated before it as
             a valid motion.npz flagged ``incomplete`` (with ``nonfinite_step``) instead
             of raising.
+        camera: preview camera: "follow" (follows the centre of mass,
+            :func:`physcap_jax.app.preview.render_preview`) or "fixed" (one view that
+            keeps the whole motion in the picture).
 
     Returns:
         A summary dict: out_dir, motion, preview (paths or None), frames, fps, steps,
@@ -262,7 +265,7 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
     else:
         arrays = _motion_arrays(scene, world, steps, fps)
     motion_path, preview_path = _write_outputs(out_dir, scene, world.info, arrays, fps,
-                                               preview, preview_size, progress)
+                                               preview, preview_size, progress, camera)
     n_steps = scene.n_steps
     return {
         "out_dir": str(out_dir), "motion": str(motion_path),
@@ -455,7 +458,7 @@ def _motion_arrays(scene: Scene, world, steps: dict, fps: float) -> dict:
 
 
 def _write_outputs(out_dir: Path, scene: Scene, info, arrays: dict, fps: float,
-                   preview: bool, preview_size, progress: bool):
+                   preview: bool, preview_size, progress: bool, camera: str = "follow"):
     """Writes DIR/preview.mp4 (when ``preview``), then renames DIR/motion.npz into place
     (both atomic); on failure removes DIR again if it was created here and is empty.
     Returns (motion path, preview path or None)."""
@@ -469,7 +472,8 @@ def _write_outputs(out_dir: Path, scene: Scene, info, arrays: dict, fps: float,
         with atomic_path(motion_path) as tmp:
             save_motion(tmp, **arrays)
             if preview:
-                _render(preview_path, scene, info, arrays, fps, preview_size, progress)
+                _render(preview_path, scene, info, arrays, fps, preview_size, progress,
+                        camera)
     except BaseException:
         if created:
             try:
@@ -480,7 +484,7 @@ def _write_outputs(out_dir: Path, scene: Scene, info, arrays: dict, fps: float,
     return motion_path, preview_path
 
 
-def _render(path, scene, info, arrays, fps, size, progress):
+def _render(path, scene, info, arrays, fps, size, progress, camera="follow"):
     from tqdm import tqdm
 
     from physcap_jax.app.preview import render_preview
@@ -499,14 +503,16 @@ def _render(path, scene, info, arrays, fps, size, progress):
         og["body"] = og["body"] - nchar
         objects = {"pos": arrays["objects_pos"][sl], "quat": arrays["objects_quat"][sl],
                    "geoms": og}
-    camera = _camera_for(arrays["body_pos"], arrays["objects_pos"], arrays["com"], size)
+    mode = camera
+    camera = (_camera_for(arrays["body_pos"], arrays["objects_pos"], arrays["com"], size)
+              if mode == "fixed" else None)  # "follow": render_preview's follow view
     n = len(arrays["body_pos"][sl])
     with tqdm(total=n, desc="preview", unit="frame", disable=not progress, leave=False) as bar:
         render_preview(path, arrays["body_pos"][sl], arrays["body_quat"][sl], geoms,
                        scene.environment, fps / stride, camera=camera, size=size,
                        objects=objects, contact=arrays["contact"][sl],
-                       title=f"{Path(scene.source).name}",
-                       progress=partial(_bar_to, bar))
+                       title=f"{Path(scene.source).name}", camera_mode=mode,
+                       follow=arrays["com"][sl], progress=partial(_bar_to, bar))
 
 
 def _bar_to(bar, done, total):
