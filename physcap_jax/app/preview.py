@@ -642,7 +642,7 @@ def _follow_default_camera(targets: np.ndarray, body_pos: np.ndarray, W: int, H:
                            ) -> Camera:
     """The view of a follow camera: :func:`default_camera` at the first target, turned
     across the main direction of travel (a walk crosses the image), at a distance that
-    keeps the largest extent of the body in any frame in view."""
+    keeps the largest extent of ``body_pos`` (T, B, 3) in any frame in view."""
     direction = np.array([0.8, -1.0, 0.4])
     travel = targets[-1, :2] - targets[0, :2]
     if np.linalg.norm(travel) > 0.25:
@@ -729,7 +729,8 @@ class _Scene:
         else:
             looked_at = _follow_targets(follow, body_pos, obj_pos, center, env, fps)
             if camera is None:
-                camera = _follow_default_camera(looked_at, body_pos, W, H)
+                camera = _follow_default_camera(
+                    looked_at, body_pos if body_pos.shape[1] else obj_pos, W, H)
             cameras = follow_cameras(camera, looked_at)
         self.views = [_View(c, (W, H)) for c in cameras]
         self.env = env

@@ -25,11 +25,21 @@ import argparse
 import sys
 
 from physcap_jax import __version__
-from physcap_jax.cli import bench, mocap, replay, retarget, simulate, track, vision, vision_data
+from physcap_jax.cli import (
+    bench,
+    mocap,
+    plot,
+    replay,
+    retarget,
+    simulate,
+    track,
+    vision,
+    vision_data,
+)
 
 __all__ = ["main"]
 
-COMMAND_GROUPS = (simulate, replay, vision_data, vision, retarget, mocap, track)
+COMMAND_GROUPS = (simulate, replay, vision_data, vision, retarget, mocap, plot, track)
 
 _NO_CACHE_HELP = ("do not use the compilation cache (default: $PHYSCAP_CACHE_DIR, else "
                   "~/.cache/physcap_jax/xla; PHYSCAP_CACHE_DIR=off also turns it off)")

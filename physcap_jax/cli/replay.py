@@ -10,7 +10,7 @@ from physcap_jax.cli.args import positive_int as _positive_int
 
 __all__ = ["register"]
 
-_REPLAY_OUTPUTS = ("motion.npz", "preview.mp4")
+_REPLAY_OUTPUTS = ("motion.npz", "preview.mp4", "plot.png")
 _PUSH_OUTPUTS = ("push.json", "push.png")
 
 
@@ -21,8 +21,10 @@ def register(sub, fmt) -> None:
         help="run a controller.json (optionally in a changed world, pushed) -> motion.npz",
         description=_paragraphs(
             "Simulate a state-space controller (thesis 5.4) from its controller.json and "
-            "write DIR/motion.npz and DIR/preview.mp4. Without --env the controller's own "
-            "world is used and the replay is bit-identical on the same machine."),
+            "write DIR/motion.npz, DIR/preview.mp4 (the camera follows the centre of mass "
+            "unless --camera fixed) and DIR/plot.png (as `physcap plot`). Without --env "
+            "the controller's own world is used and the replay is bit-identical on the "
+            "same machine."),
         epilog=_paragraphs(
             "ENV.yaml: any of the scene-file keys environment, objects, pushes, attachments "
             "(docs/formats.md); they replace those parts of the controller's world, e.g. "
@@ -45,6 +47,10 @@ def register(sub, fmt) -> None:
     r.add_argument("--fps", type=_positive_float, default=None, metavar="F",
                    help="frame rate of motion.npz, at most 1/dt (default: 1/dt)")
     r.add_argument("--no-preview", action="store_true", help="do not render preview.mp4")
+    r.add_argument("--camera", choices=("follow", "fixed"), default="follow",
+                   help="preview camera: follows the centre of mass, or one fixed view of "
+                        "the whole motion (default: %(default)s)")
+    r.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.set_defaults(handler=_replay, check=_check_replay)
 
@@ -123,8 +129,16 @@ def _replay(args) -> str:
     cf = _load(args.controller, args.env)
     pushes = [parse_push(t) for t in args.push]
     r = replay(cf, args.out, pushes=pushes, seconds=args.seconds, fps=args.fps,
-               preview=not args.no_preview, progress=not args.no_progress)
-    files = "motion.npz" + (", preview.mp4" if r["preview"] else "")
+               preview=not args.no_preview, progress=not args.no_progress,
+               camera=args.camera)
+    if not args.no_plot:  # also for an incomplete replay: its finite frames
+        from pathlib import Path
+
+        from physcap_jax.cli.plot import write_plot
+
+        write_plot(r["motion"], Path(r["out_dir"]) / "plot.png")
+    files = "motion.npz" + (", preview.mp4" if r["preview"] else "") + (
+        "" if args.no_plot else ", plot.png")
     end = r["final_com"]
     line = (f"replay: {r['frames']} frames ({r['duration_s']:.2f} s) of {args.controller} -> "
             f"{r['out_dir']}/{{{files}}}; {r['steps_per_s']:.0f} steps/s "

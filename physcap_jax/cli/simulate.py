@@ -7,6 +7,7 @@ from pathlib import Path
 from physcap_jax.cli.args import output_dir
 from physcap_jax.cli.args import paragraphs as _paragraphs
 from physcap_jax.cli.args import positive_float as _positive_float
+from physcap_jax.cli.plot import write_plot
 
 __all__ = ["register"]
 
@@ -14,9 +15,11 @@ __all__ = ["register"]
 def register(sub, fmt) -> None:
     """Adds ``simulate`` and ``demo`` to the ``physcap`` subparsers."""
     s = sub.add_parser(
-        "simulate", formatter_class=fmt, help="run a scene file -> motion.npz, preview.mp4",
+        "simulate", formatter_class=fmt,
+        help="run a scene file -> motion.npz, preview.mp4, plot.png",
         description=_paragraphs("Run a scene (body, environment, free objects, controller, "
-                                "pushes) and write DIR/motion.npz and DIR/preview.mp4."),
+                                "pushes) and write DIR/motion.npz, DIR/preview.mp4 and "
+                                "DIR/plot.png."),
         epilog=_paragraphs(
             "SCENE.yaml: the scene format of docs/formats.md (every key has a default; "
             "unknown keys are an error), plus controller.passive_after: seconds after which "
@@ -24,13 +27,21 @@ def register(sub, fmt) -> None:
             "motion.npz keys: fps, body_model, joints (T,15,3), q (T,ndof), body_pos (T,B,3), "
             "body_quat (T,B,4 wxyz), contact (T,B), com (T,3), grf (T,3), torque (T,nang), "
             "objects_pos (T,N,3), objects_quat (T,N,4), time (T,); frame i at t = i/fps.",
-            "preview.mp4: an OpenCV rendering (mp4v), at most 60 frames/s."))
+            "preview.mp4: an OpenCV rendering (mp4v), at most 60 frames/s; the camera "
+            "follows the centre of mass smoothly (--camera fixed: one view that keeps the "
+            "whole motion in the picture).",
+            "plot.png: joint angles, centre-of-mass height and velocity, contacts and "
+            "ground reaction force over time (as `physcap plot DIR/motion.npz`)."))
     s.add_argument("scene", metavar="SCENE.yaml", help="scene file (YAML)")
     s.add_argument("--out", metavar="DIR", default=None,
                    help="output directory, created if needed (default: runs/<scene name>)")
     s.add_argument("--fps", type=_positive_float, default=None, metavar="F",
                    help="frame rate of motion.npz, at most 1/dt (default: 1/dt, every step)")
     s.add_argument("--no-preview", action="store_true", help="do not render preview.mp4")
+    s.add_argument("--camera", choices=("follow", "fixed"), default="follow",
+                   help="preview camera: follows the centre of mass, or one fixed view of "
+                        "the whole motion (default: %(default)s)")
+    s.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     s.add_argument("--no-progress", action="store_true", help="no progress bars")
     s.set_defaults(handler=_simulate, check=_check_simulate)
 
@@ -51,14 +62,15 @@ def register(sub, fmt) -> None:
 
 
 def _summary(r: dict, what: str) -> str:
-    files = "motion.npz" + (", preview.mp4" if r["preview"] else "")
+    files = "motion.npz" + (", preview.mp4" if r["preview"] else "") + (
+        ", plot.png" if r.get("plot") else "")
     return (f"{what}: {r['frames']} frames ({r['duration_s']:.2f} s at {r['fps']:g} fps) of "
             f"{r['body_model']} -> {r['out_dir']}/{{{files}}}; {r['steps']} steps at "
             f"{r['steps_per_s']:.0f} steps/s (+{r['compile_s']:.1f} s compile), max "
             f"penetration {1000 * r['max_penetration_m']:.1f} mm")
 
 
-_OUTPUTS = ("motion.npz", "preview.mp4")
+_OUTPUTS = ("motion.npz", "preview.mp4", "plot.png")
 
 
 def _out(args) -> str:
@@ -81,7 +93,10 @@ def _simulate(args) -> str:
         raise FileNotFoundError(f"{args.scene}: scene file not found")
     scene = load_scene(args.scene)
     r = simulate_scene(scene, _out(args), fps=args.fps, progress=not args.no_progress,
-                       preview=not args.no_preview)
+                       preview=not args.no_preview, camera=args.camera)
+    if not args.no_plot:
+        write_plot(r["motion"], Path(r["out_dir"]) / "plot.png")
+        r["plot"] = True
     return _summary(r, "simulate")
 
 
