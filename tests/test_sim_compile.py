@@ -57,3 +57,40 @@ def test_nan_is_still_reported_with_fast_min_max(drifting_stand):
     ok = jax.jit(lambda st: rollout_batch(model, st, ctrl, 3, chunk=16, devices=None))(states)
     np.testing.assert_allclose(np.asarray(final.xpos[:5]), np.asarray(ok[0].xpos[:5]),
                                atol=1e-5, rtol=0)
+
+
+def test_public_entry_points_compile_once(drifting_stand):
+    """Called from plain Python, `rollout_batch`, `rollout` and `step` trace (and compile)
+    once per static configuration: a second call with new array values reuses the
+    program and gives what the caller's own `jax.jit` of the same call gives."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from physcap_jax.sim.step import rollout_batch, step
+
+    model, s, ctrl = drifting_stand(SolverOptions())
+    traces = []
+
+    def policy(gain, ps, obs, t):  # counts its traces: a retrace appends again
+        traces.append(1)
+        return eqx.tree_at(lambda c: c.target, ctrl, ctrl.target * gain), ps
+
+    states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 2), s)
+    kw = dict(policy=policy, devices=None)
+    for gain in (jnp.array([1.0, 0.5]), jnp.array([0.9, 0.0])):
+        out = rollout_batch(model, states, None, 3, params=gain, **kw)
+    assert len(traces) == 1
+    ref = jax.jit(lambda g: rollout_batch(model, states, None, 3, params=g, **kw))(gain)
+    np.testing.assert_allclose(np.asarray(out[0].xpos), np.asarray(ref[0].xpos), atol=1e-6)
+
+    traces.clear()
+    for gain in (1.0, 0.7):
+        rollout(model, s, None, 2, policy=policy, params=jnp.float32(gain))
+    assert len(traces) == 1
+    n0 = step.cache_size()
+    a = step(model, s, ctrl)[0]
+    b = step(model, a, ctrl)[0]  # same shapes: no new program, a different state
+    assert step.cache_size() == n0 + (n0 == 0)
+    assert not np.array_equal(np.asarray(a.xpos), np.asarray(b.xpos))
+    c = jit(step)(model, a, ctrl)[0]
+    np.testing.assert_array_equal(np.asarray(b.xpos), np.asarray(c.xpos))

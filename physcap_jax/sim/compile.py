@@ -34,6 +34,7 @@ next process with the same configuration loads them instead of compiling again.
 from __future__ import annotations
 
 import functools
+import inspect
 import os
 import sys
 import warnings
@@ -42,8 +43,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-__all__ = ["CACHE_ENV", "CACHE_OFF", "CPU_OPTIONS", "cache_dir", "compiler_options",
-           "default_cache_dir", "disable_cache", "enable_cache", "jit"]
+__all__ = ["CACHE_ENV", "CACHE_OFF", "CPU_OPTIONS", "cache_dir", "compile_once",
+           "compiler_options", "default_cache_dir", "disable_cache", "enable_cache", "jit",
+           "tracing"]
 
 CACHE_ENV = "PHYSCAP_CACHE_DIR"  # the cache directory, or one of CACHE_OFF
 CACHE_OFF = ("off", "none", "no", "0", "false")  # values of CACHE_ENV that disable the cache
@@ -83,6 +85,60 @@ def jit(fun, **kwargs):
     kwargs win over them)."""
     opts = {**compiler_options(), **(kwargs.pop("compiler_options", None) or {})}
     return jax.jit(fun, compiler_options=opts or None, **kwargs)
+
+
+def tracing(tree) -> bool:
+    """Whether any leaf of `tree` is a JAX tracer (the call is inside a `jax.jit`,
+    `jax.vmap`, `jax.grad`, `lax.scan`, ... being traced)."""
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def compile_once(static_argnames: tuple[str, ...] = (), options: bool = True):
+    """Decorator for a public entry point: a call from plain Python runs one compiled
+    program per static configuration (`jax.jit` with `static_argnames`, and the
+    simulator's `compiler_options` when `options`), kept for the rest of the process
+    (and on disk with `enable_cache`), so a second call with new array values but the
+    same shapes, dtypes and static arguments does not compile again. A call inside a
+    trace (its array arguments are tracers: the caller's own `jit`, `vmap`, `grad` or
+    `scan`) runs the plain function, inlined in the caller's program as before.
+
+    Static arguments must be hashable; lists and tuples of them are made tuples. A call
+    whose static arguments cannot be hashed (e.g. an array where a static value belongs)
+    runs the plain function uncompiled, as JAX would eagerly.
+
+    The plain function stays reachable as ``wrapper.__wrapped__``; ``wrapper.cache_size()``
+    counts the programs compiled so far.
+    """
+    static_argnames = tuple(static_argnames)
+
+    def deco(fun):
+        sig = inspect.signature(fun)
+        compiled = []  # created at the first call: compiler_options() starts the backend
+
+        @functools.wraps(fun)
+        def wrapper(*args, **kwargs):
+            bound = sig.bind(*args, **kwargs)
+            bound.apply_defaults()
+            a = bound.arguments
+            dynamic = [v for k, v in a.items() if k not in static_argnames]
+            if tracing(dynamic):
+                return fun(*args, **kwargs)
+            for k in static_argnames:
+                if isinstance(a.get(k), list):
+                    a[k] = tuple(a[k])
+            try:
+                hash(tuple(a[k] for k in static_argnames))
+            except TypeError:
+                return fun(*args, **kwargs)
+            if not compiled:
+                jit_ = jit if options else jax.jit
+                compiled.append(jit_(fun, static_argnames=static_argnames))
+            return compiled[0](**a)
+
+        wrapper.cache_size = lambda: compiled[0]._cache_size() if compiled else 0
+        return wrapper
+
+    return deco
 
 
 # ------------------------------------------------------------------ compilation cache

@@ -15,6 +15,13 @@ the `StepInfo` of the step that produced it) and `t` the int32 step index. The p
 function itself is static: a different function is a different program, different
 `params` values are not (see docs/design.md). The simulator knows nothing about what the
 policy does with its state (a state machine, a filter, a schedule).
+
+The public functions (`step`, `step_batch`, `solve_impulses`, `rollout`, `rollout_batch`)
+compile once: called from plain Python, each runs a program compiled for its static
+arguments and array shapes (with the simulator's compiler options) and reused on the next
+call; called inside the caller's own `jax.jit`/`vmap`/`grad`/`scan` they are traced
+inline (`physcap_jax.sim.compile.compile_once`). The policy is a static argument: pass the
+same function object to reuse the program (a new lambda on every call compiles again).
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.math.rotations import quat_mul, quat_to_mat
+from physcap_jax.sim.compile import compile_once
 from physcap_jax.sim.model import Control, Model, State
 from physcap_jax.sim.projection import project_limits
 from physcap_jax.sim.rows import build_rows
@@ -201,6 +209,7 @@ def _pair_report(model: Model, lam):
     return lam_n, pushed
 
 
+@compile_once()
 def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
     """Advance one world by model.dt. Pure; jit once, vmap over worlds (or use
     `step_batch`, which solves a batch in the faster batch-last layout)."""
@@ -209,6 +218,7 @@ def step(model: Model, state: State, ctrl: Control) -> tuple[State, StepInfo]:
     return _post_solve(model, state, v, vp, lam, rmax, rrms, contact)
 
 
+@compile_once()
 def solve_impulses(model: Model, state: State, ctrl: Control):
     """The row impulses (nrows,) (N s, flat layout of `model.topo`) that `step` would
     apply to one world, without integrating: an inverse-dynamics query. The controllers
@@ -226,6 +236,7 @@ def _first(x):
     return jnp.moveaxis(x, -1, 0)
 
 
+@compile_once(("model_axes", "ctrl_axes"))
 def step_batch(model: Model, states: State, ctrls: Control, model_axes=None, ctrl_axes=0):
     """`step` for a batch of worlds (leading axis B of `states`).
 
@@ -253,6 +264,8 @@ def batch_axes(model: Model, batched=()):
     return axes
 
 
+@compile_once(("nsteps", "model_axes", "ctrl_axes", "chunk", "collect", "devices", "policy",
+               "params_axes"))
 def rollout_batch(model: Model, states: State, ctrl: Control | None, nsteps: int,
                   model_axes=None, ctrl_axes=None, chunk: int | None = None,
                   collect: bool = False, devices="auto", *, policy=None, params=None,
@@ -478,6 +491,7 @@ def _merge(tree, chunked, axes):
         treedef, [x if c is None else c for x, c in zip(leaves, chunked)])
 
 
+@compile_once(("nsteps", "checkpoint", "policy"))
 def rollout(model: Model, state: State, ctrl: Control | None, nsteps: int, controls=None,
             checkpoint: bool = False, *, policy=None, params=None, policy_state=None,
             info: StepInfo | None = None, t0=0):
