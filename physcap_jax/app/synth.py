@@ -51,6 +51,7 @@ __all__ = [
     "moving_ellipse_video",
     "corrupt_masks",
     "load_render_motion",
+    "render_cameras",
     "render_masks",
     "render_to_capture",
     "resample_motion",
@@ -337,15 +338,55 @@ def _project_np(cam, pts: np.ndarray) -> np.ndarray:
     return uv
 
 
+def render_cameras(camera: str | os.PathLike, size: tuple[int, int] | None = None,
+                   scale: float | None = None) -> list:
+    """The cameras of ``physcap render``: a camera.json, cameras.json or Qualisys
+    ``.qca.txt`` calibration (:func:`physcap_jax.vision.silhouettes.load_camera_arg`, as
+    ``physcap silhouettes --camera``), each resized to ``size`` = (W, H) or by ``scale``
+    (to round(width * scale) x round(height * scale)); K follows with
+    :meth:`physcap_jax.io.camera.Camera.resized` (fx, skew, cx scaled by the width ratio,
+    fy, cy by the height ratio).
+
+    Raises:
+        ValueError: Both ``size`` and ``scale``, a non-positive scale, or an image smaller
+            than 2 x 2 pixels.
+    """
+    from physcap_jax.vision.silhouettes import load_camera_arg
+
+    if size is not None and scale is not None:
+        raise ValueError("--size, --scale: give one of them, not both")
+    if scale is not None and not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"--scale {scale}: must be a finite number > 0")
+    if size is not None and (int(size[0]) < 2 or int(size[1]) < 2):
+        raise ValueError(f"--size {size[0]}x{size[1]}: width and height must be >= 2")
+    if not os.path.isfile(camera):
+        raise ValueError(f"{camera}: camera file not found")
+    cams = list(load_camera_arg(camera))
+    if size is not None:
+        return [c.resized(int(size[0]), int(size[1])) for c in cams]
+    if scale is not None:
+        out = []
+        for i, c in enumerate(cams):
+            w, h = round(c.width * scale), round(c.height * scale)
+            if w < 2 or h < 2:
+                raise ValueError(f"--scale {scale:g}: camera {c.name or i} would be {w}x{h} "
+                                 f"pixels (at least 2x2)")
+            out.append(c.resized(w, h))
+        return out
+    return cams
+
+
 def render_to_capture(motion: str | os.PathLike, camera: str | os.PathLike,
                       out: str | os.PathLike, *, fps: float | None = None,
                       corrupt: float = 0.0, seed: int = 0, write_frames: bool = False,
-                      preview: bool = True, progress: bool = False) -> dict:
+                      preview: bool = True, progress: bool = False,
+                      size: tuple[int, int] | None = None, scale: float | None = None) -> dict:
     """``physcap render``: a synthetic capture directory from a motion.
 
     Args:
         motion: motion.npz (or a .bvh/.amc clip, see :func:`load_render_motion`).
-        camera: camera.json / cameras.json; all cameras must share one image size.
+        camera: camera.json / cameras.json / Qualisys .qca.txt (:func:`render_cameras`);
+            all cameras must share one image size (after ``size`` / ``scale``).
         out: Capture directory (written atomically).
         fps: Resample the motion to this rate (default: its own).
         corrupt: Corruption severity in [0, 1].
@@ -354,16 +395,17 @@ def render_to_capture(motion: str | os.PathLike, camera: str | os.PathLike,
         preview: Write preview.mp4 (grey: written mask, green: clean outline, red: the
             projected truth joints).
         progress: tqdm bars on stderr.
+        size, scale: Render at (W, H) or at ``scale`` times each camera's own size, K
+            scaled accordingly (:func:`render_cameras`); default: the cameras' own sizes.
 
     Returns:
         Summary dict.
     """
-    from physcap_jax.io.camera import load_cameras
     from physcap_jax.io.capture import write_capture
 
     if not 0.0 <= float(corrupt) <= 1.0:
         raise ValueError(f"--corrupt: severity must lie in [0, 1], got {corrupt}")
-    cams = load_cameras(camera)
+    cams = render_cameras(camera, size, scale)
     sizes = {(c.width, c.height) for c in cams}
     if len(sizes) != 1:
         raise ValueError(f"{camera}: cameras: all views of a capture share one image size "

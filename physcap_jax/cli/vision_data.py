@@ -128,12 +128,24 @@ def register(sub, fmt) -> None:
             "CLIP.bvh (or .amc with its .asf beside it) is read by physcap_jax.mocap and "
             "retargeted to vondrak18 (as `physcap retarget`) before rendering; truth.npz "
             "then holds the retargeted body's markers (consistent with the masks), and "
-            "the summary reports their mean distance to the clip's own markers."))
+            "the summary reports their mean distance to the clip's own markers.",
+            "--size WxH or --scale S render below the cameras' own resolution (the time "
+            "grows with the pixel count: --scale 0.25 renders a 1088x1920 lab camera at "
+            "272x480, about 20 times faster); the cameras written to the capture are the "
+            "resized ones (K scaled per axis)."))
     r.add_argument("motion", metavar="MOTION.npz|CLIP.bvh",
                    help="motion file (motion.npz, .bvh or .amc)")
-    r.add_argument("--camera", required=True, metavar="CAM.json",
-                   help="camera.json or cameras.json (one view per camera; masks at each "
-                        "camera's width x height)")
+    r.add_argument("--camera", required=True, metavar="CAM",
+                   help="camera.json | cameras.json | Calib.qca.txt (Qualisys), one view per "
+                        "camera; masks at each camera's width x height unless --size or "
+                        "--scale")
+    scale = r.add_mutually_exclusive_group()
+    scale.add_argument("--size", type=_size, default=None, metavar="WxH",
+                       help="render every view at W x H pixels (K scaled per axis, as "
+                            "`silhouettes --size`)")
+    scale.add_argument("--scale", type=_positive_float, default=None, metavar="S",
+                       help="render every view at S times its camera's size (K scaled; e.g. "
+                            "0.25 turns 1088x1920 into 272x480)")
     r.add_argument("--out", required=True, metavar="CAPTURE", help="capture directory")
     r.add_argument("--fps", type=_positive_float, default=None,
                    help="resample the motion by time to this rate (linear positions, "
@@ -192,7 +204,8 @@ def run_render(args) -> str:
 
     r = render_to_capture(args.motion, args.camera, args.out, fps=args.fps,
                           corrupt=args.corrupt, seed=args.seed, write_frames=args.frames,
-                          preview=not args.no_preview, progress=not args.no_progress)
+                          preview=not args.no_preview, progress=not args.no_progress,
+                          size=args.size, scale=args.scale)
     w = ", ".join(f"{c}x{h}" for c, h in r["sizes"])
     rt = r.get("retarget_error_mm")
     rt = "" if rt is None else f"; retargeted (markers {rt:.0f} mm from the clip's)"
