@@ -44,6 +44,7 @@ FILE_COMMANDS = {
                         "--out", "{out}.json"],
     "calibrate --qualisys": ["calibrate", "--qualisys", "{d}/Calib.qca.txt", "--out",
                              "{out}.json"],
+    "plot --out": ["plot", "{d}/motion.npz", "--out", "{out}.png"],
 }
 
 
@@ -78,6 +79,7 @@ def _bad_path(d: Path, kind: str) -> tuple[str, str]:
         (d / "adir.glb").mkdir()
         (d / "adir.mp4").mkdir()
         (d / "adir.json").mkdir()
+        (d / "adir.png").mkdir()
         return str(d / "adir"), "is a directory, not a file"
     if kind == "unwritable":
         ro = d / "readonly"
