@@ -32,6 +32,9 @@ hypothesis contributes no B-term; an empty hypothesis against a non-empty observ
 still costs A / (A + C) = 1. The gradients stay finite in these cases (double ``where``).
 A NaN hypothesis (a diverged simulation) gets energy +inf and log-likelihood -inf
 (DESIGN.md: non-finite fitness never wins a selection).
+
+Every public function is a `jax.jit` program (compiled once per input shape, inlined when
+called inside a caller's own trace).
 """
 
 from __future__ import annotations
@@ -80,6 +83,7 @@ def _check_images(hyp, obs):
                          f" vs obs {obs.shape[-2:]}")
 
 
+@jax.jit
 def silhouette_counts(hyp, obs) -> SilhouetteCounts:
     """Counts C, A, B of thesis eqs. (4.11)-(4.13) = (5.15)-(5.17) per view.
 
@@ -110,6 +114,7 @@ def _ratio(num, den):
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
 
+@jax.jit
 def view_energy(hyp, obs) -> jax.Array:
     """Per-view energy A / (A + C) + B / (B + C) (thesis eqs. 4.14, 5.14), in [0, 2].
 
@@ -130,6 +135,7 @@ def view_energy(hyp, obs) -> jax.Array:
     return jnp.where(ok, e, jnp.inf)
 
 
+@jax.jit
 def frame_energy(hyp, obs) -> jax.Array:
     """Energy of one frame: the sum over views of :func:`view_energy` (eq. 4.14 exponent).
 
@@ -144,11 +150,13 @@ def frame_energy(hyp, obs) -> jax.Array:
     return jnp.sum(view_energy(hyp, obs), axis=-1)
 
 
+@jax.jit
 def log_likelihood(hyp, obs) -> jax.Array:
     """log p(I_t | q_t) of thesis eq. (4.14) up to an additive constant: -frame_energy."""
     return -frame_energy(hyp, obs)
 
 
+@jax.jit
 def dynamic_log_likelihood(hyp_t, hyp_next, obs_t, obs_next, weight_next: float = 1.0
                            ) -> jax.Array:
     """Coupled-observation likelihood of a dynamic pose, thesis eq. (4.15), as a log.
@@ -182,6 +190,7 @@ def constant_velocity_pose(q, qdot, dt):
     return jnp.asarray(q) + dt * jnp.asarray(qdot)
 
 
+@jax.jit
 def sequence_energy(hyp, obs) -> jax.Array:
     """E_like of thesis eq. (5.14): sum over frames t of the energy of M_hat_t vs M_t.
 
@@ -200,6 +209,7 @@ def sequence_energy(hyp, obs) -> jax.Array:
     return jnp.sum(frame_energy(hyp, obs), axis=-1)
 
 
+@jax.jit
 def stability_energy(hyp_after, obs_last) -> jax.Array:
     """E_stability of thesis eq. (5.19): the simulation past the last observation.
 
