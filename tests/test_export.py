@@ -261,7 +261,7 @@ def test_mp4_camera_follows_the_walk(tmp_path, capsys):
         out = tmp_path / f"{mode}.mp4"
         args = ["export", str(p), "--mp4", str(out), "--no-progress"]
         assert main(args + (["--camera", "fixed"] if mode == "fixed" else [])) == 0
-        assert f"{mode} camera, ground plane only" in capsys.readouterr().out
+        assert f"{mode} camera, world of none (ground plane only)" in capsys.readouterr().out
         frames = _video(out)
         assert len(frames) == 20 and frames[0].shape == (360, 640, 3)
         seen[mode] = [_saturated(f) for f in frames]
@@ -294,6 +294,22 @@ def test_mp4_draws_the_world_of_a_scene(tmp_path, capsys):
     assert np.abs(videos["env"] - videos["scene"]).max() <= 2
     changed = (np.abs(videos["env"] - videos["plain"]).max(-1) > 30).sum()
     assert changed > 3000, changed
+    # a motion that holds its static environment (as simulate writes it) draws it itself
+    boxes_only = tmp_path / "boxes.yaml"
+    boxes_only.write_text(f"environment:\n  boxes: [{box}]\n")
+    own = tmp_path / "own" / "motion.npz"
+    own.parent.mkdir()
+    save_motion(own, **m, env_planes=np.array([[0.0, 0.0, 1.0, 0.0]]),
+                env_boxes=np.array([box["center"] + box["size"] + [0.0, 0.0, 0.0]]))
+    frames = {}
+    for name, argv in (("own", [str(own)]), ("file", [str(p), "--scene", str(boxes_only)])):
+        out = tmp_path / f"{name}.mp4"
+        assert main(["export", *argv, "--mp4", str(out), "--no-progress"]) == 0
+        msg = capsys.readouterr().out
+        assert ("world of the motion (env_planes, env_boxes)" in msg) == (name == "own")
+        frames[name] = _video(out)[0].astype(int)
+    assert np.abs(frames["own"] - frames["file"]).max() <= 2
+    assert (np.abs(frames["own"] - videos["plain"]).max(-1) > 30).sum() > 2000
     # a scene.yaml beside the motion is used by default
     (p.parent / "scene.yaml").write_text(scene.read_text())
     out = tmp_path / "beside.mp4"

@@ -26,8 +26,9 @@ MP4 (:func:`export_mp4`): the preview renderer (:func:`physcap_jax.app.preview.r
 at most 60 frames/s (every k-th frame), by default with the camera following the motion's
 centre of mass (``com``). The world drawn is the one of a scene file, controller file or
 environment file (:func:`load_world`): the ground grid, the static boxes and the free
-objects (when the motion holds their states); without one, the ground plane z = 0 (at the
-motion's ``ground_height`` when it has one, e.g. a retargeted clip's floor).
+objects (when the motion holds their states); without one, the motion's own static
+environment (``env_planes``, ``env_boxes``) or the ground plane z = 0 (at the motion's
+``ground_height`` when it has one, e.g. a retargeted clip's floor) (:func:`default_world`).
 """
 
 from __future__ import annotations
@@ -331,11 +332,36 @@ def load_world(path: str | os.PathLike, body_model: str = "vondrak18"):
     return scene.environment, tuple(scene.objects)
 
 
-def default_world(motion: dict[str, Any]):
-    """The world drawn without a world file: the ground plane z = 0, or z =
-    ``ground_height`` for a motion that has it (a retargeted clip's floor); no boxes."""
-    from physcap_jax.io.scene import Environment, Ground
+def default_world(motion: dict[str, Any], source: str = "<motion>"):
+    """The world drawn without a world file: the motion's own static environment when it
+    holds one (``env_planes`` (P, 4): unit normal and offset of the ground plane;
+    ``env_boxes`` (K, 9): centre, full size, rpy of each static box; as ``physcap
+    simulate`` writes them), else the ground plane z = 0, or z = ``ground_height`` for a
+    motion that has it (a retargeted clip's floor). No free objects (their shapes are not
+    in a motion).
 
+    Raises:
+        ValueError: ``env_planes`` / ``env_boxes`` of the wrong shape, naming ``source``.
+    """
+    from physcap_jax.io.scene import Environment, Ground, StaticBox
+
+    if "env_planes" in motion or "env_boxes" in motion:
+        arrays = {}
+        for key, n in (("env_planes", 4), ("env_boxes", 9)):
+            a = np.asarray(motion.get(key, np.zeros((0, n))), dtype=np.float64)
+            if a.ndim != 2 or a.shape[1] != n or not np.isfinite(a).all():
+                raise ValueError(f"{source}: {key}: expected finite rows of {n} numbers, got "
+                                 f"shape {a.shape}")
+            arrays[key] = a
+        planes, boxes = arrays["env_planes"], arrays["env_boxes"]
+        ground = None
+        if len(planes):
+            n = planes[0, :3] / np.linalg.norm(planes[0, :3])
+            ground = Ground(normal=tuple(float(v) for v in n), offset=float(planes[0, 3]))
+        return Environment(ground, tuple(
+            StaticBox(center=tuple(float(v) for v in r[0:3]),
+                      size=tuple(float(v) for v in r[3:6]),
+                      rpy=tuple(float(v) for v in r[6:9])) for r in boxes)), ()
     h = motion.get("ground_height")
     h = float(np.asarray(h)) if h is not None and np.size(h) == 1 else 0.0
     return Environment(Ground(offset=h if math.isfinite(h) else 0.0)), ()
@@ -366,7 +392,7 @@ def export_mp4(motion: dict[str, Any], path: str | os.PathLike, source: str = "<
         raise ValueError(f"camera: must be one of {', '.join(CAMERA_MODES)}, got "
                          f"{camera_mode!r}")
     body = assembled_body(motion, source)
-    env, objects = world if world is not None else default_world(motion)
+    env, objects = world if world is not None else default_world(motion, source)
     fps = float(motion["fps"])
     stride = max(1, int(math.ceil(fps / MAX_VIDEO_FPS - 1e-6)))
     sl = slice(None, None, stride)

@@ -39,8 +39,9 @@ def register(sub, fmt) -> None:
             "MP4: the preview renderer (OpenCV, mp4v), at most 60 frames/s; the camera "
             "follows the centre of mass (com) smoothly unless --camera fixed; the world "
             "drawn (ground grid, static boxes, free objects) is that of --scene, else of a "
-            "scene.yaml beside MOTION.npz (physcap demo writes one), else the ground plane "
-            "z = 0 (z = ground_height for a retargeted motion).",
+            "scene.yaml beside MOTION.npz (physcap demo writes one), else the motion's own "
+            "static environment (env_planes, env_boxes: ground and boxes, no objects), else "
+            "the ground plane z = 0 (z = ground_height for a retargeted motion).",
             "Files are written atomically; bad input exits with status 2 and writes nothing."))
     e.add_argument("motion", metavar="MOTION.npz", help="motion file (motion.npz)")
     e.add_argument("--bvh", metavar="OUT.bvh", default=None, help="write a BVH file")
@@ -55,7 +56,7 @@ def register(sub, fmt) -> None:
     e.add_argument("--scene", metavar="WORLD", default=None,
                    help="mp4: the world to draw: SCENE.yaml, CONTROLLER.json or ENV.yaml "
                         "(default: scene.yaml beside MOTION.npz if there is one, else the "
-                        "ground plane)")
+                        "motion's env_planes/env_boxes, else the ground plane)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar (mp4)")
     e.add_argument("--out", metavar="DIR", default=None,
                    help="directory for all three formats (names from MOTION; default: none)")
@@ -149,8 +150,10 @@ def _export(args) -> str:
     T = motion["body_pos"].shape[0]
     drawn = ""
     if targets["mp4"] is not None:
-        drawn = (f"; mp4: {args.camera} camera, world of {world_src}" if world_src else
-                 f"; mp4: {args.camera} camera, ground plane only")
+        own = "env_planes" in motion or "env_boxes" in motion
+        drawn = (f"; mp4: {args.camera} camera, world of " + (
+            world_src if world_src else "the motion (env_planes, env_boxes)" if own
+            else "none (ground plane only)"))
     return (f"export: {T} frames ({T / motion['fps']:.2f} s) of {body.name} "
             f"(height {body.height:.3f} m) -> {', '.join(done)}{drawn}")
 
