@@ -44,8 +44,8 @@ def as_matrix(value, shape, source, name) -> np.ndarray:
 
 
 def _positive_int(value, source, name) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) \
-            or int(value) <= 0:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            not math.isfinite(value) or value != int(value) or int(value) <= 0:
         raise ValueError(f"{source}: field {name!r} must be a positive integer, got {value!r}")
     return int(value)
 
@@ -54,14 +54,17 @@ def check_K(K: np.ndarray, source: str, name: str = "K") -> None:
     if not np.allclose(K[2], [0.0, 0.0, 1.0], atol=1e-12):
         raise ValueError(f"{source}: field {name!r}: last row must be [0, 0, 1], got "
                          f"{K[2].tolist()}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0) or K[1, 0] != 0 or abs(np.linalg.det(K)) < 1e-12:
+    with np.errstate(over="ignore", invalid="ignore"):
+        det = abs(np.linalg.det(K))
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or K[1, 0] != 0 or not det >= 1e-12:
         raise ValueError(f"{source}: field {name!r}: must be upper triangular with positive "
                          f"focal lengths fx={K[0, 0]:g}, fy={K[1, 1]:g}")
 
 
 def _check_R(R: np.ndarray, source: str, name: str = "R") -> None:
-    err = float(np.max(np.abs(R @ R.T - np.eye(3))))
-    if err > ROTATION_TOL:
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf, refused below
+        err = float(np.max(np.abs(R @ R.T - np.eye(3))))
+    if not err <= ROTATION_TOL:
         raise ValueError(f"{source}: field {name!r} is not orthonormal "
                          f"(max |R R^T - I| = {err:.2g} > {ROTATION_TOL:g})")
     det = float(np.linalg.det(R))
@@ -166,7 +169,11 @@ class Camera:
         if dist is None:
             dist = np.zeros(5)
         else:
-            dist = np.ravel(np.asarray(dist, dtype=float)) if isinstance(dist, list) else dist
+            if isinstance(dist, list):
+                try:
+                    dist = np.ravel(np.asarray(dist, dtype=float))
+                except (TypeError, ValueError):
+                    raise ValueError(f"{source}: field 'dist' must be 4 or 5 numbers") from None
             n = np.size(dist)
             if n not in (4, 5):
                 raise ValueError(f"{source}: field 'dist' must have 4 or 5 values "
@@ -283,6 +290,8 @@ def import_qualisys(path, binning_factor: int = 1) -> list[Camera]:
         root = ET.parse(p).getroot()
     except ET.ParseError as e:
         raise ValueError(f"{p}: not valid XML ({e})") from None
+    except (LookupError, UnicodeError, ValueError) as e:  # e.g. a bad encoding declaration
+        raise ValueError(f"{p}: not valid XML ({' '.join(str(e).split())})") from None
     tags = root.findall("cameras/camera")
     if not tags:
         raise ValueError(f"{p}: no cameras/camera elements")

@@ -153,7 +153,10 @@ def validate_joints(value: Any, source: str, field: str, frames: bool) -> np.nda
     """Checks 15 markers: (15, 3) or, with ``frames``, (T, 15, 3); finite floats."""
     expect = "(T, 15, 3)" if frames else "(15, 3)"
     try:
-        a = np.asarray(value, dtype=np.float64)
+        a = np.asarray(value)
+        if a.dtype.kind not in "iuf":  # complex, str, bool, object: not coordinates
+            raise TypeError
+        a = a.astype(np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"{source}: {field}: expected numbers of shape {expect}") from None
     shape_ok = a.ndim == (3 if frames else 2) and a.shape[-2:] == (N_JOINTS, 3)

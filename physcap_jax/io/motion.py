@@ -13,8 +13,13 @@
 | grf        | (T, 3) float, optional |
 | torque     | (T, nact) float, opt.  |
 
-``simulate`` adds ``objects_pos`` (T, N, 3) and ``objects_quat`` (T, N, 4),
-checked when present. Other extra keys are allowed; float arrays must be finite
+``simulate`` adds ``objects_pos`` (T, N, 3) and ``objects_quat`` (T, N, 4), and the
+static environment of the scene: ``env_planes`` (P, 4) (unit normal n and offset of each
+ground plane dot(n, x) = offset; free space on the side n points to) and ``env_boxes``
+(K, 9) (each static box's centre, full size along its axes, and roll-pitch-yaw in radians,
+R = Rz Ry Rx: the scene file's ``center``, ``size``, ``rpy``); all are checked when
+present. ``physcap evaluate`` measures penetration against that environment (else
+against z = 0). Other extra keys are allowed; float arrays must be finite
 everywhere. For a known body model B is its number of parts (docs/formats.md order).
 A ``body_model`` of "none" (objects-only scenes) may have B = 0, no joints
 (``joints`` (T, 0, 3)) and ndof = 0.
@@ -39,7 +44,8 @@ __all__ = ["N_JOINTS", "OPTIONAL_KEYS", "REQUIRED_KEYS", "load_motion", "read_np
 REQUIRED_KEYS: tuple[str, ...] = (
     "fps", "body_model", "joints", "q", "body_pos", "body_quat", "contact", "com",
 )
-OPTIONAL_KEYS: tuple[str, ...] = ("grf", "torque", "objects_pos", "objects_quat")
+OPTIONAL_KEYS: tuple[str, ...] = ("grf", "torque", "objects_pos", "objects_quat", "env_planes",
+                                   "env_boxes")
 
 N_JOINTS = len(MARKER_NAMES)  # the evaluation markers
 
@@ -168,6 +174,18 @@ def validate_motion(arrays: Mapping[str, Any], source: str = "<motion>") -> dict
         out["objects_quat"] = _float_array(source, "objects_quat", arrays["objects_quat"], 3,
                                            {0: T, 1: n_obj, 2: 4}, f"(T={T}, {n_str}, 4)")
         _check_quat_norm(source, "objects_quat", out["objects_quat"])
+    if "env_planes" in arrays:
+        planes = _float_array(source, "env_planes", arrays["env_planes"], 2, {1: 4}, "(P, 4)")
+        with np.errstate(over="ignore"):
+            bad = np.abs(np.linalg.norm(planes[:, :3], axis=1) - 1.0) > 1e-6
+        if np.any(bad):
+            raise _err(source, "env_planes", "each row must be a unit normal and an offset")
+        out["env_planes"] = planes
+    if "env_boxes" in arrays:
+        boxes = _float_array(source, "env_boxes", arrays["env_boxes"], 2, {1: 9}, "(K, 9)")
+        if not np.all(boxes[:, 3:6] > 0):
+            raise _err(source, "env_boxes", "sizes (columns 3-5) must be positive")
+        out["env_boxes"] = boxes
 
     for k, v in arrays.items():
         if k in out:
@@ -190,11 +208,13 @@ def validate_motion(arrays: Mapping[str, Any], source: str = "<motion>") -> dict
 def _check_quat_norm(source: str, key: str, q: np.ndarray) -> None:
     if q.size == 0:
         return
-    err = np.abs(np.linalg.norm(q, axis=-1) - 1.0)
+    with np.errstate(over="ignore"):  # huge components: an inf norm, reported below
+        norm = np.linalg.norm(q, axis=-1)
+    err = np.abs(norm - 1.0)
     if np.max(err) > _QUAT_NORM_TOL:
         idx = tuple(int(i) for i in np.unravel_index(np.argmax(err), err.shape))
         raise _err(source, key, f"quaternions must have unit norm (w, x, y, z); norm "
-                                f"{np.linalg.norm(q[idx]):.4g} at index {idx}")
+                                f"{norm[idx]:.4g} at index {idx}")
 
 
 def save_motion(path: str | os.PathLike, **arrays: Any) -> Path:

@@ -35,6 +35,7 @@ from physcap_jax.math.rotations import mat_to_quat_np, rpy_to_mat_np
 
 __all__ = [
     "BODY_MODELS",
+    "MAX_DURATION_S",
     "PART_ALIASES",
     "PART_NAMES",
     "Attachment",
@@ -46,7 +47,10 @@ __all__ = [
     "Push",
     "Scene",
     "StaticBox",
+    "WARN_DURATION_S",
     "attachments_from_list",
+    "check_duration",
+    "duration_warning",
     "environment_from_dict",
     "load_environment",
     "load_scene",
@@ -71,6 +75,13 @@ _DEFAULT_OBJECT_SIZE: dict[str, tuple[float, ...]] = {
     "sphere": (0.1,),
     "capsule": (0.05, 0.2),
 }
+
+# Long runs: a duration above MAX_DURATION_S is refused (before anything is built; the
+# `max_duration` argument, `physcap simulate --max-duration`, raises the limit), one above
+# WARN_DURATION_S gets a warning. An hour of simulated time is 432 000 steps at the default
+# dt; the simulator's throughput (docs/performance.md) makes that hours of wall time.
+MAX_DURATION_S = 3600.0
+WARN_DURATION_S = 600.0
 
 DEFAULTS: dict[str, Any] = {
     "body": "vondrak18",
@@ -329,6 +340,39 @@ class Scene:
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _steps(duration: float, dt: float) -> str:
+    n = duration / dt
+    return f"{n:.3g} steps of {dt:.4g} s" if n >= 1e6 else f"{int(math.ceil(n - 1e-6))} steps"
+
+
+def check_duration(duration: float, source: str, max_duration: float | None = None,
+                   dt: float = DEFAULTS["dt"]) -> None:
+    """Refuses a duration above the limit (``max_duration``, default
+    :data:`MAX_DURATION_S`).
+
+    Raises:
+        ValueError: ``"<source>: duration: <d> s is above the limit of <lim> s ...; pass
+            --max-duration <d> to run it anyway"``, or a bad ``max_duration``.
+    """
+    lim = MAX_DURATION_S if max_duration is None else max_duration
+    if isinstance(lim, bool) or not isinstance(lim, (int, float)) or not (
+            math.isfinite(lim) and lim > 0):
+        raise ValueError(f"--max-duration: must be a finite number > 0, got {lim!r}")
+    if duration > lim:
+        raise ValueError(
+            f"{source}: duration: {duration:g} s is above the limit of {lim:g} s of simulated "
+            f"time ({_steps(duration, dt)}; time and disk grow with it); pass --max-duration "
+            f"{duration:g} to run it anyway")
+
+
+def duration_warning(duration: float, source: str, dt: float = DEFAULTS["dt"]) -> str | None:
+    """A one-line warning for a duration above :data:`WARN_DURATION_S`, else None."""
+    if duration <= WARN_DURATION_S:
+        return None
+    return (f"{source}: duration: {duration:g} s is long ({_steps(duration, dt)}, more than "
+            f"{WARN_DURATION_S:g} s): expect a long run; its frames are streamed to disk")
 
 
 def resolve_part(body_model: str, name: str) -> int:
@@ -773,7 +817,8 @@ def attachments_from_list(value: Any, source: str, body_model: str,
     return _parse_attachments(value, _Ctx(source, field), body_model)
 
 
-def parse_scene(d: Any, source: str = "<scene>", base_dir: str | None = None) -> Scene:
+def parse_scene(d: Any, source: str = "<scene>", base_dir: str | None = None,
+                max_duration: float | None = None) -> Scene:
     """Validates a scene mapping (the parsed YAML document) and fills defaults.
 
     Args:
@@ -781,6 +826,8 @@ def parse_scene(d: Any, source: str = "<scene>", base_dir: str | None = None) ->
         source: File name used in error messages and stored in ``Scene.source``.
         base_dir: Directory against which relative paths (controller.file,
             initial joints_file) are resolved; None leaves them unchanged.
+        max_duration: Longest ``duration`` accepted (s); None: :data:`MAX_DURATION_S`
+            (:func:`check_duration`).
 
     Returns:
         The validated scene.
@@ -800,6 +847,7 @@ def parse_scene(d: Any, source: str = "<scene>", base_dir: str | None = None) ->
     mass = _get_number(d, "mass", DEFAULTS["mass"], ctx, lo=0.0, lo_open=True)
     dt = _get_number(d, "dt", DEFAULTS["dt"], ctx, lo=0.0, hi=0.05, lo_open=True)
     duration = _get_number(d, "duration", DEFAULTS["duration"], ctx, lo=0.0, lo_open=True)
+    check_duration(duration, source, max_duration, dt=dt)
 
     seed = d.get("seed", DEFAULTS["seed"])
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -861,13 +909,14 @@ def _read_yaml(path: str | os.PathLike, what: str) -> Any:
         raise ValueError(f"{src}: invalid YAML: {problem}{where}") from None
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
+def load_scene(path: str | os.PathLike, max_duration: float | None = None) -> Scene:
     """Reads and validates a scene file.
 
     Relative paths in the file are resolved against the file's directory.
 
     Args:
         path: The YAML scene file.
+        max_duration: Longest ``duration`` accepted (s); None: :data:`MAX_DURATION_S`.
 
     Returns:
         The validated scene (``source`` is ``path`` as given).
@@ -879,7 +928,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
     src = os.fspath(path)
     data = _read_yaml(src, "scene file")
     base_dir = os.path.dirname(os.path.abspath(src))
-    return parse_scene(data, source=src, base_dir=base_dir)
+    return parse_scene(data, source=src, base_dir=base_dir, max_duration=max_duration)
 
 
 def load_environment(path: str | os.PathLike) -> Environment:

@@ -59,6 +59,9 @@ class AsfSkeleton:
     fps: float = 120.0
 
 
+_ROOT_DOFS = ("TX", "TY", "TZ", "RX", "RY", "RZ")
+
+
 def _euler_column(order: str, angles_deg) -> np.ndarray:
     """Acclaim order "XYZ" (row vectors, v R_x R_y R_z) as a column-vector matrix: the
     reversed intrinsic product R_z R_y R_x of `physcap_jax.math.rotations` (angles in
@@ -102,6 +105,12 @@ def read_asf(path: str | os.PathLike, unit: str | float = "auto") -> AsfSkeleton
             raise err(ln, f"{what}: expected {n} finite numbers, found {' '.join(toks)!r}")
         return v
 
+    def order(ln: int, text: str, what: str) -> str:
+        o = text.upper()
+        if len(o) != 3 or sorted(o) != ["X", "Y", "Z"]:
+            raise err(ln, f"{what}: rotation order must be a permutation of XYZ, got {text!r}")
+        return o
+
     for ln, line in enumerate(lines, 1):
         s = line.split("#", 1)[0].split()
         if not s:
@@ -110,16 +119,25 @@ def read_asf(path: str | os.PathLike, unit: str | float = "auto") -> AsfSkeleton
             section = s[0][1:].lower()
             continue
         key = s[0].lower()
+        if len(s) < 2 and key in ("angle", "samplerate", "framerate", "order", "axis",
+                                  "orientation", "name", "direction", "length"):
+            raise err(ln, f"{key}: value missing")
         if section == "units":
             if key == "angle":
                 angle_deg = s[1].lower().startswith("deg")
             elif key == "samplerate" or key == "framerate":
                 fps = floats(ln, s[1:], 1, key)[0]
+                if not fps > 0:
+                    raise err(ln, f"{key}: must be > 0, got {fps:g}")
         elif section == "root":
             if key == "order":
                 root["order"] = [t.upper() for t in s[1:]]
+                bad = [t for t in root["order"] if t not in _ROOT_DOFS]
+                if bad or len(set(root["order"])) != len(root["order"]):
+                    raise err(ln, "root order: each of TX TY TZ RX RY RZ at most once, got "
+                                  f"{' '.join(s[1:])!r}")
             elif key == "axis":
-                root["axis"] = s[1].upper()
+                root["axis"] = order(ln, s[1], "root axis")
             elif key == "orientation":
                 root["orientation"] = floats(ln, s[1:], 3, "root orientation")
         elif section == "bonedata":
@@ -141,14 +159,16 @@ def read_asf(path: str | os.PathLike, unit: str | float = "auto") -> AsfSkeleton
                 cur["length"] = floats(ln, s[1:], 1, "length")[0]
             elif key == "axis":
                 a = floats(ln, s[1:], 3, "axis")
-                order = s[4] if len(s) > 4 else "XYZ"
-                cur["axis"] = _euler_column(order, a)
+                o = order(ln, s[4], "axis") if len(s) > 4 else "XYZ"
+                cur["axis"] = _euler_column(o, a)
             elif key == "dof":
                 dof = [t.lower() for t in s[1:]]
                 bad = [d for d in dof if d not in ("rx", "ry", "rz")]
                 if bad:
                     raise err(ln, f"bone {cur.get('name', '?')!r}: unsupported dof {bad[0]!r} "
                                   "(only rx, ry, rz)")
+                if len(set(dof)) != len(dof):
+                    raise err(ln, f"bone {cur.get('name', '?')!r}: a dof appears twice")
                 cur["dof"] = dof
         elif section == "hierarchy":
             if key in ("begin", "end"):
@@ -182,7 +202,10 @@ def read_asf(path: str | os.PathLike, unit: str | float = "auto") -> AsfSkeleton
     axis[0] = _euler_column(root["axis"], root["orientation"])
     for j, b in enumerate(names[1:], 1):
         d = bones[b]
-        n = np.linalg.norm(d["direction"])
+        with np.errstate(over="ignore"):
+            n = np.linalg.norm(d["direction"])
+        if not np.isfinite(n):
+            raise err(d["line"], f"bone {b!r}: direction too large")
         if d["length"] > 0 and not n > 0:
             raise err(d["line"], f"bone {b!r}: zero direction")
         direction[j] = d["direction"] / n if n > 0 else 0.0
@@ -291,14 +314,21 @@ def read_amc(path: str | os.PathLike, skel: AsfSkeleton) -> Clip:
         if p > 0:
             offsets[j] = P @ (skel.direction[p] * skel.length[p]) * u
     local_w = P @ local @ P.T
-    positions, rotations = forward_kinematics(skel.parents, offsets, local_w, root_pos @ P.T * u)
     end_sites, end_offsets = {}, {}
-    for j in range(1, J):
-        if j in skel.parents:
-            continue
-        o = P @ (skel.direction[j] * skel.length[j]) * u
-        end_offsets[skel.names[j]] = o
-        end_sites[skel.names[j]] = positions[:, j] + np.einsum("tij,j->ti", rotations[:, j], o)
+    with np.errstate(over="ignore", invalid="ignore"):  # checked below
+        positions, rotations = forward_kinematics(skel.parents, offsets, local_w,
+                                                  root_pos @ P.T * u)
+        for j in range(1, J):
+            if j in skel.parents:
+                continue
+            o = P @ (skel.direction[j] * skel.length[j]) * u
+            end_offsets[skel.names[j]] = o
+            end_sites[skel.names[j]] = positions[:, j] + np.einsum("tij,j->ti", rotations[:, j],
+                                                                   o)
+    if not (np.all(np.isfinite(positions)) and all(np.all(np.isfinite(e))
+                                                   for e in end_sites.values())):
+        raise ValueError(f"{src}: joint positions overflow (lengths or root positions too "
+                         f"large in it or {skel.path})")
     return Clip(name=Path(src).stem, joint_names=tuple(skel.names), parents=skel.parents,
                 offsets=offsets, positions=positions, rotations=rotations, fps=skel.fps,
                 end_sites=end_sites, unit=u, source=f"{src}|{skel.path}", skeleton="asf",

@@ -381,21 +381,26 @@ def read_bvh(path: str | os.PathLike, unit: str | float = "auto") -> Clip:
     if u is None:
         u, _ = detect_unit(data.parents, data.offsets, data.end_offsets, data.end_parents)
     P = Y_UP_TO_Z_UP
-    rot_f, pos_f = bvh_local_rotations(data)
-    local_rot = P @ rot_f @ P.T
-    local_pos = np.einsum("ij,tkj->tki", P, pos_f) * u
-    offsets = (data.offsets @ P.T) * u
-    offsets[0] = 0.0
-    positions, rotations = forward_kinematics(data.parents, offsets, local_rot,
-                                              local_pos[:, 0], local_pos)
     end_sites, end_offsets = {}, {}
-    for jp, off in zip(data.end_parents, data.end_offsets):
-        name = data.names[jp]
-        n_prev = sum(k.split("#")[0] == name for k in end_sites)
-        key = name if n_prev == 0 else f"{name}#{n_prev}"
-        o = (P @ off) * u
-        end_offsets[key] = o
-        end_sites[key] = positions[:, jp] + np.einsum("tij,j->ti", rotations[:, jp], o)
+    with np.errstate(over="ignore", invalid="ignore"):  # huge numbers: checked below
+        rot_f, pos_f = bvh_local_rotations(data)
+        local_rot = P @ rot_f @ P.T
+        local_pos = np.einsum("ij,tkj->tki", P, pos_f) * u
+        offsets = (data.offsets @ P.T) * u
+        offsets[0] = 0.0
+        positions, rotations = forward_kinematics(data.parents, offsets, local_rot,
+                                                  local_pos[:, 0], local_pos)
+        for jp, off in zip(data.end_parents, data.end_offsets):
+            name = data.names[jp]
+            n_prev = sum(k.split("#")[0] == name for k in end_sites)
+            key = name if n_prev == 0 else f"{name}#{n_prev}"
+            o = (P @ off) * u
+            end_offsets[key] = o
+            end_sites[key] = positions[:, jp] + np.einsum("tij,j->ti", rotations[:, jp], o)
+    if not (np.all(np.isfinite(positions)) and np.all(np.isfinite(rotations))
+            and all(np.all(np.isfinite(e)) for e in end_sites.values())):
+        raise ValueError(f"{src}: joint positions overflow (offsets or position channels too "
+                         "large)")
     return Clip(name=Path(src).stem, joint_names=tuple(data.names), parents=data.parents,
                 offsets=offsets, positions=positions, rotations=rotations,
                 fps=snap_fps(data.frame_time), end_sites=end_sites, unit=float(u),

@@ -26,10 +26,17 @@ Plausibility (when the motion has what they need; also reported for the truth):
   the ankle marker for marker-only data) is within ``CONTACT_HEIGHT`` = 2 cm of the ground
   (ankle marker: within 3 cm of the ankle's 5th-percentile height in the clip, the ankle
   being above the sole).
-- ``penetration_max_mm`` / ``penetration_mean_mm``: depth of the lowest point below z = 0
-  per frame (max and mean over frames, 0 when above), from the body model's collision
+- ``penetration_max_mm`` / ``penetration_mean_mm``: depth of the deepest point below the
+  ground per frame (max and mean over frames, 0 when above), from the body model's collision
   geometry placed by ``body_pos``/``body_quat`` (``penetration_source`` "geoms") or else
-  from the markers ("markers").
+  from the markers ("markers"). The ground (``penetration_ground``) is the motion's own
+  static environment when it carries one (``env_planes``/``env_boxes``, written by
+  ``physcap simulate`` and ``replay``: "scene"), else the plane z = 0 ("z=0"). Against a
+  scene a point's depth is its signed distance to the nearest surface (a plane, or a
+  static box: distance outside, minus the distance to the nearest face inside), negated,
+  for the geoms as the simulator probes them (a sphere's centre, a capsule's segment, a
+  box's corners, less the radius), so it is the simulator's own ``penetration`` measured
+  at the frames.
 """
 
 from __future__ import annotations
@@ -41,15 +48,16 @@ from typing import Any
 import numpy as np
 
 from physcap_jax.body.models import BODY_MODELS, BOX, CAPSULE, MARKER_NAMES, SPHERE
-from physcap_jax.io.motion import REQUIRED_KEYS, load_motion
-from physcap_jax.math.rotations import quat_to_mat_np
+from physcap_jax.io.motion import REQUIRED_KEYS, validate_motion
+from physcap_jax.io.npz import read_npz
+from physcap_jax.math.rotations import quat_to_mat_np, rpy_to_mat_np
 from physcap_jax.mocap.bodyclip import clip_body_states, motion_body
 from physcap_jax.mocap.load import load_clip
 from physcap_jax.mocap.markers import clip_markers
 
-__all__ = ["CONTACT_HEIGHT", "evaluate", "evaluate_files", "foot_skate", "jitter",
-           "length_warning", "load_poses", "load_truth", "lowest_geom_z", "match_frames",
-           "mpjpe", "penetration"]
+__all__ = ["CONTACT_HEIGHT", "evaluate", "evaluate_files", "foot_skate", "geom_clearance",
+           "jitter", "length_warning", "load_poses", "load_truth", "lowest_geom_z",
+           "match_frames", "motion_environment", "mpjpe", "penetration"]
 
 CONTACT_HEIGHT = 0.02  # m
 _ANKLE_MARGIN = 0.03  # m
@@ -58,10 +66,15 @@ _FEET = {"vondrak18": ("l_foot", "l_toes", "r_foot", "r_toes"),
 
 
 def _times(d: dict) -> np.ndarray:
+    """Frame times: the ``time`` key when it has one per frame (finite and increasing),
+    else i / fps."""
     T = d["joints"].shape[0]
     t = d.get("time")
-    if t is not None and np.shape(t) == (T,):
-        return np.asarray(t, float)
+    if t is not None and np.shape(t) == (T,) and np.asarray(t).dtype.kind in "iuf":
+        t = np.asarray(t, float)
+        if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
+            raise ValueError("time: must be finite and increasing")
+        return t
     return np.arange(T) / d["fps"]
 
 
@@ -167,17 +180,119 @@ def foot_skate(d: dict, body=None) -> dict[str, Any] | None:
             "contact_source": source}
 
 
+_Z0 = (np.array([[0.0, 0.0, 1.0, 0.0]]), np.zeros((0, 9)))  # the plane z = 0, no boxes
+_TERNARY_ITERS = 60  # (2/3)^60 ~ 3e-11 of a capsule's segment
+
+
+def motion_environment(d: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """The static environment a motion carries (``env_planes`` (P, 4): unit normal and
+    offset of the planes dot(n, x) = offset; ``env_boxes`` (K, 9): centre, full size, rpy),
+    or None when it has neither key (the ground is then z = 0)."""
+    if "env_planes" not in d and "env_boxes" not in d:
+        return None
+    planes = np.asarray(d.get("env_planes", np.zeros((0, 4))), float).reshape(-1, 4)
+    boxes = np.asarray(d.get("env_boxes", np.zeros((0, 9))), float).reshape(-1, 9)
+    return planes, boxes
+
+
+def _surfaces(env: tuple[np.ndarray, np.ndarray]):
+    """(planes (P, 4) with unit normals, boxes (centre (K, 3), rotation (K, 3, 3), half
+    extents (K, 3))) of ``env`` = (planes (P, 4), boxes (K, 9) centre, size, rpy)."""
+    planes, bx = env
+    norms = np.linalg.norm(planes[:, :3], axis=-1, keepdims=True)
+    planes = planes / norms if len(planes) else planes
+    return planes, (bx[:, :3], rpy_to_mat_np(bx[:, 6:9]), 0.5 * bx[:, 3:6])
+
+
+def _box_sdf(p: np.ndarray, boxes: tuple) -> np.ndarray:
+    """Signed distance (..., K) of points p (..., 3) to K boxes (centre (K, 3), rotation
+    (K, 3, 3) local -> world, half extents (K, 3)): outside the distance, inside minus the
+    distance to the nearest face."""
+    c, R, h = boxes
+    local = np.einsum("kji,...kj->...ki", R, p[..., None, :] - c)
+    q = np.abs(local) - h
+    return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
+
+
+def _surfaces_sdf(p: np.ndarray, planes: np.ndarray, boxes: tuple) -> np.ndarray:
+    """Signed distance (...,) of points p (..., 3) to the nearest surface (inf: none)."""
+    d = np.full(p.shape[:-1], np.inf)
+    if len(planes):
+        d = np.minimum(d, (p @ planes[:, :3].T - planes[:, 3]).min(-1))
+    if len(boxes[0]):
+        d = np.minimum(d, _box_sdf(p, boxes).min(-1))
+    return d
+
+
+def _segment_sdf(a: np.ndarray, b: np.ndarray, planes: np.ndarray, boxes: tuple) -> np.ndarray:
+    """Least signed distance (T,) of the segments [a, b] (T, 3) to the surfaces: the ends
+    against the planes (linear along a segment), a ternary search against each box (a
+    convex set's signed distance is convex along a line)."""
+    d = np.minimum(_surfaces_sdf(a, planes, boxes), _surfaces_sdf(b, planes, boxes))
+    c, R, h = boxes
+    for k in range(len(c)):
+        one = (c[k:k + 1], R[k:k + 1], h[k:k + 1])
+        lo, hi = np.zeros(len(a)), np.ones(len(a))
+
+        def f(t, one=one):
+            return _box_sdf(a + t[:, None] * (b - a), one)[:, 0]
+
+        for _ in range(_TERNARY_ITERS):
+            m1, m2 = lo + (hi - lo) / 3, hi - (hi - lo) / 3
+            left = f(m1) <= f(m2)
+            lo, hi = np.where(left, lo, m1), np.where(left, m2, hi)
+        d = np.minimum(d, f(0.5 * (lo + hi)))
+    return d
+
+
+def geom_clearance(body, body_pos: np.ndarray, body_quat: np.ndarray,
+                   env: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(T, B) least signed distance of each part's collision geometry to the environment
+    ``env`` = (planes (P, 4), boxes (K, 9)) (inf for parts without geoms, or no surfaces),
+    probed as the simulator's contact candidates are: a sphere by its centre, a capsule
+    by its segment and a box by its corners, each less its radius (sim.model, thesis
+    3.4.1). Negative: the part penetrates the environment by that much."""
+    planes, boxes = _surfaces(env)
+    T, B = body_pos.shape[:2]
+    R = quat_to_mat_np(body_quat)  # (T, B, 3, 3)
+    out = np.full((T, B), np.inf)
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                       float)
+    for i, part in enumerate(body.parts):
+        for g in part.geoms:
+            c = body_pos[:, i] + R[:, i] @ np.asarray(g.pos, float)
+            Rg = R[:, i] @ quat_to_mat_np(np.asarray(g.quat, float)[None])[0]
+            size = np.asarray(g.size, float)
+            if g.type == SPHERE:
+                d = _surfaces_sdf(c, planes, boxes) - size[0]
+            elif g.type == CAPSULE:
+                ax = size[1] * Rg[:, :, 2]
+                d = _segment_sdf(c + ax, c - ax, planes, boxes) - size[0]
+            elif g.type == BOX:
+                pts = c[:, None] + np.einsum("tij,kj->tki", Rg, corners * size[:3])
+                d = _surfaces_sdf(pts, planes, boxes).min(-1)
+            else:
+                continue
+            out[:, i] = np.minimum(out[:, i], d)
+    return out
+
+
 def penetration(d: dict, body=None) -> dict[str, Any]:
-    """Ground penetration depth below z = 0 (mm), from geoms or markers."""
+    """Penetration depth (mm) below the ground, from geoms or markers: the motion's own
+    environment when it has one (``penetration_ground`` "scene"), else z = 0 ("z=0")."""
+    env = motion_environment(d)
+    ground = "z=0" if env is None else "scene"
+    env = _Z0 if env is None else env
     if body is not None:
-        low = lowest_geom_z(body, d["body_pos"], d["body_quat"]).min(axis=1)
+        low = geom_clearance(body, d["body_pos"], d["body_quat"], env).min(axis=1)
         source = "geoms"
     else:
-        low = d["joints"][..., 2].min(axis=1)
+        low = _surfaces_sdf(d["joints"], *_surfaces(env)).min(axis=1)
         source = "markers"
     depth = np.maximum(0.0, -low) * 1000
     return {"penetration_max_mm": float(depth.max()), "penetration_mean_mm": float(depth.mean()),
-            "penetration_frames": int((depth > 0).sum()), "penetration_source": source}
+            "penetration_frames": int((depth > 0).sum()), "penetration_source": source,
+            "penetration_ground": ground}
 
 
 def evaluate(motion: dict, truth: dict) -> dict[str, Any]:
@@ -206,6 +321,23 @@ def evaluate(motion: dict, truth: dict) -> dict[str, Any]:
         if fs is not None:
             out.update({prefix + k: v for k, v in fs.items()})
         out.update({prefix + k: v for k, v in penetration(d, body).items()})
+    return out
+
+
+def _evaluate_checked(motion: dict, truth: dict) -> dict[str, Any]:
+    """`evaluate` of finite inputs whose figures overflow (coordinates near 1e300, a rate
+    near 1e200): one ValueError instead of warnings and inf in the JSON."""
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        out = evaluate(motion, truth)
+
+    def finite(v):
+        if isinstance(v, dict):
+            return all(finite(x) for x in v.values())
+        return not isinstance(v, float) or np.isfinite(v)
+
+    bad = [k for k, v in out.items() if not finite(v)]
+    if bad:
+        raise ValueError(f"{bad[0]}: not finite (coordinates or rates too large to compare)")
     return out
 
 
@@ -250,37 +382,33 @@ def load_poses(path: str | os.PathLike, role: str = "truth") -> dict[str, Any]:
             body, xpos, xquat = clip_body_states(clip)
             d.update(body_model=body.name, body_pos=xpos, body_quat=xquat, body=body)
         return d
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            keys = set(z.files)
-            if set(REQUIRED_KEYS) <= keys:
-                raw = None
-            else:
-                raw = {k: z[k] for k in keys}
-    except (OSError, ValueError, EOFError) as e:
-        raise ValueError(f"{p}: not a valid .npz file ({type(e).__name__})") from None
-    if raw is None:
-        return load_motion(p)
+    raw = read_npz(str(p))  # eager, never unpickling; one line naming the file
+    if set(REQUIRED_KEYS) <= set(raw):
+        return validate_motion(raw, str(p))
     for k in ("joints", "fps"):
         if k not in raw:
             raw_keys = ", ".join(sorted(raw)) or "none"
             raise ValueError(f"{p}: {k}: missing (a {role} file needs joints (T, 15, 3) and "
                              f"fps, or all motion.npz keys; found {raw_keys})")
     j = np.asarray(raw["joints"])
-    if j.ndim != 3 or j.shape[1:] != (15, 3) or j.shape[0] < 1 or \
-            not np.issubdtype(j.dtype, np.number):
+    if j.ndim != 3 or j.shape[1:] != (15, 3) or j.shape[0] < 1 or j.dtype.kind not in "iuf":
         raise ValueError(f"{p}: joints: expected a float array of shape (T, 15, 3), got "
                          f"{j.dtype} {tuple(j.shape)}")
+    j = j.astype(np.float64)
     if not np.all(np.isfinite(j)):
         raise ValueError(f"{p}: joints: contains NaN or inf (first at index "
                          f"{tuple(int(i) for i in np.argwhere(~np.isfinite(j))[0])})")
     fps = np.asarray(raw["fps"])
-    if fps.shape not in ((), (1,)) or not np.issubdtype(fps.dtype, np.number) or \
-            not (np.isfinite(fps.item()) and fps.item() > 0):
+    if fps.shape not in ((), (1,)) or fps.dtype.kind not in "iuf" or \
+            not (np.isfinite(float(fps.item())) and float(fps.item()) > 0):
         raise ValueError(f"{p}: fps: must be a finite number > 0, got {raw['fps']!r}")
-    out = {"joints": j.astype(np.float64), "fps": float(fps.item())}
-    if "time" in raw and np.shape(raw["time"]) == (len(j),):
-        out["time"] = np.asarray(raw["time"], float)
+    out = {"joints": j, "fps": float(fps.item())}
+    t = np.asarray(raw.get("time", ()))
+    if "time" in raw and t.shape == (len(j),) and t.dtype.kind in "iuf":
+        t = t.astype(np.float64)
+        if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise ValueError(f"{p}: time: must be finite and increasing")
+        out["time"] = t
     return out
 
 
@@ -294,6 +422,6 @@ def evaluate_files(motion_path: str | os.PathLike, truth_path: str | os.PathLike
                          f"markers, got "
                          f"{motion['joints'].shape}")
     try:
-        return evaluate(motion, truth)
+        return _evaluate_checked(motion, truth)
     except ValueError as e:
         raise ValueError(f"{motion_path} vs {truth_path}: {e}") from None

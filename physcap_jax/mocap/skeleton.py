@@ -19,6 +19,7 @@ file's axes, so the file's rest pose (all channels zero) has identity frames and
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -165,13 +166,14 @@ def detect_unit(parents: np.ndarray, offsets_file: np.ndarray, end_offsets_file=
     Returns:
         (metres per unit, leg length in file units).
     """
-    rest = rest_positions(np.asarray(parents), np.asarray(offsets_file, float))
-    pts = [rest[:, up_axis]]
-    if len(end_parents):
-        ends = rest[np.asarray(end_parents)] + np.asarray(end_offsets_file, float)
-        pts.append(ends[:, up_axis])
-    leg = float(-np.min(np.concatenate(pts)))
-    if not leg > 0:
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd offsets: the reader checks
+        rest = rest_positions(np.asarray(parents), np.asarray(offsets_file, float))
+        pts = [rest[:, up_axis]]
+        if len(end_parents):
+            ends = rest[np.asarray(end_parents)] + np.asarray(end_offsets_file, float)
+            pts.append(ends[:, up_axis])
+        leg = float(-np.min(np.concatenate(pts)))
+    if not (leg > 0 and math.isfinite(leg)):
         return 1.0, leg
     names = list(UNITS)
     err = [abs(np.log(leg * UNITS[n] / _LEG_REF_M)) for n in names]
