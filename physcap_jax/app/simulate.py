@@ -30,6 +30,21 @@ Output conventions (beyond the table of docs/formats.md):
   and ``grf`` those of the body with its loads; the preview draws the loads with their
   parts.
 
+- ``env_planes`` (P, 4) and ``env_boxes`` (K, 9): the scene's static environment (each
+  ground plane's unit normal and offset; each static box's centre, full size and rpy), so
+  that ``physcap evaluate`` measures penetration against the same surfaces
+  (:func:`environment_arrays`); ``height`` and ``mass``: the subject's (body scenes).
+
+Long runs (``io.scene.MAX_DURATION_S``, ``io.scene.WARN_DURATION_S``): a duration above the
+limit is refused before anything is built (``max_duration`` raises the limit), one above
+the warning threshold prints a line on stderr. A run of more than :data:`STREAM_STEPS`
+steps streams its frames to disk: each chunk of steps becomes its frames at once, written
+into memory-mapped ``.npy`` files in a temporary folder beside the output and assembled
+into motion.npz at the end, so the memory a run holds does not grow with its duration
+(the per-step reports are never gathered; the summary keeps running maxima). The numbers
+are those of the same run gathered in memory, bit for bit. A streamed run whose preview
+would exceed :data:`MAX_PREVIEW_FRAMES` frames writes no preview.mp4 (a line says so).
+
 Nothing is written when validation fails: every check runs before DIR is created, and
 ``motion.npz`` only appears (atomically) once the preview is rendered as well.
 """
@@ -53,11 +68,17 @@ import numpy as np
 
 from physcap_jax.io.scene import Scene
 
-__all__ = ["CHUNK_STEPS", "DEMO_QUICK_DURATION", "MAX_PREVIEW_FPS", "demo_scene_path", "run_demo",
-           "simulate_scene"]
+__all__ = ["CHUNK_STEPS", "DEMO_QUICK_DURATION", "KIN_BATCH", "MAX_PREVIEW_FPS",
+           "MAX_PREVIEW_FRAMES", "STREAM_STEPS", "demo_scene_path", "environment_arrays",
+           "run_demo", "simulate_scene"]
 
 CHUNK_STEPS = 120  # steps per compiled chunk (1 s at the default dt)
 MAX_PREVIEW_FPS = 60.0  # the preview video is subsampled by an integer factor above this
+# runs of more steps stream their frames to disk chunk by chunk (stream=None): 100 s at the
+# default dt; below it the frames are gathered in memory (the same numbers either way)
+STREAM_STEPS = 12000
+KIN_BATCH = 256  # frames per call of the compiled marker / inverse-kinematics function
+MAX_PREVIEW_FRAMES = 36000  # 10 min at 60 frames/s: a longer streamed run writes no preview
 DEMO_SCENE = "demo.yaml"
 DEMO_QUICK_DURATION = 1.5  # s: the push and the fall onto the stairs, without the settling
 
@@ -207,7 +228,9 @@ def _camera_for(body_pos: np.ndarray, obj_pos: np.ndarray, com: np.ndarray, size
 
 def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bool = True,
                    preview: bool = True, preview_size=(640, 360), controller=None,
-                   stop_on_nonfinite: bool = False, camera: str = "follow") -> dict:
+                   stop_on_nonfinite: bool = False, camera: str = "follow",
+                   max_duration: float | None = None, stream: bool | None = None,
+                   chunk_steps: int = CHUNK_STEPS) -> dict:
     """Simulate a scene and write DIR/motion.npz (and DIR/preview.mp4).
 
     Args:
@@ -229,6 +252,10 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         camera: preview camera: "follow" (follows the centre of mass,
             :func:`physcap_jax.app.preview.render_preview`) or "fixed" (one view that
             keeps the whole motion in the picture).
+        max_duration: Longest duration (s) accepted; None: ``io.scene.MAX_DURATION_S``.
+        stream: Write the frames to disk chunk by chunk (memory bounded whatever the
+            duration); None: when the run has more than :data:`STREAM_STEPS` steps.
+        chunk_steps: Simulation steps per compiled call (and per streamed chunk).
 
     Returns:
         A summary dict: out_dir, motion, preview (paths or None), frames, fps, steps,
@@ -242,8 +269,19 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         FloatingPointError: The simulation became non-finite (names world and step);
             nothing is written (unless `stop_on_nonfinite`).
     """
+    from physcap_jax.io.scene import check_duration, duration_warning
+
     out_dir = Path(out_dir)
+    check_duration(scene.duration, scene.source, max_duration, dt=scene.dt)
+    if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, (int, np.integer)) or \
+            chunk_steps < 1:
+        raise ValueError(f"chunk_steps: must be an integer >= 1, got {chunk_steps!r}")
     fps, body = _validate(scene, out_dir, fps)
+    warn = duration_warning(scene.duration, scene.source, dt=scene.dt)
+    if warn:
+        print(f"warning: {warn}", file=sys.stderr, flush=True)
+    if stream is None:
+        stream = scene.n_steps > STREAM_STEPS
     if controller is None and scene.controller.type == "file":
         from physcap_jax.io.controller import load_controller
 
@@ -253,7 +291,11 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         world, pol = _controlled_world(scene, controller)
     else:
         world, pol = _scene_world(scene, body), None
-    steps, sim_s, compile_s, bad = _run_steps(scene, world, progress, pol, stop_on_nonfinite)
+    if stream:
+        return _simulate_streamed(scene, world, pol, out_dir, fps, progress, preview,
+                                  preview_size, stop_on_nonfinite, int(chunk_steps), camera)
+    steps, sim_s, compile_s, bad = _run_steps(scene, world, progress, pol, stop_on_nonfinite,
+                                              int(chunk_steps))
     if bad is not None:
         scene = dataclasses.replace(scene, duration=max(bad, 1) * scene.dt)
         steps = {k: v[:max(bad, 1)] for k, v in steps.items()}
@@ -264,6 +306,7 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         arrays["nonfinite_step"] = int(bad)
     else:
         arrays = _motion_arrays(scene, world, steps, fps)
+    arrays.update(_static_arrays(scene))
     motion_path, preview_path = _write_outputs(out_dir, scene, world.info, arrays, fps,
                                                preview, preview_size, progress, camera)
     n_steps = scene.n_steps
@@ -279,6 +322,175 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
         "final_com": [float(v) for v in arrays["com"][-1]],
         "incomplete": bad,
     }
+
+
+def _simulate_streamed(scene: Scene, world, pol, out_dir: Path, fps: float, progress: bool,
+                       preview: bool, preview_size, stop_on_nonfinite: bool,
+                       chunk_steps: int, camera: str) -> dict:
+    """`simulate_scene` with the frames streamed to disk (module docstring): each chunk's
+    frames are computed as it arrives and written into memory-mapped .npy files of a
+    temporary folder beside DIR, assembled into motion.npz at the end."""
+    import shutil
+    import tempfile
+
+    parent = out_dir.parent if str(out_dir.parent) else Path(".")
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.frames-", dir=parent))
+    try:
+        sink = _FrameSink(scene, world, fps, tmp, stop_on_nonfinite)
+        peaks, sim_s, compile_s, bad = _run_steps(scene, world, progress, pol,
+                                                  stop_on_nonfinite, chunk_steps, sink.add)
+        arrays = sink.finish(bad)
+        arrays.update(_static_arrays(scene))
+        if bad is not None:
+            arrays["incomplete"] = True
+            arrays["nonfinite_step"] = int(bad)
+            scene = dataclasses.replace(scene, duration=max(bad, 1) * scene.dt)
+        stride = max(1, int(math.ceil(fps / MAX_PREVIEW_FPS - 1e-6)))
+        n_preview = -(-len(arrays["time"]) // stride)
+        if preview and n_preview > MAX_PREVIEW_FRAMES:
+            print(f"{out_dir / 'preview.mp4'}: not written: {n_preview} frames, more than "
+                  f"{MAX_PREVIEW_FRAMES} (export a part of the motion instead)",
+                  file=sys.stderr, flush=True)
+            preview = False
+        motion_path, preview_path = _write_outputs(out_dir, scene, world.info, arrays, fps,
+                                                   preview, preview_size, progress, camera,
+                                                   write=_write_npz)
+        n_steps = scene.n_steps
+        return {
+            "out_dir": str(out_dir), "motion": str(motion_path),
+            "preview": None if preview_path is None else str(preview_path),
+            "body_model": scene.body, "frames": len(arrays["time"]), "fps": fps,
+            "steps": n_steps, "duration_s": n_steps * scene.dt, "sim_s": sim_s,
+            "compile_s": compile_s, "steps_per_s": n_steps / max(sim_s, 1e-9),
+            "max_penetration_m": float(peaks["penetration"][0]),
+            "max_impact_speed": float(peaks["impact"][0]),
+            "max_residual": float(peaks["residual"][0]),
+            "final_com": [float(v) for v in arrays["com"][-1]],
+            "incomplete": bad, "streamed": True,
+        }
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+class _FrameSink:
+    """Turns each chunk of per-step outputs into its frames (:func:`_frame_arrays`),
+    validates them (``io.motion.validate_motion``) and writes them into memory-mapped
+    ``.npy`` files of ``directory``, one per key, sized for the whole run; holds no more
+    than one chunk's frames."""
+
+    def __init__(self, scene: Scene, world, fps: float, directory: Path,
+                 stop_on_nonfinite: bool):
+        self.scene, self.world, self.fps, self.dir = scene, world, fps, directory
+        self.n_steps = scene.n_steps
+        self.n_frames = int(math.floor(self.n_steps * scene.dt * fps + 1e-6)) + 1
+        self.kin = _kinematics_fn(world)
+        self.lenient = stop_on_nonfinite
+        self.files: dict[str, np.memmap] = {}
+        self.count = 0  # frames written
+        self.stopped = False  # a non-finite frame of an incomplete run: no more frames
+        self.last = None  # (state index, xpos, xquat, reports) of the last state seen
+        self.head = {"fps": fps, "body_model": scene.body, **_static_arrays(scene)}
+
+    def _state_of(self, i: np.ndarray, n_steps: int) -> np.ndarray:
+        return np.clip(np.rint(i / (self.fps * self.scene.dt)).astype(int), 0, n_steps)
+
+    def add(self, done: int, out: dict) -> None:
+        take = len(out["xpos"])
+        if take == 0 or self.stopped:
+            return
+        lo, hi = (0 if done == 0 else done + 1), done + take
+        rate = self.fps * self.scene.dt
+        i0 = max(0, int(math.floor((lo - 1) * rate)) - 1)
+        i1 = min(self.n_frames - 1, int(math.ceil((hi + 1) * rate)) + 1)
+        cand = np.arange(i0, i1 + 1)
+        sidx = self._state_of(cand, self.n_steps)
+        sidx = sidx[(sidx >= lo) & (sidx <= hi)]
+        j = np.maximum(sidx - 1 - done, 0)  # state s > 0 is step s - 1's; state 0: step 0's
+        s0 = self.world.state
+        xpos = np.asarray(out["xpos"])[j].astype(np.float64)
+        xquat = np.asarray(out["xquat"])[j].astype(np.float64)
+        first = sidx == 0
+        xpos[first] = np.asarray(s0.xpos, np.float64)
+        xquat[first] = np.asarray(s0.xquat, np.float64)
+        reports = {k: np.asarray(v)[j] for k, v in out.items() if k not in ("xpos", "xquat")}
+        last = take - 1
+        self.last = (hi, np.asarray(out["xpos"])[last:].astype(np.float64),
+                     np.asarray(out["xquat"])[last:].astype(np.float64),
+                     {k: np.asarray(v)[last:] for k, v in out.items()
+                      if k not in ("xpos", "xquat")})
+        if len(sidx):
+            self._write(sidx, xpos, xquat, reports)
+
+    def _write(self, sidx, xpos, xquat, reports) -> None:
+        from physcap_jax.io.motion import validate_motion
+
+        with np.errstate(all="ignore" if self.lenient else "warn"):
+            frames = _frame_arrays(self.scene, self.world, sidx, xpos, xquat, reports,
+                                   self.kin)
+        if self.lenient:  # an incomplete run: the frames before the first non-finite one
+            n = len(sidx)
+            keep = n
+            for v in frames.values():
+                if v.dtype.kind == "f":
+                    bad = ~np.isfinite(v.reshape(n, -1)).all(-1)
+                    if bad.any():
+                        keep = min(keep, int(np.argmax(bad)))
+            if self.count == 0:
+                keep = max(keep, 1)
+            if keep < n:
+                self.stopped = True
+                frames = {k: v[:keep] for k, v in frames.items()}
+            if keep == 0:
+                return
+        frames = {k: v for k, v in validate_motion({**self.head, **frames},
+                                                   self.scene.source).items()
+                  if k in frames}
+        if not self.files:
+            for k, v in frames.items():
+                self.files[k] = np.lib.format.open_memmap(
+                    self.dir / f"{k}.npy", mode="w+", dtype=v.dtype,
+                    shape=(self.n_frames,) + v.shape[1:])
+        n = len(frames["time"])
+        for k, v in frames.items():
+            self.files[k][self.count:self.count + n] = v
+        self.count += n
+
+    def finish(self, bad: int | None) -> dict:
+        """The frames written (memory-mapped), with an incomplete run's frames completed as
+        `simulate_scene` gathers them (frames up to its last finite state)."""
+        if bad is not None and not self.stopped and self.last is not None:
+            n_steps = max(bad, 1)
+            n_frames = int(math.floor(n_steps * self.scene.dt * self.fps + 1e-6)) + 1
+            if self.count < n_frames:  # frames past the last state map onto it
+                extra = n_frames - self.count
+                s, xpos, xquat, rep = self.last
+                self._write(np.full(extra, min(s, n_steps)), np.repeat(xpos, extra, 0),
+                            np.repeat(xquat, extra, 0),
+                            {k: np.repeat(v, extra, 0) for k, v in rep.items()})
+        for f in self.files.values():
+            f.flush()
+        out = dict(self.head)
+        out.update({k: f[:self.count] for k, f in self.files.items()})
+        return out
+
+
+def _write_npz(path, arrays: dict) -> None:
+    """motion.npz from arrays that may be memory-mapped (validated chunk by chunk as they
+    were written), as ``np.savez_compressed`` writes it, copying each array through
+    numpy's buffered writer: the memory it takes does not grow with the arrays."""
+    import zipfile
+
+    with open(path, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED,
+                                                allowZip64=True) as zf:
+        for k, v in arrays.items():
+            a = np.asanyarray(v)
+            if isinstance(v, str):
+                a = np.str_(v)
+            elif isinstance(v, float):
+                a = np.float64(v)
+            with zf.open(f"{k}.npy", "w", force_zip64=True) as m:
+                np.lib.format.write_array(m, np.asanyarray(a), allow_pickle=False)
 
 
 def _finite_frames(arrays: dict) -> dict:
@@ -350,13 +562,20 @@ def _scene_world(scene: Scene, body):
         raise ValueError(f"{src}: initial: {e}") from None
 
 
-def _run_steps(scene: Scene, world, progress: bool, pol=None, stop_on_nonfinite=False):
-    """Steps the world for ``scene.n_steps`` steps in compiled chunks of CHUNK_STEPS,
+def _run_steps(scene: Scene, world, progress: bool, pol=None, stop_on_nonfinite=False,
+               chunk_steps: int = CHUNK_STEPS, on_chunk=None):
+    """Steps the world for ``scene.n_steps`` steps in compiled chunks of `chunk_steps`,
     driven by its hold/passive control or by the controller `pol` = (structure, params,
     policy state, last StepInfo).
 
+    Args:
+        on_chunk: None: gather the per-step outputs; else ``on_chunk(done, out)`` gets each
+            chunk's outputs (steps done .. done + len - 1, on the host; an incomplete run's
+            last chunk ends at its first non-finite step) and nothing is gathered.
+
     Returns:
-        (per-step outputs of :func:`_make_chunk`, each (n_steps, ...); wall seconds
+        (per-step outputs of :func:`_make_chunk`, each (n_steps, ...), or with `on_chunk`
+        only the maxima of "penetration", "impact" and "residual" (each (1,)); wall seconds
         stepping; seconds compiling; the first non-finite step with
         `stop_on_nonfinite`, else None).
 
@@ -372,7 +591,7 @@ def _run_steps(scene: Scene, world, progress: bool, pol=None, stop_on_nonfinite=
     off_step = n_steps + 1
     if scene.controller.passive_after is not None:
         off_step = int(math.ceil(scene.controller.passive_after / scene.dt - 1e-6))
-    chunk_len = min(CHUNK_STEPS, n_steps)
+    chunk_len = min(int(chunk_steps), n_steps)
     chunk = _make_chunk(chunk_len, None if pol is None else pol[0])
     carry = None if pol is None else pol[1:]
     t0 = time.perf_counter()
@@ -381,6 +600,7 @@ def _run_steps(scene: Scene, world, progress: bool, pol=None, stop_on_nonfinite=
     compile_s = time.perf_counter() - t0
     bad = None
     pieces: list[dict] = []
+    peaks: dict[str, float] = {}
     state = world.state
     t0 = time.perf_counter()
     with tqdm(total=n_steps, desc="simulate", unit="step", disable=not progress,
@@ -392,18 +612,31 @@ def _run_steps(scene: Scene, world, progress: bool, pol=None, stop_on_nonfinite=
             out = jax.device_get(out)
             take = min(chunk_len, n_steps - done)
             out = {k: v[:take] for k, v in out.items()}
-            pieces.append(out)
             if stop_on_nonfinite and out["nonfinite"].any():
                 bad = done + int(np.argmax(out["nonfinite"]))
                 bar.write(f"{scene.source}: the simulation turned non-finite at step {bad} "
                           f"(t = {bad * scene.dt:.3f} s); keeping what came before it",
                           file=sys.stderr)
+            elif out["nonfinite"].any():
+                flags = np.concatenate([np.zeros(done, bool), out["nonfinite"]])
+                check_finite(flags, f"{scene.source}: simulation")  # raises
+            if on_chunk is None:
+                pieces.append(out)
+            else:
+                keep = take if bad is None else max(bad, 1) - done  # as gathered below
+                for k in ("penetration", "impact", "residual"):
+                    if keep > 0:
+                        peaks[k] = max(peaks.get(k, -np.inf), float(np.max(out[k][:keep])))
+                on_chunk(done, {k: v[:keep] for k, v in out.items()})
+            if bad is not None:
                 break
-            flags = np.concatenate([np.zeros(done, bool), out["nonfinite"]])
-            check_finite(flags, f"{scene.source}: simulation")
             done += take
             bar.update(take)
     sim_s = time.perf_counter() - t0
+    if on_chunk is not None:
+        return ({k: np.array([peaks.get(k, 0.0)]) for k in ("penetration", "impact",
+                                                             "residual")},
+                sim_s, compile_s, bad)
     steps = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
     return steps, sim_s, compile_s, bad
 
@@ -416,20 +649,34 @@ def _per_state(a: np.ndarray) -> np.ndarray:
 
 def _motion_arrays(scene: Scene, world, steps: dict, fps: float) -> dict:
     """The motion.npz arrays (module docstring) at the output rate ``fps``."""
-    from physcap_jax.sim.model import part_positions
-
-    s0, nchar = world.state, world.model.topo.nchar
+    s0 = world.state
     xpos = np.concatenate([np.asarray(s0.xpos)[None], steps["xpos"]]).astype(np.float64)
     xquat = np.concatenate([np.asarray(s0.xquat)[None], steps["xquat"]]).astype(np.float64)
     idx = _frame_steps(scene.n_steps, scene.dt, fps)
-    sim_pos, quat = xpos[idx], xquat[idx]
-    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    reports = {k: _per_state(v)[idx] for k, v in steps.items() if k not in ("xpos", "xquat")}
+    arrays = {"fps": fps, "body_model": scene.body}
+    arrays.update(_frame_arrays(scene, world, idx, xpos[idx], xquat[idx], reports,
+                                _kinematics_fn(world)))
+    return arrays
+
+
+def _frame_arrays(scene: Scene, world, idx: np.ndarray, sim_pos: np.ndarray,
+                  quat: np.ndarray, reports: dict, kinematics) -> dict:
+    """The per-frame arrays of motion.npz for frames at the states ``idx`` (F,): their
+    simulated body positions (F, nb, 3) and orientations (F, nb, 4) (float64) and the
+    per-step reports of the steps that led to them (:func:`_per_state`); ``kinematics``
+    from :func:`_kinematics_fn`. Frame by frame: the same numbers for any grouping of the
+    frames (gathered in memory or streamed in chunks)."""
+    from physcap_jax.sim.model import part_positions
+
+    nchar = world.model.topo.nchar
+    quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
     pos = part_positions(world.info, sim_pos, quat)  # the parts' own centres of mass
-    arrays = {"fps": fps, "body_model": scene.body, "time": idx * scene.dt,
+    arrays = {"time": idx * scene.dt,
               "body_pos": pos[:, :nchar], "body_quat": quat[:, :nchar],
               "objects_pos": pos[:, nchar:], "objects_quat": quat[:, nchar:],
-              "contact": _per_state(steps["supported"])[idx].astype(bool),
-              "penetration": _per_state(steps["penetration"])[idx].astype(np.float64)}
+              "contact": reports["supported"].astype(bool),
+              "penetration": reports["penetration"].astype(np.float64)}
     masses = np.asarray(world.model.body_mass, np.float64)
     if world.info.kin is None:
         T = len(idx)
@@ -438,30 +685,79 @@ def _motion_arrays(scene: Scene, world, steps: dict, fps: float) -> dict:
         m = masses[nchar:]
         arrays["com"] = np.einsum("b,tbi->ti", m, arrays["objects_pos"]) / m.sum()
         return arrays
-    from physcap_jax.body.kinematics import Kinematics
-
-    kin = world.info.kin if not world.info.attachments else Kinematics(world.info.base_body)
-    fx = jnp.asarray(arrays["body_pos"], jnp.float32)
-    fq = jnp.asarray(arrays["body_quat"], jnp.float32)
-    arrays["joints"] = np.asarray(jax.jit(jax.vmap(kin.markers))(fx, fq), np.float64)
-    arrays["q"] = np.asarray(jax.jit(jax.vmap(kin.inverse))(fx, fq), np.float64)
+    arrays["joints"], arrays["q"] = kinematics(arrays["body_pos"], arrays["body_quat"])
     m = masses[:nchar]  # with the attachments merged into their parts
     arrays["com"] = np.einsum("b,tbi->ti", m, sim_pos[:, :nchar]) / m.sum()
     for key in ("grf", "grf_normal", "torque"):
-        arrays[key] = _per_state(steps[key])[idx].astype(np.float64)
+        arrays[key] = reports[key].astype(np.float64)
     for key in ("controller_state", "stance"):  # the state-space controller's
-        if key in steps:
-            arrays[key] = _per_state(steps[key])[idx].astype(np.int32)
-    if "root_torque" in steps:
-        arrays["root_torque"] = _per_state(steps["root_torque"])[idx].astype(np.float64)
+        if key in reports:
+            arrays[key] = reports[key].astype(np.int32)
+    if "root_torque" in reports:
+        arrays["root_torque"] = reports["root_torque"].astype(np.float64)
     return arrays
 
 
+def _kinematics_fn(world):
+    """(body_pos (F, B, 3), body_quat (F, B, 4)) -> (joints (F, 15, 3), q (F, ndof)),
+    float64, of the body model without its attachments: compiled once, run on batches of
+    :data:`KIN_BATCH` frames (the last padded), so a frame's numbers do not depend on how
+    many frames come with it."""
+    if world.info.kin is None:
+        return None
+    from physcap_jax.body.kinematics import Kinematics
+
+    kin = world.info.kin if not world.info.attachments else Kinematics(world.info.base_body)
+    both = jax.jit(jax.vmap(lambda x, q: (kin.markers(x, q), kin.inverse(x, q))))
+
+    def run(pos, quat):
+        n = len(pos)
+        joints, qs = [], []
+        for i in range(0, n, KIN_BATCH):
+            p, r = pos[i:i + KIN_BATCH], quat[i:i + KIN_BATCH]
+            pad = KIN_BATCH - len(p)
+            if pad:
+                p = np.concatenate([p, np.repeat(p[-1:], pad, 0)])
+                r = np.concatenate([r, np.repeat(r[-1:], pad, 0)])
+            j, q = both(jnp.asarray(p, jnp.float32), jnp.asarray(r, jnp.float32))
+            joints.append(np.asarray(j, np.float64)[:KIN_BATCH - pad])
+            qs.append(np.asarray(q, np.float64)[:KIN_BATCH - pad])
+        return np.concatenate(joints), np.concatenate(qs)
+
+    return run
+
+
+def environment_arrays(env) -> dict:
+    """``env_planes`` (P, 4) (unit normal, offset of each ground plane dot(n, x) = offset)
+    and ``env_boxes`` (K, 9) (centre, full size, rpy of each static box) of an
+    ``io.scene.Environment``: the motion.npz keys of the static world."""
+    planes = np.zeros((0, 4))
+    if env.ground is not None:
+        n = np.asarray(env.ground.normal, np.float64)
+        norm = np.linalg.norm(n)
+        planes = np.concatenate([n / norm, [float(env.ground.offset) / norm]])[None]
+    boxes = np.array([[*b.center, *b.size, *b.rpy] for b in env.boxes],
+                     np.float64).reshape(-1, 9)
+    return {"env_planes": planes, "env_boxes": boxes}
+
+
+def _static_arrays(scene: Scene) -> dict:
+    """The motion.npz keys that are not per frame: the environment, the subject's height
+    and mass."""
+    out = environment_arrays(scene.environment)
+    if scene.body != "none":
+        out["height"] = float(scene.height)
+        out["mass"] = float(scene.mass)
+    return out
+
+
 def _write_outputs(out_dir: Path, scene: Scene, info, arrays: dict, fps: float,
-                   preview: bool, preview_size, progress: bool, camera: str = "follow"):
+                   preview: bool, preview_size, progress: bool, camera: str = "follow",
+                   write=None):
     """Writes DIR/preview.mp4 (when ``preview``), then renames DIR/motion.npz into place
     (both atomic); on failure removes DIR again if it was created here and is empty.
-    Returns (motion path, preview path or None)."""
+    ``write(path, arrays)`` writes motion.npz (default: ``io.motion.save_motion``, which
+    validates). Returns (motion path, preview path or None)."""
     from physcap_jax.io.atomic import atomic_path
     from physcap_jax.io.motion import save_motion
 
@@ -470,7 +766,10 @@ def _write_outputs(out_dir: Path, scene: Scene, info, arrays: dict, fps: float,
     created = not out_dir.exists()
     try:
         with atomic_path(motion_path) as tmp:
-            save_motion(tmp, **arrays)
+            if write is None:
+                save_motion(tmp, **arrays)
+            else:
+                write(tmp, arrays)
             if preview:
                 _render(preview_path, scene, info, arrays, fps, preview_size, progress,
                         camera)
