@@ -246,16 +246,14 @@ def track_capture(capture, out, *, method: str = "physics", prior: str = "mocap"
     obs, cams = prepare_masks(masks_all, [cap.cameras[v] for v in vsel], image_width)
 
     # ---- track
-    from tqdm import tqdm
-
+    from physcap_jax.app.progress import compile_then_bar
     from physcap_jax.inference.tracker import build_tracker, estimates, mpjpe
 
     t_start = time.perf_counter()
     tr = build_tracker(s, obs, cams, cap.fps, q0, body, pdata, devices=devices)
     n = hi - lo
-    with tqdm(total=n, desc=f"track {s.method}", unit="frame", disable=not progress,
-              leave=False) as bar:
-        res = tr.run(progress=lambda _t: bar.update(1))
+    with compile_then_bar("the tracker", n, f"track {s.method}", enabled=progress) as update:
+        res = tr.run(progress=lambda _t: update(1))
     wall = time.perf_counter() - t_start
     est = estimates(tr, res)
     mo = np.asarray(tr.timings.get("motion_s", [0.0]))

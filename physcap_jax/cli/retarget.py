@@ -6,7 +6,6 @@ Heavy modules (JAX) are imported inside the handler so ``physcap --help`` stays 
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -104,14 +103,15 @@ def retarget_command(args) -> str:
     if not np.all(np.isfinite(clip.positions)):
         raise ValueError(f"{clip_path}: positions: contain NaN or inf")
     scale = "none" if args.no_scale else args.scale
-    from tqdm import tqdm
+    from physcap_jax.app.progress import compile_then_bar
 
     t0 = time.perf_counter()
-    with tqdm(total=clip.positions.shape[0], desc="retarget", unit="frame", file=sys.stderr,
-              disable=args.no_progress, leave=False) as bar:
-        # retarget_clip counts fractions of frames (one per pass); the bar shows whole ones
+    # the first chunk of frames compiles the solver: a compile line, then the bar
+    # (retarget_clip counts fractions of frames, one per pass; the bar shows whole ones)
+    with compile_then_bar("the retargeting solver", clip.positions.shape[0], "retarget",
+                          enabled=not args.no_progress) as update:
         res = retarget_clip(clip, args.body, scale=scale, height=args.height, mass=args.mass,
-                            calibrate=not args.no_calibrate, progress=whole_units(bar.update))
+                            calibrate=not args.no_calibrate, progress=whole_units(update))
     if args.fps is not None and abs(args.fps - res.fps) > 1e-9:
         res = resample(res, args.fps)
     arrays = res.motion_arrays()
