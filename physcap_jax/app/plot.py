@@ -202,8 +202,8 @@ def motion_figure(motion: Mapping[str, Any], source: str = "<motion>"):
     fig.suptitle(f"{title}{extra}: {T} frames at {fps:g} fps", fontsize=11)
 
     # joint angles
-    panels = (("legs", "legs (deg)"), ("arms", "arms (deg)"), ("trunk", "trunk, root pitch "
-                                                                         "and roll (deg)"))
+    panels = (("legs", "legs (deg)"), ("arms", "arms (deg)"),
+              ("trunk", "trunk, root pitch\nand roll (deg)"))
     if "q" in m and m["q"].shape[1] > 6:
         q = m["q"]
         names = _dof_names(m["body_model"], q.shape[1])
