@@ -319,3 +319,19 @@ def test_follow_camera_keeps_a_walk_in_the_picture(tmp_path):
     with pytest.raises(ValueError, match="camera_mode"):
         render_preview(tmp_path / "x.mp4", pos, quat, geoms, ENV, 30.0, size=(64, 48),
                        camera_mode="orbit")
+
+
+def test_follow_camera_climbs_with_a_sloped_ground(tmp_path):
+    # 4 m up a 20 degree slope rises 1.46 m: more than the half-height of the view at 4 m
+    # (about 1.2 m), so only a camera that also follows the ground height keeps it in view
+    T = 40
+    pos, quat, geoms = stick_figure(T)
+    a = math.radians(20.0)
+    x = np.linspace(0.0, 4.0, T)
+    pos[:, :, 0] = pos[0, :, 0] + x[:, None]
+    pos[:, :, 2] += (pos[:, :, 0] * math.tan(a))
+    slope = Environment(Ground(normal=(-math.sin(a), 0.0, math.cos(a))))
+    out = tmp_path / "slope.mp4"
+    render_preview(out, pos, quat, geoms, slope, fps=30.0, size=(96, 64))
+    counts = [_orange_pixels(f) for f in _frames(out)]
+    assert len(counts) == T and min(counts) > 20, counts
