@@ -404,14 +404,6 @@ def _fill_poly(img, view: _View, world_poly: np.ndarray, color, outline=None) ->
         cv2.polylines(img, [pts], True, outline, 1, cv2.LINE_AA, _SHIFT)
 
 
-def _line(img, view: _View, a, b, color, thickness: int = 1) -> None:
-    seg = _clip_segment(view.to_cam(np.asarray(a)), view.to_cam(np.asarray(b)))
-    if seg is None:
-        return
-    uv = view.proj(np.stack(seg))
-    cv2.line(img, _pt(uv[0]), _pt(uv[1]), color, thickness, cv2.LINE_AA, _SHIFT)
-
-
 def _shade(color, normal) -> tuple[float, float, float]:
     k = 0.6 + 0.4 * max(0.0, float(np.dot(normal, _LIGHT)))
     return tuple(float(c) * k for c in color)
