@@ -239,3 +239,19 @@ def test_check_plot_motion_accepts_a_validated_motion():
     got = check_plot_motion(m, "m.npz")
     assert got["T"] == 5 and got["body_model"] == "vondrak18" and got["mass"] == 75.0
     assert got["contact"].dtype == bool
+
+
+def test_a_long_motion_draws_every_kth_frame(monkeypatch):
+    import physcap_jax.app.plot as plot
+
+    monkeypatch.setattr(plot, "MAX_CURVE_POINTS", 15)
+    m = walk_like(T=40)
+    fig, notes = plot.motion_figure(m, "long.npz")
+    assert notes == ["curves drawn from 1 frame in 3 (of 40)"]
+    t = np.arange(40) / 20.0
+    h = _lines(fig.get_axes()[3])["height"]
+    np.testing.assert_allclose(h.get_xdata(), t[::3])
+    np.testing.assert_allclose(h.get_ydata(), m["com"][::3, 2])
+    # the contact spans still come from every frame
+    spans = fig.get_axes()[5].collections[0].get_paths()
+    assert len(spans) == 4  # frames 0-5, 10-15, 20-25, 30-35

@@ -14,9 +14,11 @@ Panels, sharing the time axis t = i / fps:
   weight when the motion holds its ``mass``.
 
 Only ``fps`` is required. A panel whose key is absent (``grf`` of a retargeted motion, or
-anything an other tool's .npz leaves out) holds a one-line note instead, and the note is
+anything another tool's .npz leaves out) holds a one-line note instead, and the note is
 returned; the keys that are present are checked (shape, frame count, finite values) and a
-bad one is reported as ``"<file>: <key>: <problem>"``.
+bad one is reported as ``"<file>: <key>: <problem>"``. A motion of more than
+:data:`MAX_CURVE_POINTS` frames draws its curves at every k-th frame (said in a note);
+the contact spans use every frame.
 
 The figure is drawn with matplotlib's object-oriented API on an Agg canvas, so the
 process's pyplot backend is left alone.
@@ -31,10 +33,11 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["G", "PLOT_FORMATS", "check_plot_motion", "com_velocity", "dof_groups",
-           "load_plot_motion", "motion_figure", "plot_motion"]
+__all__ = ["G", "MAX_CURVE_POINTS", "PLOT_FORMATS", "check_plot_motion", "com_velocity",
+           "dof_groups", "load_plot_motion", "motion_figure", "plot_motion"]
 
 G = 9.81  # m/s^2, for the body-weight line
+MAX_CURVE_POINTS = 20000  # a longer motion draws its curves at every k-th frame
 PLOT_FORMATS = (".png", ".pdf", ".svg")
 _PLOTTED = ("q", "com", "contact", "grf")
 _LEG = ("hip", "knee", "ankle", "ball")
@@ -194,6 +197,11 @@ def motion_figure(motion: Mapping[str, Any], source: str = "<motion>"):
     T, fps = m["T"], m["fps"]
     t = np.arange(T) / fps
     notes: list[str] = []
+    # a long run: the curves at every k-th frame (the contact spans use every frame)
+    k = max(1, -(-T // MAX_CURVE_POINTS))
+    s = slice(None, None, k)
+    if k > 1:
+        notes.append(f"curves drawn from 1 frame in {k} (of {T})")
     fig = Figure(figsize=(10, 13), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(7, 1, sharex=True, height_ratios=[1.3, 1.3, 1.1, 0.8, 0.9, 0.8, 1.0])
@@ -221,7 +229,7 @@ def motion_figure(motion: Mapping[str, Any], source: str = "<motion>"):
                 base = names[i][2:] if names[i].startswith(("r_", "l_")) else names[i]
                 col = colours.setdefault(f"{key}:{base}", cmap[len(
                     [c for c in colours if c.startswith(key + ":")]) % len(cmap)])
-                ax.plot(t, np.degrees(q[:, i]), color=col, lw=1.0, label=names[i],
+                ax.plot(t[s], np.degrees(q[s, i]), color=col, lw=1.0, label=names[i],
                         ls="--" if names[i].startswith("l_") else "-")
             ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7, ncol=1
                       if len(groups[key]) <= 12 else 2, frameon=False)
@@ -240,10 +248,10 @@ def motion_figure(motion: Mapping[str, Any], source: str = "<motion>"):
     if "com" in m:
         com = m["com"]
         vel = com_velocity(com, fps)
-        ax_h.plot(t, com[:, 2], color="C0", lw=1.2, label="height")
-        ax_v.plot(t, np.linalg.norm(vel[:, :2], axis=1), color="C1", lw=1.2,
+        ax_h.plot(t[s], com[s, 2], color="C0", lw=1.2, label="height")
+        ax_v.plot(t[s], np.linalg.norm(vel[s, :2], axis=1), color="C1", lw=1.2,
                   label="horizontal speed")
-        ax_v.plot(t, vel[:, 2], color="C2", lw=1.2, label="vertical velocity")
+        ax_v.plot(t[s], vel[s, 2], color="C2", lw=1.2, label="vertical velocity")
         ax_v.axhline(0.0, color="0.6", lw=0.6)
         ax_v.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7, frameon=False)
     else:
@@ -279,9 +287,9 @@ def motion_figure(motion: Mapping[str, Any], source: str = "<motion>"):
     ax_f.set_ylabel("ground reaction\nforce (N)")
     if "grf" in m:
         f = m["grf"]
-        for k, (lab, col) in enumerate((("x", "C0"), ("y", "C1"), ("z", "C2"))):
-            ax_f.plot(t, f[:, k], color=col, lw=1.0, label=lab)
-        ax_f.plot(t, np.linalg.norm(f[:, :2], axis=1), color="0.4", lw=0.8, ls=":",
+        for j, (lab, col) in enumerate((("x", "C0"), ("y", "C1"), ("z", "C2"))):
+            ax_f.plot(t[s], f[s, j], color=col, lw=1.0, label=lab)
+        ax_f.plot(t[s], np.linalg.norm(f[s, :2], axis=1), color="0.4", lw=0.8, ls=":",
                   label="horizontal")
         if m["mass"] is not None:
             ax_f.axhline(m["mass"] * G, color="k", lw=0.8, ls="--",
