@@ -71,6 +71,6 @@ def _plot(args) -> str:
     out = _out(args)
     m = load_plot_motion(args.motion)
     notes = plot_motion(m, out, source=args.motion)
-    what = f"{m['T']} frames ({m['T'] / m['fps']:.2f} s at {m['fps']:g} fps)"
+    what = f"{m['T']} frames ({(m['T'] - 1) / m['fps']:.2f} s at {m['fps']:g} fps)"
     return f"plot: {what} of {args.motion} -> {out}" + (
         f"; left out: {'; '.join(notes)}" if notes else "")
