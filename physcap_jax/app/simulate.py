@@ -69,8 +69,8 @@ import numpy as np
 from physcap_jax.io.scene import Scene
 
 __all__ = ["CHUNK_STEPS", "DEMO_QUICK_DURATION", "KIN_BATCH", "MAX_PREVIEW_FPS",
-           "MAX_PREVIEW_FRAMES", "STREAM_STEPS", "demo_scene_path", "environment_arrays",
-           "run_demo", "simulate_scene"]
+           "MAX_PREVIEW_FRAMES", "STREAM_STEPS", "WRITE_BYTES", "demo_scene_path",
+           "environment_arrays", "run_demo", "simulate_scene"]
 
 CHUNK_STEPS = 120  # steps per compiled chunk (1 s at the default dt)
 MAX_PREVIEW_FPS = 60.0  # the preview video is subsampled by an integer factor above this
@@ -79,6 +79,7 @@ MAX_PREVIEW_FPS = 60.0  # the preview video is subsampled by an integer factor a
 STREAM_STEPS = 12000
 KIN_BATCH = 256  # frames per call of the compiled marker / inverse-kinematics function
 MAX_PREVIEW_FRAMES = 36000  # 10 min at 60 frames/s: a longer streamed run writes no preview
+WRITE_BYTES = 1 << 20  # a streamed motion.npz is written in pieces of at most this size
 DEMO_SCENE = "demo.yaml"
 DEMO_QUICK_DURATION = 1.5  # s: the push and the fall onto the stairs, without the settling
 
@@ -477,20 +478,30 @@ class _FrameSink:
 
 def _write_npz(path, arrays: dict) -> None:
     """motion.npz from arrays that may be memory-mapped (validated chunk by chunk as they
-    were written), as ``np.savez_compressed`` writes it, copying each array through
-    numpy's buffered writer: the memory it takes does not grow with the arrays."""
+    were written), in the layout of ``np.savez_compressed`` (a deflated zip of .npy
+    members), each array copied in pieces of at most :data:`WRITE_BYTES`: the memory it
+    takes does not grow with the arrays."""
     import zipfile
 
+    fmt = np.lib.format
     with open(path, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED,
                                                 allowZip64=True) as zf:
         for k, v in arrays.items():
-            a = np.asanyarray(v)
-            if isinstance(v, str):
-                a = np.str_(v)
-            elif isinstance(v, float):
+            a = np.str_(v) if isinstance(v, str) else np.asanyarray(v)
+            if isinstance(v, float):
                 a = np.float64(v)
             with zf.open(f"{k}.npy", "w", force_zip64=True) as m:
-                np.lib.format.write_array(m, np.asanyarray(a), allow_pickle=False)
+                if a.ndim == 0 or a.dtype.hasobject:
+                    fmt.write_array(m, np.asarray(a), allow_pickle=False)
+                    continue
+                head = fmt.header_data_from_array_1_0(a)
+                try:
+                    fmt.write_array_header_1_0(m, head)
+                except ValueError:  # a header beyond format 1.0's 64 KiB
+                    fmt.write_array_header_2_0(m, head)
+                rows = max(1, WRITE_BYTES // max(1, a[:1].nbytes))
+                for i in range(0, len(a), rows):
+                    m.write(np.ascontiguousarray(a[i:i + rows]).tobytes())
 
 
 def _finite_frames(arrays: dict) -> dict:
