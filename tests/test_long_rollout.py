@@ -176,3 +176,13 @@ def test_streamed_memory_does_not_grow_with_the_duration(tmp_path, monkeypatch):
     assert g_long - g_short > 100_000, (g_short, g_long)  # the gathered run holds every step
     assert s_long - s_short < 0.2 * (g_long - g_short), (s_short, s_long, g_short, g_long)
     assert len(load_motion(tmp_path / "s2" / "motion.npz")["time"]) == 481
+
+
+def test_help_states_the_limits(capsys):
+    from physcap_jax.cli.main import main
+
+    with pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"(default: {MAX_DURATION_S:g}; a duration above {WARN_DURATION_S:g} s prints a " \
+           f"warning, and runs of more than {sim_app.STREAM_STEPS} steps stream" in text

@@ -38,6 +38,10 @@ def register(sub, fmt) -> None:
     s.add_argument("--fps", type=_positive_float, default=None, metavar="F",
                    help="frame rate of motion.npz, at most 1/dt (default: 1/dt, every step)")
     s.add_argument("--no-preview", action="store_true", help="do not render preview.mp4")
+    s.add_argument("--max-duration", type=_positive_float, default=None, metavar="S",
+                   help="longest scene duration accepted, in simulated seconds (default: "
+                        "3600; a duration above 600 s prints a warning, and runs of more "
+                        "than 12000 steps stream their frames to disk)")
     s.add_argument("--camera", choices=("follow", "fixed"), default="follow",
                    help="preview camera: follows the centre of mass, or one fixed view of "
                         "the whole motion (default: %(default)s)")
@@ -91,8 +95,9 @@ def _simulate(args) -> str:
 
     if not Path(args.scene).is_file():
         raise FileNotFoundError(f"{args.scene}: scene file not found")
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, max_duration=args.max_duration)
     r = simulate_scene(scene, _out(args), fps=args.fps, progress=not args.no_progress,
+                       max_duration=args.max_duration,
                        preview=not args.no_preview, camera=args.camera)
     if not args.no_plot:
         write_plot(r["motion"], Path(r["out_dir"]) / "plot.png")
