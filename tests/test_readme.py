@@ -28,3 +28,9 @@ def test_readme_example_runs():
     assert len(heights) == 4
     assert all(a < b for a, b in zip(heights[:3], heights[1:3])), heights
     assert heights[0] < 1.3 < 1.6 < heights[3]   # motors off early: fallen; never off: stands
+    shape, ll = out[2].split(") ", 1)
+    assert shape == "(4, 1, 90, 160"
+    ll = [float(x) for x in ll.strip("[] ").split()]
+    assert ll[0] < ll[1] < ll[2] and ll[3] == max(ll)  # the closer to world 4, the likelier
+    errs = [float(x) for x in out[3].strip("[] ").split(",")]
+    assert errs[0] > errs[1] > errs[2] and errs[0] > 200 and errs[2] < 20  # mm
