@@ -66,19 +66,29 @@ def bench_render(batches=DEFAULT_BATCHES, views: int = 1, seed: int = 0,
     sharp = jnp.float32(SHARPNESS)
     naive = naive_ray_capsules(body, WIDTH, HEIGHT) if reference else None
     fk = jax.jit(jax.vmap(rz.kin.forward))
+    def log(msg):
+        if progress:
+            print(f"bench render: {msg}", file=progress, flush=True)
+
     rows = []
-    for batch in batches:
+    for i, batch in enumerate(batches):
+        step = f"batch {batch} ({i + 1}/{len(batches)})"
         q = jnp.asarray(random_poses(body, batch, seed=seed), jnp.float32)
         xpos, xquat = fk(q)
+        log(f"{step}: compiling the rasterizer")
         t0 = time.perf_counter()
         compiled = rz._jit_masks.lower(xpos, xquat, cams, sharp, hard=False).compile()
         compile_s = time.perf_counter() - t0
+        log(f"{step}: timing the rasterizer ({compile_s:.1f} s compiling; "
+            f"{min_time:g} s of calls)")
         dt = _time_calls(compiled, (xpos, xquat, cams, sharp), min_time)
         ref_per_s = None
         if naive is not None:
+            log(f"{step}: compiling the naive reference")
             t0 = time.perf_counter()
             ref_c = naive.lower(xpos, xquat, cams, sharp).compile()
             ref_compile = time.perf_counter() - t0
+            log(f"{step}: timing the naive reference")
             ref_dt = _time_calls(ref_c, (xpos, xquat, cams, sharp), min_time)
             ref_per_s = batch / ref_dt
             rows.append({"name": f"naive ray-capsule vondrak18 {WIDTH}x{HEIGHT} {views} view",
@@ -94,10 +104,8 @@ def bench_render(batches=DEFAULT_BATCHES, views: int = 1, seed: int = 0,
                      "reference_per_s": ref_per_s,
                      "ratio": per_s / ref_per_s if ref_per_s else None,
                      **machine_fields()})
-        if progress:
-            ratio = f" ({per_s / ref_per_s:.2f}x reference)" if ref_per_s else ""
-            print(f"bench render: batch {batch}: {per_s:.0f} poses/s{ratio}", file=progress,
-                  flush=True)
+        ratio = f" ({per_s / ref_per_s:.2f}x reference)" if ref_per_s else ""
+        log(f"{step}: {per_s:.0f} poses/s{ratio}")
     return rows
 
 
