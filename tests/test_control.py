@@ -11,7 +11,7 @@ import pytest
 
 from physcap_jax.control import balance
 from physcap_jax.control.fsm import PolicyState, foot_flags, transition, update_stance
-from physcap_jax.control.lowlevel import control_terms
+from physcap_jax.control.lowlevel import control_terms, pass_one_impulses
 from physcap_jax.control.params import (
     body_layout,
     check_params,
@@ -35,9 +35,17 @@ from physcap_jax.math.rotations import (
     quat_to_rotvec,
 )
 from physcap_jax.sim.compile import jit
-from physcap_jax.sim.model import SolverOptions, replace
+from physcap_jax.sim.model import SolverOptions, hold_control, replace
 from physcap_jax.sim.setup import standing_world
-from physcap_jax.sim.step import Observation, StepInfo, rollout, rollout_batch, zero_info
+from physcap_jax.sim.step import (
+    Observation,
+    StepInfo,
+    batch_axes,
+    rollout,
+    rollout_batch,
+    solve_impulses,
+    zero_info,
+)
 
 DT = 1.0 / 120.0
 
@@ -484,3 +492,69 @@ def test_trace_of_a_continued_rollout(world, runner, candidates):
     com_ref = np.einsum("b,tbi->ti", m / m.sum(), np.asarray(traj.xpos)[:, :s.layout.nchar])
     np.testing.assert_allclose(np.asarray(ps2.trace_com)[NSTEPS + 1:], com_ref[:-1], atol=1e-5)
     assert isinstance(ps2, PolicyState) and isinstance(last, StepInfo)
+
+
+# ------------------------------------------------------ the batched pass-1 query
+
+
+def test_pass_one_query_batched_equals_per_world(world):
+    """`pass_one_impulses` under vmap (one batch-last solve, as `step_batch` runs it)
+    against the plain per-world query `solve_impulses`, world by world: the same impulses
+    to float32 round-off, with a per-world model field (contact friction), a control
+    with per-world targets and shared gains, and per-world warm starts. The vmapped query
+    does run batch-last: its Jacobians are one (R+1, 12, B) array (`sim.solver`), which
+    `jax.vmap(solve_impulses)` (batch first) does not have."""
+    model, b = world.model, 4
+    nrows, nang = model.topo.nrows, model.topo.nang
+    r = np.random.default_rng(3)
+    fr = jnp.asarray(np.asarray(model.cp_friction)[None] * r.uniform(0.3, 1.2, (b, 1)),
+                     jnp.float32)
+    mb = replace(model, cp_friction=fr)
+    maxes = batch_axes(model, ("cp_friction",))
+    st = jax.tree_util.tree_map(lambda x: jnp.stack([x] * b), world.state)
+    st = replace(st, vel=st.vel + jnp.asarray(r.normal(0, 0.3, st.vel.shape), jnp.float32),
+                 angvel=st.angvel + jnp.asarray(r.normal(0, 1.0, st.angvel.shape),
+                                                jnp.float32),
+                 lam=jnp.asarray(r.normal(0, 0.05, (b, nrows)), jnp.float32))
+    targets = jnp.asarray(np.asarray(world.q[6:])[None] + r.normal(0, 0.2, (b, nang)),
+                          jnp.float32)
+    ctrl = replace(hold_control(model, world.q[6:]), target=targets)
+    caxes = replace(jax.tree_util.tree_map(lambda _: None, hold_control(model, world.q[6:])),
+                    target=0)
+    query = lambda m, s, c: pass_one_impulses(m, s, c)
+    batched = jax.vmap(query, in_axes=(maxes, 0, caxes))
+    lam = np.asarray(jit(batched)(mb, st, ctrl))
+    single = jit(solve_impulses)
+    for i in range(b):
+        pick = lambda x, i=i: x[i]
+        want = np.asarray(single(replace(model, cp_friction=fr[i]),
+                                 jax.tree_util.tree_map(pick, st),
+                                 replace(ctrl, target=targets[i])))
+        assert np.abs(want).max() > 1.0  # contacts and motors carry real impulses
+        np.testing.assert_allclose(lam[i], want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    assert np.abs(lam[0] - lam[1]).max() > 1e-3  # the worlds differ
+    sig = f"f32[{nrows + 1},12,{b}]"
+    assert sig in str(jax.make_jaxpr(batched)(mb, st, ctrl))
+    plain = jax.vmap(solve_impulses, in_axes=(maxes, 0, caxes))
+    assert sig not in str(jax.make_jaxpr(plain)(mb, st, ctrl))
+
+
+def test_record_zero_under_vmap(world, candidates):
+    """`initial_policy_state(..., record=0)` vmapped (`initial_policy_states`) and a batched
+    controlled rollout from it: empty traces (B, 0), the step count kept, and the same
+    motion as with a trace (the trace does not act on the dynamics)."""
+    s = make_structure(world.info, "T")
+    batch, batched = candidates
+    model, info = world.model, world.info
+    p = batch(0)
+    states = initial_world_states(model, info, p)
+    ps0 = initial_policy_states(s, model, states, record=0)
+    single0 = jax.vmap(lambda x: initial_policy_state(s, model, x))(states)
+    for ps in (ps0, single0):
+        assert ps.trace_index.shape == (3, 0) and ps.trace_torque.shape == (3, 0, 3)
+    final0, _, ps, _ = batched(p, states, ps0)
+    assert ps.trace_index.shape == (3, 0)
+    np.testing.assert_array_equal(np.asarray(ps.step), NSTEPS)
+    final, _, psr, _ = batched(p, states, initial_policy_states(s, model, states, record=NREC))
+    np.testing.assert_array_equal(np.asarray(final0.xpos), np.asarray(final.xpos))
+    np.testing.assert_array_equal(np.asarray(ps.lam), np.asarray(psr.lam))

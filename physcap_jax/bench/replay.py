@@ -112,7 +112,7 @@ def bench_replay(controller=None, batches=DEFAULT_BATCHES, steps: int = 60,
         stack = functools.partial(_stack, n=b)
         pb = jax.tree_util.tree_map(stack, params)
         states = initial_world_states(model, info, pb)
-        ps = initial_policy_states(structure, model, states, record=1)
+        ps = initial_policy_states(structure, model, states, record=0)
         infos = jax.tree_util.tree_map(stack, zero_info(model))
         c_compile, c_dt, _ = _time(controlled, (states, ps, infos, pb), min_time)
         ref_states = jax.tree_util.tree_map(stack, passive.state)

@@ -53,6 +53,12 @@ A root softness well above the motors' (e.g. 1e-2 against 1e-4) regularises the 
 further: standing on both feet, alpha_root 0.2 with softness 1e-4 chatters (+-200 N m,
 +-0.005 rad of roll) where softness 1e-2 keeps the root torque under 50 N m.
 
+Batches: the policy is written for one world and `rollout_batch` vmaps it. Pass 1 goes
+through `pass_one_impulses`, `solve_impulses` with a vmap rule that solves the worlds
+together batch-last as `step_batch` does (a vmapped `solve_impulses` keeps the batch
+first: measured 2.2x slower at 64 worlds, and the controlled walk at 1024 worlds ran at
+0.21x the passive humanoid's steps/s instead of 0.54x, docs/performance.md).
+
 `tests/test_control.py` checks that the torques of the returned Control sum to zero, that
 its root rows are off, and the decay of a root error standing on both feet.
 
@@ -60,8 +66,6 @@ Units: a row's impulse lambda (N m s) over one step is the torque lambda / dt.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import equinox as eqx
 import jax
@@ -84,10 +88,11 @@ from physcap_jax.control.params import (
     state_targets,
 )
 from physcap_jax.math.rotations import quat_to_mat, safe_normalize
-from physcap_jax.sim.model import Control, State, dof_axes, joint_angles
-from physcap_jax.sim.step import Observation, solve_impulses
+from physcap_jax.sim.model import Control, Model, State, dof_axes, joint_angles, replace
+from physcap_jax.sim.step import Observation, solve_impulses, step_batch
 
-__all__ = ["ControlTerms", "control_step", "control_terms", "pass_one_control"]
+__all__ = ["ControlTerms", "control_step", "control_terms", "pass_one_control",
+           "pass_one_impulses"]
 
 
 class ControlTerms(eqx.Module):
@@ -122,9 +127,52 @@ class ControlTerms(eqx.Module):
     ctrl: Control
 
 
-def _replace(ps: PolicyState, **kw) -> PolicyState:
-    """`ps` with some fields replaced."""
-    return dataclasses.replace(ps, **kw)
+def _batched_query(axis_size, in_batched, model, state, ctrl):
+    """vmap rule of `_query`: the worlds' pass-1 solves as one batch-last solve.
+
+    `jax.vmap` of `solve_impulses` keeps the batch axis first, so every row update of the
+    PGS sweeps is a small strided operation over the worlds; `step_batch` lays the rows out
+    batch-last (one vector operation over the worlds per row update) and is measured 2.2x
+    faster at 64 worlds (docs/performance.md). The impulses of `step_batch` are the new
+    state's `lam`; its integration and contact report are not used and XLA drops them
+    (the compiled query has the flops of the bare solve)."""
+    mb, sb, cb = in_batched
+    model_axes = jax.tree_util.tree_map(lambda b: 0 if b else None, mb)
+    spread = lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+    state = jax.tree_util.tree_map(spread, state, sb)
+    ctrl = jax.tree_util.tree_map(spread, ctrl, cb)
+    new, _ = step_batch(model, state, ctrl, model_axes, 0)
+    return new.lam, True
+
+
+@jax.custom_jvp
+@jax.custom_batching.custom_vmap
+def _query(model, state, ctrl):
+    """`solve_impulses` of one world, batched by `_batched_query` under `jax.vmap`."""
+    return solve_impulses(model, state, ctrl)
+
+
+_query.def_vmap(_batched_query)
+
+
+@_query.defjvp
+def _query_jvp(primals, tangents):
+    # derivatives through the plain query (custom_vmap has no reverse mode): the same
+    # arithmetic, per world under vmap
+    return jax.jvp(solve_impulses, primals, tangents)
+
+
+def pass_one_impulses(model: Model, state: State, ctrl: Control) -> jax.Array:
+    """The row impulses (nrows,) of `sim.step.solve_impulses(model, state, ctrl)` for one
+    world: pass 1 of Algorithm 3.
+
+    The same function, with a batch rule: under `jax.vmap` (`rollout_batch` vmaps the
+    policy over the worlds) the worlds are solved together batch-last as `step_batch`
+    solves them, instead of the per-world layout a vmapped `solve_impulses` gets (the
+    same arithmetic, equal to float32 round-off; measured bit-equal on the walk). JVPs
+    and gradients go through `solve_impulses` itself (per world under vmap).
+    """
+    return _query(model, state, ctrl)
 
 
 def _onehot_rows(n, rows, dtype):
@@ -200,8 +248,7 @@ def control_terms(structure: Structure, params: ControllerParams, pstate: Policy
     # real step's: with both feet down the split of a torque between the root rows and the
     # legs is not unique, and the real step's impulses (which carry the torque pair through
     # the legs) would feed back into tau_root step after step
-    lam = solve_impulses(model, State(state.xpos, state.xquat, state.vel, state.angvel,
-                                      state.time, pstate.lam), ctrl1)
+    lam = pass_one_impulses(model, replace(state, lam=pstate.lam), ctrl1)
     r0 = topo.root_row_start
     tau_root = lam[r0:r0 + 3] / dt  # world torque the root rows put on the pelvis
 
@@ -232,12 +279,11 @@ def control_terms(structure: Structure, params: ControllerParams, pstate: Policy
     torque = torque.at[0].add(-jnp.sum(tau_thigh, 0))
     off = jnp.zeros((lay.nang,), bool).at[hip_dofs.reshape(-1)].set(
         jnp.repeat(driven, 2))
-    ctrl = Control(targets, ctrl1.alpha, ctrl1.softness, ctrl1.gamma,
-                   jnp.where(off, 0.0, ctrl1.active), ctrl1.force, torque, root_quat,
-                   ctrl1.root_alpha, ctrl1.root_softness, jnp.zeros((), dtype))
+    ctrl = replace(ctrl1, active=jnp.where(off, 0.0, ctrl1.active), torque=torque,
+                   root_active=jnp.zeros((), dtype))
 
-    pstate = _replace(pstate, index=index, time=time + dt, feet=feet_now, stance=stance,
-                      cop=cop, lam=lam, cop_valid=~pstate.fresh, fresh=jnp.zeros((), bool))
+    pstate = replace(pstate, index=index, time=time + dt, feet=feet_now, stance=stance,
+                     cop=cop, lam=lam, cop_valid=~pstate.fresh, fresh=jnp.zeros((), bool))
     return ControlTerms(pstate=pstate, targets=targets, root_quat=root_quat, com=com,
                         com_vel=com_vel, cop=cop, cop_vel=cop_vel, d=d, d_perp=d_perp,
                         swing=swing, ctrl1=ctrl1, lam=lam, tau_root=tau_root, ctrl=ctrl)
@@ -262,8 +308,8 @@ def control_step(structure: Structure, params: ControllerParams, pstate: PolicyS
     ps = terms.pstate
     k = ps.step
     if ps.trace_index.shape[0] == 0:  # record=0: no trace
-        return terms.ctrl, _replace(ps, step=k + 1)
-    ps = _replace(
+        return terms.ctrl, replace(ps, step=k + 1)
+    ps = replace(
         ps, step=k + 1, trace_index=ps.trace_index.at[k].set(ps.index, mode="drop"),
         trace_stance=ps.trace_stance.at[k].set(ps.stance, mode="drop"),
         trace_torque=ps.trace_torque.at[k].set(terms.tau_root, mode="drop"),
