@@ -38,12 +38,12 @@ Output conventions (beyond the table of docs/formats.md):
 Long runs (``io.scene.MAX_DURATION_S``, ``io.scene.WARN_DURATION_S``): a duration above the
 limit is refused before anything is built (``max_duration`` raises the limit), one above
 the warning threshold prints a line on stderr. A run of more than :data:`STREAM_STEPS`
-steps streams its frames to disk: each chunk of steps becomes its frames at once, written
-into memory-mapped ``.npy`` files in a temporary folder beside the output and assembled
-into motion.npz at the end, so the memory a run holds does not grow with its duration
-(the per-step reports are never gathered; the summary keeps running maxima). The numbers
-are those of the same run gathered in memory, bit for bit. A streamed run whose preview
-would exceed :data:`MAX_PREVIEW_FRAMES` frames writes no preview.mp4 (a line says so).
+steps streams its frames to disk: each chunk of steps becomes its frames at once, appended
+to raw files in a temporary folder beside the output and assembled into motion.npz (in
+pieces of :data:`WRITE_BYTES`) at the end, so the memory a run holds does not grow with
+its duration (the per-step reports are never gathered; the summary keeps running maxima).
+The numbers are those of the same run gathered in memory, bit for bit. A streamed run
+whose preview would exceed :data:`MAX_PREVIEW_FRAMES` frames writes no preview.mp4 (a line says so).
 
 Nothing is written when validation fails: every check runs before DIR is created, and
 ``motion.npz`` only appears (atomically) once the preview is rendered as well.
@@ -329,8 +329,8 @@ def _simulate_streamed(scene: Scene, world, pol, out_dir: Path, fps: float, prog
                        preview: bool, preview_size, stop_on_nonfinite: bool,
                        chunk_steps: int, camera: str) -> dict:
     """`simulate_scene` with the frames streamed to disk (module docstring): each chunk's
-    frames are computed as it arrives and written into memory-mapped .npy files of a
-    temporary folder beside DIR, assembled into motion.npz at the end."""
+    frames are computed as it arrives and appended to raw files of a temporary folder
+    beside DIR, assembled into motion.npz at the end."""
     import shutil
     import tempfile
 
@@ -341,7 +341,10 @@ def _simulate_streamed(scene: Scene, world, pol, out_dir: Path, fps: float, prog
         sink = _FrameSink(scene, world, fps, tmp, stop_on_nonfinite)
         peaks, sim_s, compile_s, bad = _run_steps(scene, world, progress, pol,
                                                   stop_on_nonfinite, chunk_steps, sink.add)
-        arrays = sink.finish(bad)
+        try:
+            arrays = sink.finish(bad)
+        finally:
+            sink.close()
         arrays.update(_static_arrays(scene))
         if bad is not None:
             arrays["incomplete"] = True
@@ -376,9 +379,10 @@ def _simulate_streamed(scene: Scene, world, pol, out_dir: Path, fps: float, prog
 
 class _FrameSink:
     """Turns each chunk of per-step outputs into its frames (:func:`_frame_arrays`),
-    validates them (``io.motion.validate_motion``) and writes them into memory-mapped
-    ``.npy`` files of ``directory``, one per key, sized for the whole run; holds no more
-    than one chunk's frames."""
+    validates them (``io.motion.validate_motion``) and appends them to raw files of
+    ``directory``, one per key (plain writes: the pages go to the page cache, not into the
+    process); holds no more than one chunk's frames. :meth:`finish` maps the files
+    read-only."""
 
     def __init__(self, scene: Scene, world, fps: float, directory: Path,
                  stop_on_nonfinite: bool):
@@ -387,7 +391,7 @@ class _FrameSink:
         self.n_frames = int(math.floor(self.n_steps * scene.dt * fps + 1e-6)) + 1
         self.kin = _kinematics_fn(world)
         self.lenient = stop_on_nonfinite
-        self.files: dict[str, np.memmap] = {}
+        self.files: dict = {}  # key -> (open file, dtype, shape of a frame)
         self.count = 0  # frames written
         self.stopped = False  # a non-finite frame of an incomplete run: no more frames
         self.last = None  # (state index, xpos, xquat, reports) of the last state seen
@@ -449,16 +453,17 @@ class _FrameSink:
                   if k in frames}
         if not self.files:
             for k, v in frames.items():
-                self.files[k] = np.lib.format.open_memmap(
-                    self.dir / f"{k}.npy", mode="w+", dtype=v.dtype,
-                    shape=(self.n_frames,) + v.shape[1:])
+                self.files[k] = (open(self.dir / f"{k}.bin", "wb"), v.dtype, v.shape[1:])
         n = len(frames["time"])
         for k, v in frames.items():
-            self.files[k][self.count:self.count + n] = v
+            f, dtype, shape = self.files[k]
+            if v.dtype != dtype or v.shape[1:] != shape:  # validate_motion normalises
+                raise ValueError(f"{self.scene.source}: {k}: frames of another type")
+            f.write(np.ascontiguousarray(v).tobytes())
         self.count += n
 
     def finish(self, bad: int | None) -> dict:
-        """The frames written (memory-mapped), with an incomplete run's frames completed as
+        """The frames written (mapped read-only), with an incomplete run's frames completed as
         `simulate_scene` gathers them (frames up to its last finite state)."""
         if bad is not None and not self.stopped and self.last is not None:
             n_steps = max(bad, 1)
@@ -469,11 +474,19 @@ class _FrameSink:
                 self._write(np.full(extra, min(s, n_steps)), np.repeat(xpos, extra, 0),
                             np.repeat(xquat, extra, 0),
                             {k: np.repeat(v, extra, 0) for k, v in rep.items()})
-        for f in self.files.values():
-            f.flush()
         out = dict(self.head)
-        out.update({k: f[:self.count] for k, f in self.files.items()})
+        for k, (f, dtype, shape) in self.files.items():
+            f.close()
+            full = (self.count,) + shape
+            if self.count * int(np.prod(shape, dtype=np.int64)) == 0:
+                out[k] = np.zeros(full, dtype)  # nothing to map (e.g. joints (T, 0, 3))
+            else:
+                out[k] = np.memmap(f.name, dtype=dtype, mode="r", shape=full)
         return out
+
+    def close(self) -> None:
+        for f, _, _ in self.files.values():
+            f.close()
 
 
 def _write_npz(path, arrays: dict) -> None:
@@ -499,7 +512,21 @@ def _write_npz(path, arrays: dict) -> None:
                     fmt.write_array_header_1_0(m, head)
                 except ValueError:  # a header beyond format 1.0's 64 KiB
                     fmt.write_array_header_2_0(m, head)
-                rows = max(1, WRITE_BYTES // max(1, a[:1].nbytes))
+                row = max(1, a[:1].nbytes)
+                step = max(1, WRITE_BYTES // row) * row
+                if isinstance(a, np.memmap) and a.filename and a.offset == 0:
+                    # read the file itself rather than through the mapping, whose pages
+                    # would count in the process's memory
+                    with open(a.filename, "rb") as src:
+                        left = a.nbytes
+                        while left > 0:
+                            piece = src.read(min(step, left))
+                            if not piece:
+                                raise OSError(f"{a.filename}: shorter than its frames")
+                            m.write(piece)
+                            left -= len(piece)
+                    continue
+                rows = step // row
                 for i in range(0, len(a), rows):
                     m.write(np.ascontiguousarray(a[i:i + rows]).tobytes())
 
