@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from physcap_jax.io.camera import Camera, import_qualisys, load_cameras, save_cameras
@@ -85,6 +85,13 @@ pushes:
   - {body: thorax, force: [0, 250, 0], start: 0.1, duration: 0.2, point: [0, 0, 0.1]}
 attachments:
   - {body: l_hand, shape: capsule, size: [0.03, 0.2], mass: 2.0, offset: [0, 0, -0.1]}
+"""
+
+ENV = """\
+ground: {normal: [0.1, 0, 1], offset: 0.05, friction: 0.8, restitution: 0.1}
+boxes:
+  - {center: [0.0, 0.55, 0.075], size: [1.6, 0.3, 0.15], rpy: [0, 0, 0.1]}
+  - {center: [1.0, 0.0, 0.2], size: [0.5, 0.5, 0.4], friction: 0.5}
 """
 
 VALUES = ("nan", "NaN", ".nan", "inf", "-inf", ".inf", "Infinity", "-Infinity", "1e308",
@@ -289,8 +296,18 @@ def check_reader(fn, path, *args, names=None, **kwargs):
             # the command prints " ".join(text.split()): one line however it is wrapped,
             # but a reader's message should be one line already
             assert "\n" not in text.strip(), f"multi-line message: {text!r}"
+            _event(f"{fn.__name__}: refused")
             return e
+    _event(f"{fn.__name__}: read")
     return None
+
+
+def _event(text: str) -> None:
+    """Counts outcomes for ``pytest --hypothesis-show-statistics`` (inside @given only)."""
+    try:
+        event(text)
+    except Exception:  # outside a hypothesis test
+        pass
 
 
 # ------------------------------------------------------------------- text readers
@@ -307,7 +324,9 @@ def _scene_case(work, muts):
     p = d / "scene.yaml"
     p.write_bytes(mutate_bytes(SCENE.encode(), muts))
     check_reader(load_scene, p)
-    check_reader(load_environment, p)
+    e = d / "env.yaml"
+    e.write_bytes(mutate_bytes(ENV.encode(), muts))
+    check_reader(load_environment, e)
 
 
 @FAST
