@@ -616,3 +616,37 @@ def test_commands_turn_damaged_files_into_one_line(tmp_path):
         assert lines[0].startswith(f"physcap {command}: error: ") and name in lines[0], (k, err)
         assert "Traceback" not in err
     assert not (tmp_path / "sim").exists() and not (tmp_path / "trk").exists()
+
+
+def test_scene_numbers_are_bounded(work):
+    """Finite but absurd numbers (1e308: overflow in the inertias and normalisations of the
+    model build) are refused by the reader, naming the field."""
+    p = work / "huge.yaml"
+    p.write_text(SCENE.replace("size: [0.1]", "size: [1e308]"))
+    e = check_reader(load_scene, p)
+    assert isinstance(e, ValueError) and "objects[1].size" in str(e) and "1e+09" in str(e)
+
+
+def _scene_build_case(work, muts):
+    """A mutated scene that loads goes through simulate's host-side checks and the world
+    build (everything before compilation) with one-line errors only."""
+    from physcap_jax.app import simulate as sim_app
+
+    d = work / "build"
+    d.mkdir(exist_ok=True)
+    p = d / "scene.yaml"
+    p.write_bytes(mutate_bytes(SCENE.encode(), muts))
+
+    def build(path):
+        scene = load_scene(path)
+        _, body = sim_app._validate(scene, d / "out", None)
+        sim_app._scene_world(scene, body)
+
+    check_reader(build, p)
+
+
+@pytest.mark.slow
+@settings(max_examples=300, **_COMMON)
+@given(st.lists(mutation(), min_size=1, max_size=2))
+def test_fuzz_scene_build_slow(work, muts):
+    _scene_build_case(work, muts)

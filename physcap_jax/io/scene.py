@@ -35,6 +35,7 @@ from physcap_jax.math.rotations import mat_to_quat_np, rpy_to_mat_np
 
 __all__ = [
     "BODY_MODELS",
+    "MAX_ABS",
     "MAX_DURATION_S",
     "PART_ALIASES",
     "PART_NAMES",
@@ -82,6 +83,9 @@ _DEFAULT_OBJECT_SIZE: dict[str, tuple[float, ...]] = {
 # dt; the simulator's throughput (docs/performance.md) makes that hours of wall time.
 MAX_DURATION_S = 3600.0
 WARN_DURATION_S = 600.0
+# Every number of a scene file is within +-MAX_ABS: larger finite values (1e308) overflow in
+# the model's inertias and normalisations before the simulation starts.
+MAX_ABS = 1e9
 
 DEFAULTS: dict[str, Any] = {
     "body": "vondrak18",
@@ -455,6 +459,8 @@ def _to_float(value: Any) -> tuple[float, str | None]:
         return math.nan, f"must be a number, got {_describe(value)}"
     if not math.isfinite(x):
         return x, f"must be finite, got {value!r}"
+    if abs(x) > MAX_ABS:
+        return x, f"must be within +-{MAX_ABS:g} (metres, kilograms, seconds, newtons), got {x:g}"
     return x, None
 
 
