@@ -7,9 +7,9 @@ the real step) in one compiled `sim.step.rollout_batch` call, and the same numbe
 steps of the passive humanoid of `physcap bench sim` (vondrak18 standing, no motors, the
 same step and solver) in the same run: ``ratio`` = controlled / passive steps per second,
 the control layer's overhead (about 0.5 at best: every controlled step solves twice).
-Compilation is timed apart (the first call); each configuration is then called until
-`min_time` seconds have passed. Rows follow docs/formats.md ("Benchmark output"), with
-``cpu`` and ``isa``.
+Compilation is timed apart (the first call of each); the two are then called in
+alternation until each has had `min_time` seconds, so both see the same load. Rows follow
+docs/formats.md ("Benchmark output"), with ``cpu`` and ``isa``.
 """
 
 from __future__ import annotations
@@ -35,19 +35,27 @@ def _stack(x, n):
     return jnp.stack([x] * n)
 
 
-def _time(fn, args, min_time):
+def _time_pair(a, b, min_time):
+    """Compile seconds and mean seconds per call of two (fn, args) pairs, timed in
+    alternation (a, b, a, b, ...) until each has had `min_time` seconds and one call:
+    on a shared machine both see the same load, so their ratio is steadier than that of
+    two measurements one after the other."""
     import jax
 
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - t0
-    calls, elapsed = 0, 0.0
-    while calls == 0 or elapsed < min_time:
+    compile_s, elapsed, calls = [], [0.0, 0.0], [0, 0]
+    for fn, args in (a, b):
         t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(*args))
-        elapsed += time.perf_counter() - t0
-        calls += 1
-    return compile_s, elapsed / calls, out
+        jax.block_until_ready(fn(*args))
+        compile_s.append(time.perf_counter() - t0)
+    while min(calls) == 0 or min(elapsed) < min_time:
+        for k, (fn, args) in enumerate((a, b)):
+            if calls[k] and elapsed[k] >= min_time:
+                continue
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            elapsed[k] += time.perf_counter() - t0
+            calls[k] += 1
+    return compile_s, [e / c for e, c in zip(elapsed, calls)]
 
 
 def bench_replay(controller=None, batches=DEFAULT_BATCHES, steps: int = 60,
@@ -114,9 +122,9 @@ def bench_replay(controller=None, batches=DEFAULT_BATCHES, steps: int = 60,
         states = initial_world_states(model, info, pb)
         ps = initial_policy_states(structure, model, states, record=0)
         infos = jax.tree_util.tree_map(stack, zero_info(model))
-        c_compile, c_dt, _ = _time(controlled, (states, ps, infos, pb), min_time)
         ref_states = jax.tree_util.tree_map(stack, passive.state)
-        r_compile, r_dt, _ = _time(reference, (ref_states,), min_time)
+        (c_compile, r_compile), (c_dt, r_dt) = _time_pair(
+            (controlled, (states, ps, infos, pb)), (reference, (ref_states,)), min_time)
         per_s, ref_per_s = b * steps / c_dt, b * steps / r_dt
         if log is not None:
             log(f"bench replay: batch {b}: {per_s:.0f} controlled steps/s, passive "
