@@ -313,7 +313,8 @@ def _sweep(plan, cols, omega, carry):
     return v_c, p_c, tuple(new_l), tuple(new_p)
 
 
-def _accelerated_sweep(k, carry, *, plan, cols, omega, momentum, nsweeps, moving):
+def _accelerated_sweep(k, carry, *, plan, cols, omega, momentum, nsweeps, moving,
+                       sweep=_sweep):
     """Heavy-ball momentum between sweeps: the next sweep starts from
     x_k + beta (x_k - x_{k-1}), where x = (velocities, impulses). The velocities are
     linear in the impulses, so extrapolating both keeps them consistent; each row
@@ -330,33 +331,162 @@ def _accelerated_sweep(k, carry, *, plan, cols, omega, momentum, nsweeps, moving
     degrees (docs/design.md, "Solver: projected Gauss-Seidel"; docs/accuracy.md).
 
     carry = (x, the moving entries of the previous x); `moving`: the indices of the
-    carry entries that move."""
+    carry entries that move; `sweep`: `_sweep` (the forward program) or `_sweep_compact`
+    (the same arithmetic as loops over columns, for derivatives)."""
     x, x_prev = carry
     b = jnp.where((k > 0) & (k < nsweeps - 1), momentum, 0.0)
     y = list(x)
     for i, prev in zip(moving, x_prev):
         y[i] = jax.tree_util.tree_map(
             lambda a, c: a + _bcast(b, a.ndim - b.ndim, lead=True) * (a - c), x[i], prev)
-    return _sweep(plan, cols, omega, tuple(y)), tuple(x[i] for i in moving)
+    return sweep(plan, cols, omega, tuple(y)), tuple(x[i] for i in moving)
 
 
-def _sweeps(topo, plan, cols, v_ext, omega, momentum):
-    """`topo.nsweeps` accelerated sweeps from the warm-started velocities and impulses
-    (a `jax.lax.fori_loop`, `topo.sweep_unroll` sweeps per iteration); returns the final
-    velocities, pseudo velocities and impulses per colour."""
+def _initial_carry(plan, cols, v_ext):
+    """The sweeps' start (x0, moving entries of x0) and the indices `moving` of the carry
+    entries that move: (v, lam), plus the pseudo (p, plam) with split impulse."""
     lams = tuple(d["lam0"] for d in cols)
     plams = tuple(jnp.zeros_like(x) for x in lams)
     p_ext = jnp.zeros_like(v_ext)
     x0 = (v_ext, p_ext, lams, plams)
-    # carry entries that move: (v, lam), plus the pseudo (p, plam) with split impulse
     moving = (0, 1, 2, 3) if plan.any_split else (0, 2)
+    return (x0, tuple(x0[i] for i in moving)), moving
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _sweeps(topo, plan, cols, v_ext, omega, momentum):
+    """`topo.nsweeps` accelerated sweeps from the warm-started velocities and impulses
+    (a `jax.lax.fori_loop`, `topo.sweep_unroll` sweeps per iteration); returns the final
+    velocities, pseudo velocities and impulses per colour.
+
+    Derivatives (`_sweeps_jvp`) go through `_sweeps_compact`, the same arithmetic with
+    loops over columns: the forward program is this one, unchanged."""
+    carry, moving = _initial_carry(plan, cols, v_ext)
     body = functools.partial(_accelerated_sweep, plan=plan, cols=cols, omega=omega,
                              momentum=momentum, nsweeps=topo.nsweeps, moving=moving)
     with jax.named_scope("sweeps"):
         (v_ext, p_ext, lams, _), _ = jax.lax.fori_loop(
-            0, topo.nsweeps, body, (x0, tuple(x0[i] for i in moving)),
+            0, topo.nsweeps, body, carry,
             unroll=max(1, min(topo.sweep_unroll, topo.nsweeps)))
     return v_ext, p_ext, lams
+
+
+def _sweeps_compact(topo, plan, cols, v_ext, omega, momentum):
+    """`_sweeps` as two nested loops: a `jax.lax.scan` over the sweeps, in each sweep one
+    `jax.lax.scan` over all columns of all colours in turn (`_sweep_compact`). The same
+    row updates in the same order, so the same function as `_sweeps` (equal to float32
+    round-off), but a program of one row update instead of one per column and sweep: its
+    derivative compiles in seconds where the unrolled sweeps' took minutes
+    (docs/performance.md, "Gradient compile time")."""
+    flat = _flat_columns(plan, cols, v_ext.shape[0] - 1)
+    lam = _to_flat(plan, tuple(d["lam0"] for d in cols), flat["nblk"])
+    x0 = (v_ext, jnp.zeros_like(v_ext), lam, jnp.zeros_like(lam))
+    moving = (0, 1, 2, 3) if plan.any_split else (0, 2)
+    sweep = lambda plan_, flat_, omega_, x: _sweep_compact(plan_, flat_, omega_, x)
+    body = functools.partial(_accelerated_sweep, plan=plan, cols=flat, omega=omega,
+                             momentum=momentum, nsweeps=topo.nsweeps, moving=moving,
+                             sweep=sweep)
+    with jax.named_scope("sweeps_compact"):
+        ((v_ext, p_ext, lam, _), _), _ = jax.lax.scan(
+            lambda c, k: (body(k, c), None), (x0, tuple(x0[i] for i in moving)),
+            jnp.arange(topo.nsweeps))
+    return v_ext, p_ext, _from_flat(plan, lam)
+
+
+@_sweeps.defjvp
+def _sweeps_jvp(topo, plan, primals, tangents):
+    """Forward-mode rule of `_sweeps` (reverse mode transposes it): values and tangents
+    of `_sweeps_compact`. Under AD the sweeps are thus the compact loops, primal
+    included (the unrolled primal alone took 20 s of the gradient's compile)."""
+    return jax.jvp(functools.partial(_sweeps_compact, topo, plan), primals, tangents)
+
+
+def _to_flat(plan, per_colour, nblk):
+    """Per-colour arrays (ncol, nblk_c, ...) -> one (sum ncol, nblk, ...) array, the
+    blocks padded with zeros to `nblk`."""
+    pad = lambda a: jnp.pad(a, [(0, 0), (0, nblk - a.shape[1])] + [(0, 0)] * (a.ndim - 2))
+    return jnp.concatenate([pad(a) for a in per_colour], 0)
+
+
+def _from_flat(plan, a):
+    """Inverse of `_to_flat`: the tuple of per-colour (ncol, nblk_c, ...) arrays."""
+    out, j = [], 0
+    for c in plan.colours:
+        out.append(a[j:j + c["ncol"], :c["nblk"]])
+        j += c["ncol"]
+    return tuple(out)
+
+
+def _flat_columns(plan, cols, nb):
+    """The rows of every colour as one column-major sequence (sum ncol, nblk, ...), the
+    blocks padded to the largest colour's: Jacobians, M^-1 J^T, inverse diagonal and
+    scalar fields (zero on padding and for the world body of world-only colours), the
+    bodies bx, by (padding: the static world nb, which a zero M^-1 J^T leaves at rest),
+    the flat index of each friction column's normal column, and the column masks."""
+    nblk = max(c["nblk"] for c in plan.colours)
+    out = dict(nblk=nblk)
+    for key in ("jx", "mx", "jy", "my"):
+        out[key] = _to_flat(plan, tuple(
+            jnp.zeros_like(d["jx"]) if d[key] is None else d[key] for d in cols), nblk)
+    out["dinv"] = _to_flat(plan, tuple(d["dinv"] for d in cols), nblk)
+    out["sc"] = _to_flat(plan, tuple(d["sc"] for d in cols), nblk)
+    bx, by, f, isf, split, j0 = [], [], [], [], [], 0
+    for c in plan.colours:
+        pad = np.full(nblk - c["nblk"], nb, int)
+        cby = np.full(c["nblk"], nb, int) if c["world_only"] else c["cby"]
+        for j in range(c["ncol"]):
+            bx.append(np.concatenate([c["cbx"], pad]))
+            by.append(np.concatenate([cby, pad]))
+            f.append(j0 + max(c["fcol"][j], 0))
+            isf.append(c["fcol"][j] >= 0)
+            split.append(c["split_col"][j])
+        j0 += c["ncol"]
+    out.update(bx=jnp.asarray(np.stack(bx)), by=jnp.asarray(np.stack(by)),
+               j=jnp.arange(j0), f=jnp.asarray(np.asarray(f)),
+               isf=jnp.asarray(np.asarray(isf)), split=jnp.asarray(np.asarray(split)))
+    return out
+
+
+def _sweep_compact(plan, flat, omega, carry):
+    """One sweep as a `jax.lax.scan` over the columns of `_flat_columns`: per column the
+    bodies' velocities are gathered, the column's row of every block updated (the
+    arithmetic of `_pseudo_row` and `_real_row`; a friction column bounded by its normal
+    column's current impulse, a dynamic index into the carried impulses) and the
+    velocity changes added back (a scatter-add: the padding's and the world's changes
+    are zero, so repeated indices add nothing). Blocks of a colour share no dynamic
+    body, so reading and updating per column equals `_colour_update`'s per colour.
+    carry = (v, p, lam, plam), lam (sum ncol, nblk, *bs) in the flat layout."""
+    split = plan.any_split
+    xs = {k: v for k, v in flat.items() if k != "nblk"}
+
+    def column(carry, x):
+        v, p, lam, plam = carry
+        sc = x["sc"]
+        cfm = sc[:, _K["cfm"]]
+        j = x["j"]
+        if split:
+            pl = plam[j]
+            pv = jnp.sum(x["jx"] * p[x["bx"]], 1) + jnp.sum(x["jy"] * p[x["by"]], 1)
+            pn = jnp.clip(pl + omega * (sc[:, _K["prhs"]] - pv - cfm * pl) * x["dinv"],
+                          sc[:, _K["plo"]], sc[:, _K["phi"]])
+            pn = jnp.where(x["split"], pn, pl)
+            dp = (pn - pl)[:, None]
+            p = p.at[x["bx"]].add(x["mx"] * dp).at[x["by"]].add(x["my"] * dp)
+            plam = plam.at[j].set(pn)
+        l = lam[j]
+        vx, vy = v[x["bx"]], v[x["by"]]
+        jv = jnp.sum(x["jx"] * vx, 1) + jnp.sum(x["jy"] * vy, 1)
+        dl = (sc[:, _K["rhs"]] - jv - cfm * l) * x["dinv"]
+        bound = sc[:, _K["mu"]] * lam[x["f"]]
+        lo = jnp.where(x["isf"], -bound, sc[:, _K["lo"]])
+        hi = jnp.where(x["isf"], bound, sc[:, _K["hi"]])
+        ln = jnp.clip(l + omega * dl, lo, hi)
+        dd = (ln - l)[:, None]
+        v = v.at[x["bx"]].add(x["mx"] * dd).at[x["by"]].add(x["my"] * dd)
+        return (v, p, lam.at[j].set(ln), plam), None
+
+    out, _ = jax.lax.scan(column, carry, xs)
+    return out
 
 
 def _flat_impulses(plan, lams, bs):
