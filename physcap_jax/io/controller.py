@@ -47,6 +47,7 @@ import numpy as np
 from physcap_jax.body.models import BODY_MODELS
 from physcap_jax.io.atomic import atomic_write_text
 from physcap_jax.io.scene import (
+    MAX_ABS,
     Attachment,
     Environment,
     FreeObject,
@@ -164,9 +165,14 @@ def _keys(d: Any, err: _Err, allowed: tuple, required: tuple = ()) -> Mapping:
 def _num(v: Any, err: _Err, lo: float | None = None, lo_open: bool = False) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise err(f"must be a number, got {type(v).__name__} {v!r}"[:120])
-    x = float(v)
+    try:
+        x = float(v)
+    except OverflowError:  # an integer beyond float range
+        x = math.inf
     if not math.isfinite(x):
-        raise err(f"must be finite, got {v!r}")
+        raise err(f"must be finite, got {v!r}"[:120])
+    if abs(x) > MAX_ABS:  # finite but absurd (1e308): overflows in the float32 world
+        raise err(f"must be within +-{MAX_ABS:g}, got {x:g}")
     if lo is not None and (x < lo or (lo_open and x == lo)):
         raise err(f"must be {'>' if lo_open else '>='} {lo:g}, got {x:g}")
     return x
