@@ -622,6 +622,7 @@ def _run_steps(scene: Scene, world, progress: bool, pol=None, stop_on_nonfinite=
     """
     from tqdm import tqdm
 
+    from physcap_jax.app.progress import Compiling
     from physcap_jax.sim.step import check_finite
 
     model, ctrl = world.model, world.ctrl
@@ -634,7 +635,8 @@ def _run_steps(scene: Scene, world, progress: bool, pol=None, stop_on_nonfinite=
     carry = None if pol is None else pol[1:]
     t0 = time.perf_counter()
     start_arg = jnp.asarray(0, jnp.int32)
-    compiled = chunk.lower(model, world.state, ctrl, start_arg, start_arg, carry).compile()
+    with Compiling("the simulator", enabled=progress):
+        compiled = chunk.lower(model, world.state, ctrl, start_arg, start_arg, carry).compile()
     compile_s = time.perf_counter() - t0
     bad = None
     pieces: list[dict] = []
