@@ -98,6 +98,23 @@ def _float64_differences(w, nsteps, eps):
             for e in eps}
 
 
+def _differences_in_a_subprocess(nsteps, eps):
+    """`_float64_differences` in a fresh process (x64 must be on before the simulator's
+    cached index arrays are made); returns {eps: (37,) differences}."""
+    import subprocess
+    import sys
+    import tempfile
+
+    import numpy as np
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "fd.npz")
+        subprocess.run([sys.executable, os.path.abspath(__file__), "--steps", str(nsteps),
+                        "--eps", *map(str, eps), "--fd-out", out], check=True)
+        with np.load(out) as z:
+            return {e: z[f"fd{i}"] for i, e in enumerate(eps)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=40)
@@ -107,7 +124,16 @@ def main(argv=None):
                     help="compare with float64 central differences")
     ap.add_argument("--eps", type=float, nargs="+", default=[1e-3, 1e-4])
     ap.add_argument("--no-forward", action="store_true", help="measure the gradient only")
+    ap.add_argument("--fd-out", help=argparse.SUPPRESS)  # the subprocess of --fd
     args = ap.parse_args(argv)
+    if args.fd_out:
+        import numpy as np
+
+        from physcap_jax.sim.setup import standing_world
+
+        fd = _float64_differences(standing_world("vondrak18"), args.steps, args.eps)
+        np.savez(args.fd_out, **{f"fd{i}": fd[e] for i, e in enumerate(args.eps)})
+        return
 
     import platform
 
@@ -136,7 +162,7 @@ def main(argv=None):
     g, _ = _measure("grad", jax.grad(loss), x)
     print("grad finite:", bool(np.all(np.isfinite(g))), " max |g|:", float(np.abs(g).max()))
     if args.fd:
-        fd = _float64_differences(w, args.steps, args.eps)
+        fd = _differences_in_a_subprocess(args.steps, args.eps)
         ref = fd[args.eps[0]]
         smooth = np.ones_like(ref, bool)
         for e in args.eps[1:]:

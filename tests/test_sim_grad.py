@@ -112,3 +112,84 @@ def test_gradient_through_the_batch_last_solver():
     assert np.all(np.isfinite(gb)) and np.abs(gb).max() < 5.0, np.abs(gb).max()
     rel = np.abs(gb - g1) / (np.abs(g1) + 0.05)
     assert np.median(rel) < 0.02, np.median(rel)
+
+
+def _solve_inputs(batch=None, **options):
+    """The inputs of `solver._sweeps` for the standing world's first step: (topo, plan,
+    cols, v_ext, omega, momentum); `batch`: that many copies of the world, batch-last
+    with the motor targets perturbed (the layout `step_batch` solves in)."""
+    import jax.numpy as jnp
+
+    from physcap_jax.sim import solver
+    from physcap_jax.sim import step as sim_step
+
+    model, s0, tgt0, _ = _standing(1, **options)
+    if batch is None:
+        pre = sim_step._pre_solve(model, s0, hold_control(model, tgt0))
+        last = lambda x: x
+    else:
+        tg = tgt0[None] + 0.05 * jnp.asarray(
+            np.random.default_rng(1).standard_normal((batch, tgt0.shape[0])), tgt0.dtype)
+        states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape),
+                                        s0)
+        ctrls = jax.vmap(lambda t: hold_control(model, t))(tg)
+        pre = jax.vmap(sim_step._pre_solve, in_axes=(None, 0, 0))(model, states, ctrls)
+        last = lambda x: jnp.moveaxis(x, 0, -1)
+    v, iinv, rows, lam0, _, (minv, omega, beta) = pre
+    v, iinv, lam0, minv = last(v), last(iinv), last(lam0), last(minv)
+    rows = jax.tree_util.tree_map(last, rows)
+    plan = solver._plan(model.topo, v.shape[0])
+    v_ext, minv_ext, iinv_ext = solver._with_world(v, minv, iinv)
+    jac, scal = solver._row_arrays(rows, lam0)
+    cols, v_ext = solver._set_up_colours(plan, jac, scal, minv_ext, iinv_ext, v_ext)
+    dtype = v.dtype
+    return (model.topo, plan, cols, v_ext, jnp.asarray(omega, dtype),
+            jnp.asarray(beta, dtype))
+
+
+@pytest.mark.parametrize("batch,options", [(None, {}), (3, {}),
+                                           (None, {"split_impulse": True})])
+def test_compact_sweeps_equal_the_unrolled_sweeps(batch, options):
+    """The loops that derivatives go through (`_sweeps_compact`: a scan over all columns
+    per sweep) compute the sweeps of the forward program (`_sweeps`, unrolled columns)
+    to float32 round-off: one world, three worlds batch-last, and with the split-impulse
+    pseudo rows. Measured: largest difference 1.7e-6 on velocities of order 1."""
+    from physcap_jax.sim import solver
+
+    topo, plan, cols, v_ext, omega, beta = _solve_inputs(batch, **options)
+    run = lambda f: jit(lambda c, v: f(topo, plan, c, v, omega, beta))(cols, v_ext)
+    ref, got = run(solver._sweeps), run(solver._sweeps_compact)
+    ref_l, got_l = jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)
+    assert len(ref_l) == len(got_l)
+    for a, b in zip(ref_l, got_l):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * (np.abs(a).max() + 1e-3))
+    if options.get("split_impulse"):  # the pseudo velocities are exercised
+        assert np.abs(np.asarray(ref[1])).max() > 0
+
+
+@pytest.mark.slow  # forward-mode AD through the unrolled sweeps (a long compile)
+def test_sweep_derivative_equals_the_unrolled_derivative():
+    """The derivative rule of the sweeps (`_sweeps_jvp`, through the compact loops) equals
+    automatic differentiation of the unrolled forward program (`_sweeps.fun`), along a
+    random direction of all inputs (Jacobians, fields, velocities, omega, momentum)."""
+    from physcap_jax.sim import solver
+
+    topo, plan, cols, v_ext, omega, beta = _solve_inputs()
+    primals = (cols, v_ext, omega, beta)
+    leaves, tree = jax.tree_util.tree_flatten(primals)
+    rng = np.random.default_rng(2)
+    tangents = jax.tree_util.tree_unflatten(tree, [
+        (0.01 * rng.standard_normal(np.shape(x)) * (np.abs(np.asarray(x)).max() + 1e-3)
+         ).astype(np.float32) for x in leaves])
+
+    def jvp(f):
+        g = lambda p, t: jax.jvp(lambda *a: f(topo, plan, *a), p, t)
+        return jit(g)(primals, tangents)
+
+    (_, t_ref), (_, t_got) = jvp(solver._sweeps.fun), jvp(solver._sweeps)
+    for a, b in zip(jax.tree_util.tree_leaves(t_ref), jax.tree_util.tree_leaves(t_got)):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.all(np.isfinite(b))
+        np.testing.assert_allclose(b, a, rtol=1e-3, atol=1e-3 * (np.abs(a).max() + 1e-6))
