@@ -173,12 +173,20 @@ def motion_body(motion, source: str = "<motion>"):
         raise ValueError(f"{source}: body_model: {name!r} has no parts (known: "
                          f"{', '.join(sorted(BODY_MODELS))})")
     h = motion.get("height")
-    h = None if h is None or np.shape(h) != () else float(h)
+    if h is not None and (np.shape(h) != () or np.asarray(h).dtype.kind not in "iuf"):
+        raise ValueError(f"{source}: height: must be a number (m), got {h!r}"[:160])
+    h = None if h is None else float(h)
+    if h is not None and not (np.isfinite(h) and 0.5 < h < 3.0):
+        raise ValueError(f"{source}: height: {h:.3g} m is not a plausible subject height "
+                         "(0.5 to 3 m)")
     sc = motion.get("body_scale")
     if sc is not None:
-        sc = np.asarray(sc, float)
         nb = BODY_MODELS[name].nbody
-        if sc.shape != (nb, 3) or not np.all(sc > 0):
+        if np.asarray(sc).dtype.kind not in "iuf":
+            raise ValueError(f"{source}: body_scale: expected positive ({nb}, 3) factors, "
+                             f"got dtype {np.asarray(sc).dtype}")
+        sc = np.asarray(sc, float)
+        if sc.shape != (nb, 3) or not np.all(sc > 0) or not np.all(np.isfinite(sc)):
             raise ValueError(f"{source}: body_scale: expected positive ({nb}, 3) factors, "
                              f"got shape {sc.shape}")
         if h is None:
