@@ -55,9 +55,10 @@ further: standing on both feet, alpha_root 0.2 with softness 1e-4 chatters (+-20
 
 Batches: the policy is written for one world and `rollout_batch` vmaps it. Pass 1 goes
 through `pass_one_impulses`, `solve_impulses` with a vmap rule that solves the worlds
-together batch-last as `step_batch` does (a vmapped `solve_impulses` keeps the batch
-first: measured 2.2x slower at 64 worlds, and the controlled walk at 1024 worlds ran at
-0.21x the passive humanoid's steps/s instead of 0.54x, docs/performance.md).
+together batch-last as `step_batch` does. A vmapped `solve_impulses` keeps the batch
+first: the query alone measured 1.4-2.2x slower at 64 worlds, and the controlled walk at
+1024 worlds ran at 0.21-0.28x the passive humanoid's steps/s against 0.41-0.59x with the
+rule (`physcap bench replay`, three before/after pairs on a loaded 2-core CPU).
 
 `tests/test_control.py` checks that the torques of the returned Control sum to zero, that
 its root rows are off, and the decay of a root error standing on both feet.
@@ -132,8 +133,8 @@ def _batched_query(axis_size, in_batched, model, state, ctrl):
 
     `jax.vmap` of `solve_impulses` keeps the batch axis first, so every row update of the
     PGS sweeps is a small strided operation over the worlds; `step_batch` lays the rows out
-    batch-last (one vector operation over the worlds per row update) and is measured 2.2x
-    faster at 64 worlds (docs/performance.md). The impulses of `step_batch` are the new
+    batch-last (one vector operation over the worlds per row update): measured 1.4-2.2x
+    faster at 64 worlds. The impulses of `step_batch` are the new
     state's `lam`; its integration and contact report are not used and XLA drops them
     (the compiled query has the flops of the bare solve)."""
     mb, sb, cb = in_batched
