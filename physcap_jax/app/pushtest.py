@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from physcap_jax.app.progress import Compiling
+
 __all__ = ["CHUNK_S", "FALL_FRACTION", "KEEP_PROGRESS", "PROTOCOL", "WALK_PROGRESS",
            "plot_push_test", "push_test", "survives"]
 
@@ -125,8 +127,10 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
     done = 0
     t_start = time.perf_counter()
     while done < nsteps:
-        states, nonfinite, pstates, infos = run(model_b, states, pstates, infos, params,
-                                                jnp.asarray(done, jnp.int32))
+        with Compiling("the controlled rollout", enabled=log is not None and done == 0):
+            states, nonfinite, pstates, infos = run(model_b, states, pstates, infos, params,
+                                                    jnp.asarray(done, jnp.int32))
+            jax.block_until_ready(states)
         done += nchunk
         x = np.asarray(states.xpos)
         bad |= np.asarray(nonfinite).any(0) | ~np.isfinite(x).all((1, 2))  # (steps, B)
