@@ -558,3 +558,27 @@ def test_record_zero_under_vmap(world, candidates):
     final, _, psr, _ = batched(p, states, initial_policy_states(s, model, states, record=NREC))
     np.testing.assert_array_equal(np.asarray(final0.xpos), np.asarray(final.xpos))
     np.testing.assert_array_equal(np.asarray(ps.lam), np.asarray(psr.lam))
+
+
+@pytest.mark.slow  # two gradient compiles of the solve (about 35 s of CPU under load)
+def test_pass_one_query_gradients_under_vmap(world):
+    """Reverse mode through the batched query (custom_vmap alone has none): grad of a
+    vmapped `pass_one_impulses` and a vmapped grad of it equal the same derivatives of
+    the plain `solve_impulses` (measured bit-equal), with respect to the motor targets."""
+    model, b = world.model, 2
+    st = jax.tree_util.tree_map(lambda x: jnp.stack([x] * b), world.state)
+    c = hold_control(model, world.q[6:])
+    tg = jnp.stack([world.q[6:]] * b) + jnp.asarray([[0.1], [-0.05]], jnp.float32)
+
+    def loss(f, t, s):
+        return jnp.sum(f(model, s, replace(c, target=t)) ** 2)
+
+    def grad_of_vmap(f):
+        return jit(jax.grad(lambda t: jnp.sum(jax.vmap(lambda ti, si: loss(f, ti, si))(t, st))))
+
+    want = np.asarray(grad_of_vmap(solve_impulses)(tg))
+    assert np.abs(want).max() > 1.0
+    got = np.asarray(grad_of_vmap(pass_one_impulses)(tg))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+    per = np.asarray(jit(jax.vmap(jax.grad(lambda t, s: loss(pass_one_impulses, t, s))))(tg, st))
+    np.testing.assert_allclose(per, want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
