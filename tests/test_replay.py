@@ -147,6 +147,9 @@ def test_push_search_finds_known_thresholds(stand_file):
     (["replay", "{c}", "--out", "{o}", "--env", "{bad_env}"], "gravity: unknown key"),
     (["push-test", "{c}", "--out", "{o}", "--directions", "up"], "--directions up"),
     (["replay", "{bad_ctl}", "--out", "{o}"], "states[0].target: must have 37"),
+    (["replay", "{c}", "--out", "{o}", "--seconds", "1e6"], "pass --max-duration 1e+06"),
+    (["replay", "{c}", "--out", "{o}", "--seconds", "5000", "--max-duration", "4000"],
+     "above the limit of 4000 s"),
 ])
 def test_bad_input(stand_file, tmp_path, capsys, argv, msg):
     bad_env = tmp_path / "env.yaml"

@@ -88,7 +88,7 @@ def replay_scene(controller, env=None, pushes=(), seconds: float = DEFAULT_SECON
 
 def replay(controller, out_dir, env=None, pushes=(), seconds: float = DEFAULT_SECONDS,
            fps: float | None = None, preview: bool = True, progress: bool = True,
-           camera: str = "follow") -> dict:
+           camera: str = "follow", max_duration: float | None = None) -> dict:
     """Replay a controller into `out_dir` (motion.npz, preview.mp4); returns the summary
     of `simulate_scene` plus the pushes applied.
 
@@ -101,11 +101,13 @@ def replay(controller, out_dir, env=None, pushes=(), seconds: float = DEFAULT_SE
         fps: output frame rate (default: the simulation rate).
         preview, progress: write preview.mp4; show progress bars.
         camera: preview camera, "follow" or "fixed" (`simulate_scene`).
+        max_duration: longest `seconds` accepted (None: ``io.scene.MAX_DURATION_S``).
     """
     from physcap_jax.app.simulate import simulate_scene
 
     scene, cf = replay_scene(controller, env, pushes, seconds)
     summary = simulate_scene(scene, out_dir, fps=fps, progress=progress, preview=preview,
-                             controller=cf, stop_on_nonfinite=True, camera=camera)
+                             controller=cf, stop_on_nonfinite=True, camera=camera,
+                             max_duration=max_duration)
     summary["pushes"] = [dataclasses.asdict(p) for p in cf.pushes]
     return summary

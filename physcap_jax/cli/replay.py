@@ -44,6 +44,9 @@ def register(sub, fmt) -> None:
                    default=[], help="a torso push (repeatable)")
     r.add_argument("--seconds", type=_positive_float, default=10.0, metavar="S",
                    help="simulated time (default: %(default)s)")
+    r.add_argument("--max-duration", type=_positive_float, default=None, metavar="S",
+                   help="longest --seconds accepted (default: 3600; above 600 s a warning, "
+                        "and runs of more than 12000 steps stream their frames to disk)")
     r.add_argument("--fps", type=_positive_float, default=None, metavar="F",
                    help="frame rate of motion.npz, at most 1/dt (default: 1/dt)")
     r.add_argument("--no-preview", action="store_true", help="do not render preview.mp4")
@@ -130,7 +133,7 @@ def _replay(args) -> str:
     pushes = [parse_push(t) for t in args.push]
     r = replay(cf, args.out, pushes=pushes, seconds=args.seconds, fps=args.fps,
                preview=not args.no_preview, progress=not args.no_progress,
-               camera=args.camera)
+               camera=args.camera, max_duration=args.max_duration)
     if not args.no_plot:  # also for an incomplete replay: its finite frames
         from pathlib import Path
 
