@@ -25,6 +25,17 @@ a column is then a static slice. Velocities are read per colour with a gather an
 back with a gather (a static index map), never a scatter; the impulses go back to the
 flat row order with a single gather.
 
+Derivatives: the unrolled columns make a large program, and automatic differentiation
+of it (a linearised and a transposed copy of every column of the sweep loop) took most of
+the 1.5-2.5 minutes that `jax.grad` of a rollout compiled in. `_sweeps` therefore has a
+`jax.custom_jvp` rule (`_sweeps_jvp`, transposed by JAX for reverse mode) that runs the
+same row updates as `_sweeps_compact`: a scan over sweeps of one scan over all columns of
+all colours, blocks padded to the largest colour. The forward program is unchanged bit
+for bit; under AD the primal of the sweeps comes from the compact loops (equal to float32
+round-off, so a differentiated rollout's contact decisions can differ from the forward's
+at round-off level) and the gradient program compiles about 3 times faster
+(docs/performance.md, "Gradient compile time"; `scripts/grad_compile.py`).
+
 The pieces of `solve`, in order: `_with_world` and `_row_arrays` (the solve's inputs in
 the padded layout), `_set_up_colours` (per colour the gathered rows, M^-1 J^T, the
 inverse diagonal and the warm start), `_sweeps` (the fixed number of sweeps, each
