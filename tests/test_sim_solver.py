@@ -74,22 +74,22 @@ def test_momentum_per_world_without_recompiling():
     models = eqx.tree_at(lambda m: m.momentum, model, jnp.array([0.0, 0.8], jnp.float32))
     out, _ = jax.jit(lambda m, s: step_batch(m, s, ctrl, batch_axes(model, ("momentum",)),
                                              None))(models, states)
-    one = [jax.jit(lambda s, b=b: step(eqx.tree_at(lambda m: m.momentum, model,
-                                                      jnp.float32(b)), s, ctrl))(s)[0]
-           for b in (0.0, 0.8)]
+    one_world = jax.jit(lambda s, b: step(eqx.tree_at(lambda m: m.momentum, model, b), s,
+                                          ctrl))  # one program for both values
+    one = [one_world(s, jnp.float32(b))[0] for b in (0.0, 0.8)]
     for k in range(2):
         np.testing.assert_allclose(np.asarray(out.vel[k]), np.asarray(one[k].vel), atol=1e-4)
     assert float(jnp.abs(out.vel[0] - out.vel[1]).max()) > 1e-6
 
 
-def test_unrolled_sweep_loop_is_the_same_solver(drifting_stand):
-    """sweep_unroll only changes how the sweep loop is compiled (including an odd sweep
-    count that leaves a remainder), not the result."""
+@pytest.mark.parametrize("unroll", [2, pytest.param(4, marks=pytest.mark.slow)])
+def test_unrolled_sweep_loop_is_the_same_solver(drifting_stand, unroll):
+    """sweep_unroll only changes how the sweep loop is compiled (7 sweeps leave a
+    remainder for either unroll), not the result."""
     out = []
-    for unroll in (1, 2, 4):
-        opt = SolverOptions(nsweeps=7, sweep_unroll=unroll, warmstart=False)
+    for u in (1, unroll):
+        opt = SolverOptions(nsweeps=7, sweep_unroll=u, warmstart=False)
         model, s, ctrl = drifting_stand(opt)
-        s1, _ = jax.jit(step)(model, s, ctrl)
+        s1, _ = step(model, s, ctrl)
         out.append(np.concatenate([np.asarray(s1.vel), np.asarray(s1.angvel)], 1))
     np.testing.assert_allclose(out[1], out[0], atol=1e-5)
-    np.testing.assert_allclose(out[2], out[0], atol=1e-5)
