@@ -245,3 +245,15 @@ def test_through_physcap_main_when_registered(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("physcap silhouettes: error:") and "bad.mp4" in err
     assert "\n" not in err and not (tmp_path / "cap").exists()
+
+
+def test_overlay_label_has_no_stray_glyphs():
+    """The label's halo stays within two pixels of its dark ink (a thicker second pen used
+    to run ahead of the text and leave stray glyph pieces after it)."""
+    from physcap_jax.vision.silhouettes import overlay
+
+    frame = np.full((90, 400, 3), 128, np.uint8)
+    out = overlay(frame, np.zeros((9, 40), bool), label="cam01.mp4 frame 12/300")
+    changed = np.flatnonzero((out != 128).any(-1).any(0))
+    dark = np.flatnonzero((out.max(-1) < 60).any(0))
+    assert len(dark) > 40 and changed.max() <= dark.max() + 2 and changed.min() >= dark.min() - 2

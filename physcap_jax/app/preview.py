@@ -38,6 +38,7 @@ from physcap_jax.io.atomic import atomic_path
 from physcap_jax.io.camera import Camera
 from physcap_jax.io.scene import Environment, FreeObject
 from physcap_jax.math.rotations import quat_to_mat_np
+from physcap_jax.vision.silhouettes import draw_label
 
 __all__ = [
     "BOX",
@@ -574,33 +575,6 @@ def _shadow(img, view: _View, ground, kind: int, c, rot, size) -> None:
     cv2.fillPoly(img, [hull], (0, 0, 0), cv2.LINE_AA, _SHIFT)
 
 
-_TEXT_INK = (20, 20, 20)
-_TEXT_HALO = (255, 255, 255)
-
-
-def _text(img, text: str, org: tuple[int, int], scale: float) -> None:
-    """Dark text with a light halo, drawn in place.
-
-    The halo is the text's own coverage grown by one pixel (a dilation), not the text
-    drawn again with a thicker pen: OpenCV's glyph advance grows with the pen thickness,
-    so a thicker copy runs ahead of the text and leaves stray glyphs after it.
-    """
-    th = max(1, int(round(scale * 2)))
-    mask = np.zeros(img.shape[:2], np.uint8)
-    cv2.putText(mask, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, 255, th, cv2.LINE_AA)
-    ys, xs = np.nonzero(mask)
-    if not len(xs):
-        return
-    y0, y1 = max(0, ys.min() - 2), ys.max() + 3
-    x0, x1 = max(0, xs.min() - 2), xs.max() + 3
-    ink = mask[y0:y1, x0:x1].astype(np.float32) / 255.0
-    halo = cv2.dilate(ink, np.ones((3, 3), np.uint8))
-    roi = img[y0:y1, x0:x1].astype(np.float32)
-    for alpha, colour in ((halo, _TEXT_HALO), (ink, _TEXT_INK)):
-        roi += alpha[..., None] * (np.asarray(colour, np.float32) - roi)
-    img[y0:y1, x0:x1] = np.round(roi).astype(np.uint8)
-
-
 def _follow_targets(follow, body_pos: np.ndarray, obj_pos: np.ndarray, center: np.ndarray,
                     env: Environment | None, fps: float) -> np.ndarray:
     """(T, 3) points a follow camera looks at: the smoothed horizontal position of
@@ -773,7 +747,7 @@ class _Scene:
                 _draw_box(img, view, c, rot, size, color)
         if label:
             scale = max(0.35, view.h / 720)
-            _text(img, label, (int(8 * scale / 0.5), int(24 * scale / 0.5)), scale)
+            draw_label(img, label, (int(8 * scale / 0.5), int(24 * scale / 0.5)), scale)
         return img
 
 

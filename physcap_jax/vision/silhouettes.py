@@ -48,6 +48,7 @@ __all__ = [
     "ThesisBackground",
     "clean_mask",
     "crop_camera",
+    "draw_label",
     "extract_masks",
     "feature_image",
     "match_camera_to_video",
@@ -489,11 +490,39 @@ def overlay(frame: np.ndarray, mask: np.ndarray, label: str | None = None) -> np
     cv2.drawContours(out, contours, -1, (40, 40, 230), max(1, round(h / 360)), cv2.LINE_AA)
     if label:
         s = max(0.4, h / 900)
-        cv2.putText(out, label, (6, int(20 * s / 0.5)), cv2.FONT_HERSHEY_SIMPLEX, s,
-                    (255, 255, 255), 3, cv2.LINE_AA)
-        cv2.putText(out, label, (6, int(20 * s / 0.5)), cv2.FONT_HERSHEY_SIMPLEX, s,
-                    (20, 20, 20), 1, cv2.LINE_AA)
+        draw_label(out, label, (6, int(20 * s / 0.5)), s)
     return out
+
+
+def draw_label(img: np.ndarray, text: str, org: tuple[int, int], scale: float,
+               ink=(20, 20, 20), halo=(255, 255, 255)) -> None:
+    """Dark text with a light halo, drawn in place into a (H, W, 3) uint8 image.
+
+    The halo is the text's own coverage grown by one pixel (a dilation), not the text
+    drawn again with a thicker pen: OpenCV's glyph advance grows with the pen thickness,
+    so a thicker copy runs ahead of the text and leaves stray glyphs after it.
+
+    Args:
+        img: the image (modified).
+        text: the label.
+        org: bottom-left corner of the text (pixels).
+        scale: OpenCV font scale (the pen is about 2 x scale pixels wide).
+        ink, halo: BGR colours of the text and its halo.
+    """
+    th = max(1, int(round(scale * 2)))
+    mask = np.zeros(img.shape[:2], np.uint8)
+    cv2.putText(mask, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, 255, th, cv2.LINE_AA)
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return
+    y0, y1 = max(0, ys.min() - 2), ys.max() + 3
+    x0, x1 = max(0, xs.min() - 2), xs.max() + 3
+    cover = mask[y0:y1, x0:x1].astype(np.float32) / 255.0
+    grown = cv2.dilate(cover, np.ones((3, 3), np.uint8))
+    roi = img[y0:y1, x0:x1].astype(np.float32)
+    for alpha, colour in ((grown, halo), (cover, ink)):
+        roi += alpha[..., None] * (np.asarray(colour, np.float32) - roi)
+    img[y0:y1, x0:x1] = np.round(roi).astype(np.uint8)
 
 
 def preview_tile(frames: Sequence[np.ndarray], masks: Sequence[np.ndarray], height: int,
