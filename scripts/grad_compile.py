@@ -176,6 +176,11 @@ def main(argv=None):
               f"max |fd| {np.abs(ref).max():.3f}, max |g - fd| {np.abs(g - ref).max():.4f}; "
               f"signs right where |fd| > 0.05: "
               f"{int(np.sum((np.sign(g) == np.sign(ref)) & big))} of {int(big.sum())}")
+        # scale-free: the loss is flat in most targets (|fd| << 0.05)
+        cos = float(g @ ref / (np.linalg.norm(g) * np.linalg.norm(ref)))
+        print(f"cosine(g, fd) {cos:.3f}; |g - fd| / |fd| (norms) "
+              f"{np.linalg.norm(g - ref) / np.linalg.norm(ref):.3f}; fd {np.round(ref, 4)}; "
+              f"g {np.round(g, 4)}")
 
 if __name__ == "__main__":
     main()
