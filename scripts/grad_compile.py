@@ -124,6 +124,7 @@ def main(argv=None):
                     help="compare with float64 central differences")
     ap.add_argument("--eps", type=float, nargs="+", default=[1e-3, 1e-4])
     ap.add_argument("--no-forward", action="store_true", help="measure the gradient only")
+    ap.add_argument("--save", help="with --fd: write g and the differences to this .npz")
     ap.add_argument("--fd-out", help=argparse.SUPPRESS)  # the subprocess of --fd
     args = ap.parse_args(argv)
     if args.fd_out:
@@ -179,8 +180,9 @@ def main(argv=None):
         # scale-free: the loss is flat in most targets (|fd| << 0.05)
         cos = float(g @ ref / (np.linalg.norm(g) * np.linalg.norm(ref)))
         print(f"cosine(g, fd) {cos:.3f}; |g - fd| / |fd| (norms) "
-              f"{np.linalg.norm(g - ref) / np.linalg.norm(ref):.3f}; fd {np.round(ref, 4)}; "
-              f"g {np.round(g, 4)}")
+              f"{np.linalg.norm(g - ref) / np.linalg.norm(ref):.3f}")
+        if args.save:
+            np.savez(args.save, g=g, **{f"fd_{e:g}": fd[e] for e in args.eps})
 
 if __name__ == "__main__":
     main()
