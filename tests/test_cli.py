@@ -232,6 +232,7 @@ def test_demo_quick(tmp_path):
     m = load_motion(out / "motion.npz")
     assert m["body_model"] == "vondrak18" and m["joints"].shape[1:] == (15, 3)
     assert (out / "preview.mp4").is_file() and (out / "scene.yaml").is_file()
+    assert (out / "plot.png").stat().st_size > 10_000
     # pushed towards +y, motors off: it has fallen sideways towards the stairs
     assert m["com"][-1, 1] > 0.3 and m["com"][-1, 2] < 0.8
 

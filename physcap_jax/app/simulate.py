@@ -866,10 +866,12 @@ def demo_scene_path() -> Path:
     return Path(str(resources.files("physcap_jax") / "configs" / DEMO_SCENE))
 
 
-def run_demo(out_dir, quick: bool = False, progress: bool = True) -> dict:
+def run_demo(out_dir, quick: bool = False, progress: bool = True,
+             camera: str = "follow") -> dict:
     """Simulates the bundled demo scene into ``out_dir`` (motion.npz, preview.mp4) and
     writes the scene used as ``out_dir/scene.yaml``; returns :func:`simulate_scene`'s
-    summary. ``quick`` shortens it to :data:`DEMO_QUICK_DURATION` seconds."""
+    summary. ``quick`` shortens it to :data:`DEMO_QUICK_DURATION` seconds; ``camera``:
+    the preview camera ("follow" or "fixed")."""
     import dataclasses
 
     import yaml
@@ -880,7 +882,8 @@ def run_demo(out_dir, quick: bool = False, progress: bool = True) -> dict:
     scene = load_scene(demo_scene_path())
     if quick:
         scene = dataclasses.replace(scene, duration=min(scene.duration, DEMO_QUICK_DURATION))
-    r = simulate_scene(scene, out_dir, fps=None, progress=progress, preview=True)
+    r = simulate_scene(scene, out_dir, fps=None, progress=progress, preview=True,
+                       camera=camera)
     atomic_write_text(Path(out_dir) / "scene.yaml",
                       yaml.safe_dump(scene.to_dict(), sort_keys=False))
     return r

@@ -54,13 +54,17 @@ def register(sub, fmt) -> None:
         description=_paragraphs(
             "Simulate the bundled scene configs/demo.yaml: the 18-part body stands with hold "
             "motors, is pushed at the thorax from the side, its motors switch off and it falls "
-            "passively onto stairs beside it. Writes DIR/motion.npz, DIR/preview.mp4 and "
-            "DIR/scene.yaml (the scene used)."))
+            "passively onto stairs beside it. Writes DIR/motion.npz, DIR/preview.mp4, "
+            "DIR/plot.png and DIR/scene.yaml (the scene used)."))
     d.add_argument("--out", metavar="DIR", default="runs/demo",
                    help="output directory (default: %(default)s)")
     d.add_argument("--quick", action="store_true",
                    help="only the push and the fall, without the settling (default: the "
                         "whole 3 s scene)")
+    d.add_argument("--camera", choices=("follow", "fixed"), default="follow",
+                   help="preview camera: follows the centre of mass, or one fixed view of "
+                        "the whole motion (default: %(default)s)")
+    d.add_argument("--no-plot", action="store_true", help="do not write plot.png")
     d.add_argument("--no-progress", action="store_true", help="no progress bars")
     d.set_defaults(handler=_demo, check=_check_demo)
 
@@ -108,4 +112,9 @@ def _simulate(args) -> str:
 def _demo(args) -> str:
     from physcap_jax.app.simulate import run_demo
 
-    return _summary(run_demo(args.out, quick=args.quick, progress=not args.no_progress), "demo")
+    r = run_demo(args.out, quick=args.quick, progress=not args.no_progress,
+                 camera=args.camera)
+    if not args.no_plot:
+        write_plot(r["motion"], Path(r["out_dir"]) / "plot.png")
+        r["plot"] = True
+    return _summary(r, "demo")
