@@ -223,7 +223,7 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5):
     params = jax.tree_util.tree_map(jnp.asarray, params)
     nb = len(thetas)
     states = initial_world_states(model, info, params)
-    ps = initial_policy_states(structure, model, states, record=1)
+    ps = initial_policy_states(structure, model, states, record=0)
     infos = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape),
                                    zero_info(model))
     nchunk = max(1, int(round(chunk_s / DT)))

@@ -71,7 +71,7 @@ def _world(cf, n_push: int, period: float, duration: float):
     model, info = controller_world(dataclasses.replace(cf, pushes=tuple(cf.pushes) + pushes))
     structure, params = controller_from_file(cf, info)
     state = initial_world_state(model, info, params)
-    ps = initial_policy_state(structure, model, state, record=1)  # trace unused
+    ps = initial_policy_state(structure, model, state, record=0)  # no trace
     ps = eqx.tree_at(lambda p: p.index, ps, jnp.asarray(cf.initial_state, jnp.int32))
     return model, info, structure, params, state, ps, facing, len(cf.pushes)
 
