@@ -94,3 +94,16 @@ def test_public_entry_points_compile_once(drifting_stand):
     assert not np.array_equal(np.asarray(a.xpos), np.asarray(b.xpos))
     c = jit(step)(model, a, ctrl)[0]
     np.testing.assert_array_equal(np.asarray(b.xpos), np.asarray(c.xpos))
+
+
+def test_entry_points_inline_inside_a_jit_with_constant_arguments(drifting_stand):
+    """A rollout whose arguments are all constants of the caller's jit (nothing traced)
+    is inlined there, and one under vmap over something else runs too."""
+    import jax.numpy as jnp
+
+    model, s, ctrl = drifting_stand(SolverOptions())
+    inside = jax.jit(lambda: rollout(model, s, ctrl, 2)[0].xpos)()
+    outside = rollout(model, s, ctrl, 2)[0].xpos
+    np.testing.assert_allclose(np.asarray(inside), np.asarray(outside), atol=1e-6)
+    scaled = jax.vmap(lambda x: rollout(model, s, ctrl, 2)[0].xpos[0, 2] * x)(jnp.ones(2))
+    np.testing.assert_allclose(np.asarray(scaled), float(outside[0, 2]), atol=1e-6)

@@ -93,6 +93,12 @@ def tracing(tree) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
+def _staging() -> bool:
+    """Whether a `jax.jit` (or another staging transformation) is being traced, even when
+    the call at hand has only constant arguments: a new array is then a tracer."""
+    return isinstance(jax.lax.full((), 0, np.int8), jax.core.Tracer)
+
+
 def compile_once(static_argnames: tuple[str, ...] = (), options: bool = True):
     """Decorator for a public entry point: a call from plain Python runs one compiled
     program per static configuration (`jax.jit` with `static_argnames`, and the
@@ -100,7 +106,8 @@ def compile_once(static_argnames: tuple[str, ...] = (), options: bool = True):
     (and on disk with `enable_cache`), so a second call with new array values but the
     same shapes, dtypes and static arguments does not compile again. A call inside a
     trace (its array arguments are tracers: the caller's own `jit`, `vmap`, `grad` or
-    `scan`) runs the plain function, inlined in the caller's program as before.
+    `scan`; or any call while a `jit` is being traced, even with constant arguments) runs
+    the plain function, inlined in the caller's program as before.
 
     Static arguments must be hashable; lists and tuples of them are made tuples. A call
     whose static arguments cannot be hashed (e.g. an array where a static value belongs)
@@ -121,7 +128,7 @@ def compile_once(static_argnames: tuple[str, ...] = (), options: bool = True):
             bound.apply_defaults()
             a = bound.arguments
             dynamic = [v for k, v in a.items() if k not in static_argnames]
-            if tracing(dynamic):
+            if tracing(dynamic) or _staging():
                 return fun(*args, **kwargs)
             for k in static_argnames:
                 if isinstance(a.get(k), list):
@@ -133,7 +140,12 @@ def compile_once(static_argnames: tuple[str, ...] = (), options: bool = True):
             if not compiled:
                 jit_ = jit if options else jax.jit
                 compiled.append(jit_(fun, static_argnames=static_argnames))
-            return compiled[0](**a)
+            try:
+                return compiled[0](**a)
+            except ValueError as e:  # inside a transformation that is not top level
+                if "compiler_options" not in str(e):
+                    raise
+                return fun(*args, **kwargs)
 
         wrapper.cache_size = lambda: compiled[0]._cache_size() if compiled else 0
         return wrapper
