@@ -539,6 +539,7 @@ def test_pass_one_query_batched_equals_per_world(world):
     assert sig not in str(jax.make_jaxpr(plain)(mb, st, ctrl))
 
 
+@pytest.mark.slow  # a regression guard (never reproduced): two controlled-batch compiles
 def test_record_zero_under_vmap(world, candidates):
     """`initial_policy_state(..., record=0)` vmapped (`initial_policy_states`) and a batched
     controlled rollout from it: empty traces (B, 0), the step count kept, and the same

@@ -59,34 +59,40 @@ def test_nan_is_still_reported_with_fast_min_max(drifting_stand):
                                atol=1e-5, rtol=0)
 
 
-def test_public_entry_points_compile_once(drifting_stand):
+def test_public_entry_points_compile_once():
     """Called from plain Python, `rollout_batch`, `rollout` and `step` trace (and compile)
     once per static configuration: a second call with new array values reuses the
-    program and gives what the caller's own `jax.jit` of the same call gives."""
-    import equinox as eqx
+    program and gives what the caller's own `jax.jit` of the same call gives (a ball
+    bouncing on the ground: a small world, so the test compiles little)."""
     import jax.numpy as jnp
 
+    from physcap_jax.io.scene import FreeObject
+    from physcap_jax.sim.setup import standing_world
     from physcap_jax.sim.step import rollout_batch, step
 
-    model, s, ctrl = drifting_stand(SolverOptions())
+    w = standing_world(None, objects=(FreeObject("sphere", (0.1,), mass=1.0,
+                                                 pos=(0, 0, 0.3), vel=(1.0, 0, 0)),))
+    model, s, ctrl = w.model, w.state, w.ctrl
     traces = []
 
-    def policy(gain, ps, obs, t):  # counts its traces: a retrace appends again
+    def policy(g, ps, obs, t):  # counts its traces: a retrace appends again
         traces.append(1)
-        return eqx.tree_at(lambda c: c.target, ctrl, ctrl.target * gain), ps
+        return ctrl, ps + g  # the policy state integrates the parameter
 
     states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 2), s)
-    kw = dict(policy=policy, devices=None)
-    for gain in (jnp.array([1.0, 0.5]), jnp.array([0.9, 0.0])):
-        out = rollout_batch(model, states, None, 3, params=gain, **kw)
+    kw = dict(policy=policy, devices=None, policy_state=jnp.zeros(2))
+    for g in (jnp.array([1.0, 0.5]), jnp.array([0.25, 0.0])):
+        out = rollout_batch(model, states, None, 3, params=g, **kw)
     assert len(traces) == 1
-    ref = jax.jit(lambda g: rollout_batch(model, states, None, 3, params=g, **kw))(gain)
+    np.testing.assert_allclose(np.asarray(out[2]), [0.75, 0.0])
+    ref = jax.jit(lambda g: rollout_batch(model, states, None, 3, params=g, **kw))(g)
     np.testing.assert_allclose(np.asarray(out[0].xpos), np.asarray(ref[0].xpos), atol=1e-6)
 
     traces.clear()
-    for gain in (1.0, 0.7):
-        rollout(model, s, None, 2, policy=policy, params=jnp.float32(gain))
-    assert len(traces) == 1
+    for g in (1.0, 0.7):
+        last = rollout(model, s, None, 2, policy=policy, params=jnp.float32(g),
+                       policy_state=jnp.float32(0))
+    assert len(traces) == 1 and abs(float(last[2]) - 1.4) < 1e-6
     n0 = step.cache_size()
     a = step(model, s, ctrl)[0]
     b = step(model, a, ctrl)[0]  # same shapes: no new program, a different state
