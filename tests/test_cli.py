@@ -126,10 +126,12 @@ def test_missing_scene_and_bad_fps(tmp_path, capsys):
 
 
 def test_nonfinite_simulation_exit_1_and_no_output(tmp_path, capsys):
-    # absurd velocities overflow float32 in the first step
+    # numbers within the scene's bounds (1e9) whose gyroscopic torque, omega x I omega
+    # ~ 1e9 * 1e9 * 1e9^2, overflows float32 in the first step
     scene = _write(tmp_path, "body: none\nduration: 0.1\nobjects:\n"
-                             "  - {shape: box, pos: [0, 0, 0.05], vel: [1.0e+30, 0, -1.0e+30],"
-                             " angvel: [1.0e+30, 1.0e+30, 0]}\n")
+                             "  - {shape: box, size: [1.0e+9, 1.0e+8, 1.0e+7], mass: 1.0e+9,"
+                             " pos: [0, 0, 1.0e+8], vel: [1.0e+9, 0, -1.0e+9],"
+                             " angvel: [1.0e+9, 1.0e+9, 1.0e+9]}\n")
     out = tmp_path / "never"
     assert main(["simulate", str(scene), "--out", str(out), "--no-progress"]) == 1
     err = capsys.readouterr().err.strip()
