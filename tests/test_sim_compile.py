@@ -19,15 +19,13 @@ def test_tuned_compile_gives_the_same_rollout(drifting_stand):
     poses still agree to 1e-4 (measured 2e-6 m, 7e-6; the velocities of light parts differ
     by up to 1e-2, rounding amplified by the unconverged warm-started solves)."""
     model, s, ctrl = drifting_stand(SolverOptions())
-    for n in (1, 20):
-        run = lambda s, n=n: rollout(model, s, ctrl, n)[0]
-        a, b = jax.jit(run)(s), jit(run)(s)
-        pairs = zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
-        if n > 1:
-            pairs = [(a.xpos, b.xpos), (a.xquat, b.xquat)]
-        for x, y in pairs:
-            np.testing.assert_allclose(np.asarray(y), np.asarray(x), atol=1e-4 if n > 1
-                                       else 1e-5, rtol=0)
+    run = lambda s: rollout(model, s, ctrl, 20)[1][0]  # the states after every step
+    a, b = jax.jit(run)(s), jit(run)(s)
+    first = jax.tree_util.tree_map(lambda x: x[0], (a, b))
+    for x, y in zip(*map(jax.tree_util.tree_leaves, first)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), atol=1e-5, rtol=0)
+    for x, y in ((a.xpos[-1], b.xpos[-1]), (a.xquat[-1], b.xquat[-1])):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), atol=1e-4, rtol=0)
 
 
 def test_explicit_options_win():
@@ -59,6 +57,16 @@ def test_nan_is_still_reported_with_fast_min_max(drifting_stand):
                                atol=1e-5, rtol=0)
 
 
+def _ball():
+    """(model, state, ctrl) of a ball bouncing on the ground: a world that compiles fast."""
+    from physcap_jax.io.scene import FreeObject
+    from physcap_jax.sim.setup import standing_world
+
+    w = standing_world(None, objects=(FreeObject("sphere", (0.1,), mass=1.0,
+                                                 pos=(0, 0, 0.3), vel=(1.0, 0, 0)),))
+    return w.model, w.state, w.ctrl
+
+
 def test_public_entry_points_compile_once():
     """Called from plain Python, `rollout_batch`, `rollout` and `step` trace (and compile)
     once per static configuration: a second call with new array values reuses the
@@ -66,13 +74,9 @@ def test_public_entry_points_compile_once():
     bouncing on the ground: a small world, so the test compiles little)."""
     import jax.numpy as jnp
 
-    from physcap_jax.io.scene import FreeObject
-    from physcap_jax.sim.setup import standing_world
     from physcap_jax.sim.step import rollout_batch, step
 
-    w = standing_world(None, objects=(FreeObject("sphere", (0.1,), mass=1.0,
-                                                 pos=(0, 0, 0.3), vel=(1.0, 0, 0)),))
-    model, s, ctrl = w.model, w.state, w.ctrl
+    model, s, ctrl = _ball()
     traces = []
 
     def policy(g, ps, obs, t):  # counts its traces: a retrace appends again
@@ -102,12 +106,12 @@ def test_public_entry_points_compile_once():
     np.testing.assert_array_equal(np.asarray(b.xpos), np.asarray(c.xpos))
 
 
-def test_entry_points_inline_inside_a_jit_with_constant_arguments(drifting_stand):
+def test_entry_points_inline_inside_a_jit_with_constant_arguments():
     """A rollout whose arguments are all constants of the caller's jit (nothing traced)
     is inlined there, and one under vmap over something else runs too."""
     import jax.numpy as jnp
 
-    model, s, ctrl = drifting_stand(SolverOptions())
+    model, s, ctrl = _ball()
     inside = jax.jit(lambda: rollout(model, s, ctrl, 2)[0].xpos)()
     outside = rollout(model, s, ctrl, 2)[0].xpos
     np.testing.assert_allclose(np.asarray(inside), np.asarray(outside), atol=1e-6)

@@ -147,8 +147,9 @@ def _solve_inputs(batch=None, **options):
             jnp.asarray(beta, dtype))
 
 
-@pytest.mark.parametrize("batch,options", [(None, {}), (3, {}),
-                                           (None, {"split_impulse": True})])
+@pytest.mark.parametrize("batch,options", [
+    pytest.param(None, {}, marks=pytest.mark.slow),  # one world: the batch case covers it
+    (3, {}), (None, {"split_impulse": True})])
 def test_compact_sweeps_equal_the_unrolled_sweeps(batch, options):
     """The loops that derivatives go through (`_sweeps_compact`: a scan over all columns
     per sweep) compute the sweeps of the forward program (`_sweeps`, unrolled columns)
