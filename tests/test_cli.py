@@ -202,7 +202,8 @@ def test_bench_sim_solver_variants(capsys):
 
 
 def test_bench_sim_compiler_variants(capsys):
-    rc = main(["bench", "sim", "--batches", "1", "--steps", "2", "--no-peers", "--json",
+    # --steps 5 as in test_bench_sim_json: the tuned programs come from the cache
+    rc = main(["bench", "sim", "--batches", "1", "--steps", "5", "--no-peers", "--json",
                "--compiler", "default", "--compiler", "tuned"])
     assert rc == 0
     rows = json.loads(capsys.readouterr().out)

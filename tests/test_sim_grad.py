@@ -148,8 +148,9 @@ def _solve_inputs(batch=None, **options):
 
 
 @pytest.mark.parametrize("batch,options", [
-    pytest.param(None, {}, marks=pytest.mark.slow),  # one world: the batch case covers it
-    (3, {}), (None, {"split_impulse": True})])
+    (3, {"split_impulse": True}),  # batch-last with the pseudo rows: the widest case
+    pytest.param(None, {}, marks=pytest.mark.slow), pytest.param(3, {}, marks=pytest.mark.slow),
+    pytest.param(None, {"split_impulse": True}, marks=pytest.mark.slow)])
 def test_compact_sweeps_equal_the_unrolled_sweeps(batch, options):
     """The loops that derivatives go through (`_sweeps_compact`: a scan over all columns
     per sweep) compute the sweeps of the forward program (`_sweeps`, unrolled columns)

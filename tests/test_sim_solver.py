@@ -83,13 +83,20 @@ def test_momentum_per_world_without_recompiling():
 
 
 @pytest.mark.parametrize("unroll", [2, pytest.param(4, marks=pytest.mark.slow)])
-def test_unrolled_sweep_loop_is_the_same_solver(drifting_stand, unroll):
+def test_unrolled_sweep_loop_is_the_same_solver(unroll):
     """sweep_unroll only changes how the sweep loop is compiled (7 sweeps leave a
-    remainder for either unroll), not the result."""
+    remainder for either unroll), not the result: a box sliding and spinning on the
+    ground (contact and friction rows; a small world that compiles fast)."""
+    from physcap_jax.io.scene import FreeObject
+    from physcap_jax.sim.setup import standing_world
+
+    box = FreeObject("box", (0.4, 0.3, 0.2), mass=5.0, pos=(0, 0, 0.099), vel=(1.0, 0.3, 0),
+                     angvel=(0, 0, 2.0), friction=0.5)
     out = []
     for u in (1, unroll):
         opt = SolverOptions(nsweeps=7, sweep_unroll=u, warmstart=False)
-        model, s, ctrl = drifting_stand(opt)
-        s1, _ = step(model, s, ctrl)
+        w = standing_world(None, objects=(box,), options=opt)
+        s1, _ = step(w.model, w.state, w.ctrl)
         out.append(np.concatenate([np.asarray(s1.vel), np.asarray(s1.angvel)], 1))
     np.testing.assert_allclose(out[1], out[0], atol=1e-5)
+    assert np.abs(out[0][0] - [1.0, 0.3, 0, 0, 0, 2.0]).max() > 0.05  # friction acted
