@@ -310,6 +310,14 @@ def simulate_scene(scene: Scene, out_dir, fps: float | None = None, progress: bo
     arrays.update(_static_arrays(scene))
     motion_path, preview_path = _write_outputs(out_dir, scene, world.info, arrays, fps,
                                                preview, preview_size, progress, camera)
+    return _run_summary(out_dir, motion_path, preview_path, scene, arrays, fps, sim_s,
+                        compile_s, steps, bad)
+
+
+def _run_summary(out_dir, motion_path, preview_path, scene: Scene, arrays: dict, fps: float,
+                 sim_s: float, compile_s: float, steps: dict, bad) -> dict:
+    """The summary dict of `simulate_scene`; `steps` holds the per-step "penetration",
+    "impact" and "residual" (or only their maxima)."""
     n_steps = scene.n_steps
     return {
         "out_dir": str(out_dir), "motion": str(motion_path),
@@ -360,19 +368,8 @@ def _simulate_streamed(scene: Scene, world, pol, out_dir: Path, fps: float, prog
         motion_path, preview_path = _write_outputs(out_dir, scene, world.info, arrays, fps,
                                                    preview, preview_size, progress, camera,
                                                    write=_write_npz)
-        n_steps = scene.n_steps
-        return {
-            "out_dir": str(out_dir), "motion": str(motion_path),
-            "preview": None if preview_path is None else str(preview_path),
-            "body_model": scene.body, "frames": len(arrays["time"]), "fps": fps,
-            "steps": n_steps, "duration_s": n_steps * scene.dt, "sim_s": sim_s,
-            "compile_s": compile_s, "steps_per_s": n_steps / max(sim_s, 1e-9),
-            "max_penetration_m": float(peaks["penetration"][0]),
-            "max_impact_speed": float(peaks["impact"][0]),
-            "max_residual": float(peaks["residual"][0]),
-            "final_com": [float(v) for v in arrays["com"][-1]],
-            "incomplete": bad, "streamed": True,
-        }
+        return {**_run_summary(out_dir, motion_path, preview_path, scene, arrays, fps,
+                               sim_s, compile_s, peaks, bad), "streamed": True}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
