@@ -134,25 +134,9 @@ def _body_for(d: dict):
 
 
 def lowest_geom_z(body, body_pos: np.ndarray, body_quat: np.ndarray) -> np.ndarray:
-    """(T, B) lowest z of each part's collision geometry (inf for parts without geoms)."""
-    T, B = body_pos.shape[:2]
-    R = quat_to_mat_np(body_quat)  # (T, B, 3, 3)
-    out = np.full((T, B), np.inf)
-    for i, part in enumerate(body.parts):
-        for g in part.geoms:
-            c = body_pos[:, i] + R[:, i] @ np.asarray(g.pos, float)
-            Rg = R[:, i] @ quat_to_mat_np(np.asarray(g.quat, float)[None])[0]
-            size = np.asarray(g.size, float)
-            if g.type == SPHERE:
-                z = c[:, 2] - size[0]
-            elif g.type == CAPSULE:
-                z = c[:, 2] - size[1] * np.abs(Rg[:, 2, 2]) - size[0]
-            elif g.type == BOX:
-                z = c[:, 2] - np.abs(Rg[:, 2, :]) @ size
-            else:
-                continue
-            out[:, i] = np.minimum(out[:, i], z)
-    return out
+    """(T, B) lowest z of each part's collision geometry (inf for parts without geoms):
+    its clearance above the plane z = 0 (`geom_clearance`)."""
+    return geom_clearance(body, body_pos, body_quat, (_GROUND_Z0, np.zeros((0, 9))))
 
 
 def foot_skate(d: dict, body=None) -> dict[str, Any] | None:
@@ -182,6 +166,9 @@ def foot_skate(d: dict, body=None) -> dict[str, Any] | None:
 
 _Z0 = (np.array([[0.0, 0.0, 1.0, 0.0]]), np.zeros((0, 9)))  # the plane z = 0, no boxes
 _TERNARY_ITERS = 60  # (2/3)^60 ~ 3e-11 of a capsule's segment
+
+
+_GROUND_Z0 = np.array([[0.0, 0.0, 1.0, 0.0]])  # the plane z = 0 (normal, offset)
 
 
 def motion_environment(d: dict) -> tuple[np.ndarray, np.ndarray] | None:
