@@ -96,3 +96,30 @@ def test_physics_motion_model(scene):
     # joint-angle drift from the initial pose after 3 frames: motors hold, passive sags
     drift = {pa: np.abs(out[pa][-1, :, 6:] - qs[0][6:]).mean() for pa in out}
     assert drift[1.0] < drift[0.0]
+
+
+def test_tracker_compiles_once_per_configuration(scene):
+    """A second tracker of the same configuration with other observations, noise and
+    training data reuses the compiled programs (one trace each), and its run equals that
+    of a tracker compiled afresh (the new data is used, not the first tracker's)."""
+    from physcap_jax.inference import tracker as trk
+
+    body, qs, masks, cams, _, prior = scene
+    s = TrackSettings(method="pf", prior="mocap", particles=6, chunk=4)
+    trk._COMPILED.clear()
+    a = build_tracker(s, masks, cams, 30.0, qs[0], body, prior, devices=None)
+    a.run()
+    masks2 = masks[:, :, ::-1].copy()  # other silhouettes of the same shapes
+    clip, qd = prior.clips[0]
+    prior2 = PriorData(((clip[::-1].copy(), -qd[::-1]),), prior.fps, 2.0 * prior.sigma,
+                       prior.qdot_std, ("r",))
+    b = build_tracker(s, masks2, cams, 30.0, qs[0], body, prior2, devices=None)
+    assert b.compiled[0] is a.compiled[0] and b.compiled[1] is a.compiled[1]
+    rb = b.run()
+    assert a.compiled[0]._cache_size() == 1 and a.compiled[1]._cache_size() == 1
+    trk._COMPILED.clear()
+    c = build_tracker(s, masks2, cams, 30.0, qs[0], body, prior2, devices=None)
+    assert c.compiled[0] is not a.compiled[0]
+    rc = c.run()
+    np.testing.assert_allclose(rb.records["q"], rc.records["q"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(rb.loglik, rc.loglik, rtol=1e-4, atol=1e-4)

@@ -23,7 +23,10 @@ rasterizer down, docs/design.md), which also gives the time split of the benchma
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import hashlib
+import pickle
 import time
 from dataclasses import dataclass, field
 
@@ -204,6 +207,7 @@ class Tracker:
     loglik: object  # jitted (particles, t) -> (P,)
     record: object
     timings: dict = field(default_factory=dict)
+    compiled: tuple = ()  # the (propagate, loglik) programs, shared by equal configurations
 
     def update(self, key, particles, logw, t):
         """One frame: motion model (with resampling), then the likelihood."""
@@ -253,8 +257,9 @@ def _devices(P: int, devices):
 
 
 def _shard(fn, devs, keyed: bool):
-    """`fn(key?, parts, t)` split over devices along the particle axis (shard_map); the
-    key is folded with the shard index so that shards draw different numbers."""
+    """`fn(key, parts, t, data)` or `fn(parts, t, obs)` split over devices along the
+    particle axis (shard_map; the last argument replicated); the key is folded with the
+    shard index so that shards draw different numbers."""
     if not devs:
         return fn
     from jax.sharding import Mesh
@@ -262,19 +267,19 @@ def _shard(fn, devs, keyed: bool):
 
     mesh = Mesh(np.asarray(devs), ("p",))
     if keyed:
-        def local(key, parts, t):
-            return fn(jax.random.fold_in(key, jax.lax.axis_index("p")), parts, t)
+        def local(key, parts, t, data):
+            return fn(jax.random.fold_in(key, jax.lax.axis_index("p")), parts, t, data)
 
-        specs = (Ps(), Ps("p"), Ps())
+        specs = (Ps(), Ps("p"), Ps(), Ps())
     else:
         local = fn
-        specs = (Ps("p"), Ps())
+        specs = (Ps("p"), Ps(), Ps())
     return jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=Ps("p"),
                          check_vma=False)
 
 
-def _loglik_fn(rast, obs: Observations, s: TrackSettings, fps: float, kinematic: bool):
-    def ll(parts, t):
+def _loglik_fn(rast, s: TrackSettings, fps: float, kinematic: bool):
+    def ll(parts, t, obs: Observations):
         if kinematic:
             q_next = parts.q + pose_delta(parts.q, parts.qprev)
         else:
@@ -304,11 +309,12 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
             understood), hence off by default.
 
     Returns:
-        The :class:`Tracker` (functions compile on first use).
+        The :class:`Tracker` (functions compile on first use, once per static
+        configuration in a process: a later tracker with other masks, cameras, noise or
+        training data of the same shapes, body, settings and frame rate reuses them).
     """
     from physcap_jax.control.tracking import default_tracking_params, tracking_layout
     from physcap_jax.mocap.exemplars import build_database
-    from physcap_jax.sim.compile import jit as sim_jit
     from physcap_jax.sim.model import SolverOptions, build_model
     from physcap_jax.vision.camera import stack_cameras
     from physcap_jax.vision.raster import Rasterizer
@@ -338,6 +344,12 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
     q0j = jnp.asarray(q0, jnp.float32)
     P = s.particles
     devs = _devices(P, devices)
+    # The compiled per-frame functions depend only on the static configuration (settings
+    # but the seed, the scaled body, the frame rate, the devices, whether there is a
+    # database): everything else (observations, noise, database) is an argument, so a
+    # second tracker of the same configuration reuses the programs (`_COMPILED`).
+    key = (dataclasses.replace(s, seed=0), _body_key(body), float(fps),
+           tuple(str(d) for d in devs), db is None)
     if s.method == "physics":
         pm = PhysicsModel(model, tracking_layout(body), check, db,
                           default_tracking_params(root_magic=s.root_magic), sigma, steps,
@@ -345,49 +357,96 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
                           velocity_noise=s.velocity_noise, p_active=s.p_active,
                           p_active_impact=s.p_active_impact, impact_speed=s.impact_speed,
                           k=s.k, delta=s.knn_delta)
-
-        move = _shard(functools.partial(physics_propagate, pm), devs, keyed=True)
-
-        def prop(key, parts, logw, t):
-            k_res, k_prop = jax.random.split(key)
-            anc = resample(k_res, logw, s.resampling)
-            return move(k_prop, take(parts, anc), t), anc
-
         init = functools.partial(initial_physics_particles, pm, q0=q0j, n=P,
                                  qdot_std=jnp.asarray(qdot_std, jnp.float32),
                                  spread=s.init_spread)
-        loglik = jax.jit(_shard(_loglik_fn(rast, obs, s, fps, kinematic=False), devs,
-                                keyed=False))
-        return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, pm,
-                       lambda key: init(key), sim_jit(prop), loglik, physics_record)
+        record = physics_record
+        if key not in _COMPILED:
+            _COMPILED[key] = _physics_functions(pm, rast, s, fps, devs)
+    else:
+        km = KinematicModel(s.prior, sigma, check, float(fps), db, s.k, s.knn_delta)
+        pm = km
+        init = _kin_init(km, q0j, P, s.init_spread, fps)
 
-    km = KinematicModel(s.prior, sigma, check, float(fps), db, s.k, s.knn_delta)
-    ll_fn = _shard(_loglik_fn(rast, obs, s, fps, kinematic=True), devs, keyed=False)
+        def record(p):
+            return kinematic_record(p, float(fps))
+
+        if key not in _COMPILED:
+            _COMPILED[key] = _kinematic_functions(km, rast, s, fps, devs)
+    prop_c, ll_c = _COMPILED[key]
+    data = (pm.db, pm.sigma)
+
+    def propagate(key, parts, logw, t):
+        return prop_c(key, parts, logw, t, data, obs)
+
+    def loglik(parts, t):
+        return ll_c(parts, t, obs)
+
+    return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, pm, init, propagate,
+                   loglik, record, compiled=(prop_c, ll_c))
+
+
+_COMPILED: dict = {}  # static configuration -> (propagate, loglik) compiled functions
+
+
+def _body_key(body) -> str:
+    """A digest of the body model (its parts, geometry, markers and scale)."""
+    return hashlib.sha1(pickle.dumps(body)).hexdigest()
+
+
+def _with_data(model, data):
+    """The motion model with its database and noise from the traced `data`."""
+    db, sigma = data
+    return dataclasses.replace(model, db=db, sigma=sigma)
+
+
+def _physics_functions(pm: PhysicsModel, rast, s: TrackSettings, fps: float, devs):
+    """(propagate, loglik) of the physics tracker; `pm`'s database and noise are replaced
+    by the arguments at each call."""
+    from physcap_jax.sim.compile import jit as sim_jit
+
+    def move(key, parts, t, data):
+        return physics_propagate(_with_data(pm, data), key, parts, t)
+
+    move = _shard(move, devs, keyed=True)
+
+    def prop(key, parts, logw, t, data, obs):
+        del obs
+        k_res, k_prop = jax.random.split(key)
+        anc = resample(k_res, logw, s.resampling)
+        return move(k_prop, take(parts, anc), t, data), anc
+
+    ll = _shard(_loglik_fn(rast, s, fps, kinematic=False), devs, keyed=False)
+    return sim_jit(prop), jax.jit(ll)
+
+
+def _kinematic_functions(km: KinematicModel, rast, s: TrackSettings, fps: float, devs):
+    """(propagate, loglik) of the PF / APF baselines (see `_physics_functions`)."""
+    ll_fn = _shard(_loglik_fn(rast, s, fps, kinematic=True), devs, keyed=False)
     if s.method == "pf":
-        move = _shard(functools.partial(kinematic_propagate, km), devs, keyed=True)
+        def move(key, parts, t, data):
+            return kinematic_propagate(_with_data(km, data), key, parts, t)
 
-        def prop(key, parts, logw, t):
+        move = _shard(move, devs, keyed=True)
+
+        def prop(key, parts, logw, t, data, obs):
+            del obs
             k_res, k_prop = jax.random.split(key)
             anc = resample(k_res, logw, s.resampling)
-            return move(k_prop, take(parts, anc), t), anc
+            return move(k_prop, take(parts, anc), t, data), anc
 
-        tr = Tracker(s, body, np.asarray(q0), float(fps), steps, obs, km,
-                     _kin_init(km, q0j, P, s.init_spread, fps), jax.jit(prop), jax.jit(ll_fn),
-                     lambda p: kinematic_record(p, float(fps)))
-        return tr
+        return jax.jit(prop), jax.jit(ll_fn)
 
     # APF: the layers need the likelihood inside the frame update: one compiled function
     # for the annealing (prior, layers), then the last layer's likelihood
-    def prop_apf(key, parts, logw, t):
-        p, _, anc = apf_frame(km, key, parts, logw, t, ll_fn, layers=s.layers,
+    def prop_apf(key, parts, logw, t, data, obs):
+        p, _, anc = apf_frame(_with_data(km, data), key, parts, logw, t,
+                              lambda pp, tt: ll_fn(pp, tt, obs), layers=s.layers,
                               shrink=s.shrink, survival=s.survival,
                               resampling=s.resampling)
         return p, anc
 
-    return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, km,
-                   _kin_init(km, q0j, P, s.init_spread, fps), jax.jit(prop_apf),
-                   jax.jit(ll_fn),
-                   lambda p: kinematic_record(p, float(fps)))
+    return jax.jit(prop_apf), jax.jit(ll_fn)
 
 
 def _kin_init(km: KinematicModel, q0, P: int, spread: float, fps: float):
