@@ -66,6 +66,32 @@ def test_pca_encoding(tmp_path):
     assert load_controller(tmp_path / "c.json") == c
 
 
+def test_subject_body_round_trip(tmp_path):
+    """body_scale and marker_offsets (a captured subject) read back exactly, and the
+    controller's body model has those part lengths and markers."""
+    from physcap_jax.app.controller import controller_body
+    from physcap_jax.body.models import get_body_model
+
+    doc = _doc()
+    rng = np.random.default_rng(1)
+    doc["body_scale"] = (1.0 + 0.1 * rng.random((BODY.nbody, 3))).tolist()
+    doc["marker_offsets"] = (0.05 * rng.standard_normal((15, 3))).tolist()
+    c = parse_controller(doc, "c.json")
+    save_controller(tmp_path / "c.json", c)
+    back = load_controller(tmp_path / "c.json")
+    assert back == c and len(back.body_scale) == BODY.nbody
+    body, plain = controller_body(back), get_body_model("vondrak18", 1.8, 70.0)
+    np.testing.assert_allclose([o for _, o in body.markers], doc["marker_offsets"])
+    # a stretched part: its child's anchor moves away from the parent's joint centre
+    k = next(i for i, p in enumerate(plain.parts) if p.parent > 0)
+    d_plain = np.linalg.norm(np.subtract(plain.parts[k].anchor,
+                                         plain.parts[plain.parts[k].parent].anchor))
+    d_body = np.linalg.norm(np.subtract(body.parts[k].anchor,
+                                        body.parts[body.parts[k].parent].anchor))
+    assert d_body > d_plain * 1.001
+    assert "body_scale" not in controller_to_dict(parse_controller(_doc(), "c.json"))
+
+
 def _set(doc, path, value):
     d = doc
     for k in path[:-1]:
@@ -95,6 +121,9 @@ BAD = [
      "environment.boxes[0].size"),
     (("initial",), KeyError, "initial: missing"),
     (("states", 0, "alpha", 0), 1.5, "states[0].alpha: values are fractions"),
+    (("body_scale",), [[1.0, 1.0, 1.0]] * 3, "body_scale: must be a list of 18 rows"),
+    (("body_scale",), [[1.0, 0.0, 1.0]] * 18, "body_scale[0][1]: must be > 0"),
+    (("marker_offsets",), [[0.0, 0.0]] * 15, "marker_offsets[0]: must have 3"),
 ]
 
 

@@ -30,6 +30,7 @@ __all__ = [
     "DIRECTIONS",
     "PUSH_BODY",
     "WorldSpec",
+    "controller_body",
     "controller_file",
     "controller_from_file",
     "controller_world",
@@ -57,10 +58,25 @@ class WorldSpec:
     attachments: tuple = ()
 
 
+def controller_body(cf: ControllerFile):
+    """The controller's body model: `cf.body` at its height and mass, each part stretched
+    by `cf.body_scale` and the markers at `cf.marker_offsets` when the file has them."""
+    body = get_body_model(cf.body, cf.height, cf.mass)
+    if cf.body_scale:
+        from physcap_jax.body.scaling import scale_segments
+
+        body = scale_segments(body, np.asarray(cf.body_scale, float))
+    if cf.marker_offsets:
+        off = np.asarray(cf.marker_offsets, float)
+        body = replace(body, markers=tuple((int(p), off[i])
+                                           for i, (p, _) in enumerate(body.markers)))
+    return body
+
+
 def controller_world(cf: ControllerFile, options: SolverOptions | None = None):
     """(Model, HostInfo) of the controller's world (ValueError naming the file on a world
     the simulator rejects)."""
-    body = get_body_model(cf.body, cf.height, cf.mass)
+    body = controller_body(cf)
     if options is None:
         options = SolverOptions(root_motor=True, object_contacts=bool(cf.objects))
     elif not options.root_motor:
@@ -87,7 +103,7 @@ def controller_from_file(cf: ControllerFile, info=None, dtype=None) -> tuple[Str
     import jax.numpy as jnp
 
     dtype = dtype or jnp.float32
-    body = info if info is not None else get_body_model(cf.body, cf.height, cf.mass)
+    body = info if info is not None else controller_body(cf)
     layout = body_layout(body)
     if tuple(cf.groups) != tuple(layout.group_names):
         raise ValueError(f"{cf.source}: groups: must be the DOF groups of {cf.body} in "
@@ -109,9 +125,10 @@ def controller_from_file(cf: ControllerFile, info=None, dtype=None) -> tuple[Str
 
 
 def controller_file(structure: Structure, params: ControllerParams, world: WorldSpec,
-                    names=None, initial_state: int = 0,
-                    source: str = "<controller>") -> ControllerFile:
-    """The controller file of a structure, its (unbatched) parameters and its world."""
+                    names=None, initial_state: int = 0, source: str = "<controller>",
+                    body_scale=None, marker_offsets=None) -> ControllerFile:
+    """The controller file of a structure, its (unbatched) parameters and its world
+    (`body_scale` (B, 3), `marker_offsets` (15, 3): the subject's body, optional)."""
     p = {k: np.asarray(getattr(params, k), np.float64) for k in
          ("target", "root_target", "alpha", "softness", "balance", "duration", "q0",
           "qdot0", "pca_basis", "pca_mean")}
@@ -136,7 +153,10 @@ def controller_file(structure: Structure, params: ControllerParams, world: World
         loop=structure.loop,
         pca_basis=tuple(tup(r) for r in p["pca_basis"]) if structure.nfeatures else (),
         pca_mean=tup(p["pca_mean"]) if structure.nfeatures else (),
-        pca_sincos=structure.pca_sincos, pca_root=structure.pca_root, source=source)
+        pca_sincos=structure.pca_sincos, pca_root=structure.pca_root,
+        body_scale=() if body_scale is None else tuple(tup(r) for r in body_scale),
+        marker_offsets=() if marker_offsets is None else tuple(tup(r) for r in marker_offsets),
+        source=source)
 
 
 def facing_direction(body, q0) -> np.ndarray:

@@ -56,15 +56,15 @@ def _world(cf, n_push: int, period: float, duration: float):
     import equinox as eqx
 
     from physcap_jax.app.controller import (
+        controller_body,
         controller_from_file,
         controller_world,
         facing_direction,
         torso_push,
     )
-    from physcap_jax.body.models import get_body_model
     from physcap_jax.control.policy import initial_policy_state, initial_world_state
 
-    body = get_body_model(cf.body, cf.height, cf.mass)
+    body = controller_body(cf)
     facing = facing_direction(body, np.asarray(cf.q0))
     pushes = tuple(torso_push(body, "front", 1.0, period * (k + 1), duration, facing)
                    for k in range(n_push))
@@ -209,10 +209,9 @@ def push_test(cf, seconds: float = 40.0, period: float = 4.0, duration: float = 
     if candidates < 1:
         raise ValueError(f"--candidates: must be >= 1, got {candidates}")
     t0 = time.perf_counter()
-    from physcap_jax.app.controller import facing_direction
-    from physcap_jax.body.models import get_body_model
+    from physcap_jax.app.controller import controller_body, facing_direction
 
-    body = get_body_model(cf.body, cf.height, cf.mass)
+    body = controller_body(cf)
     unit = push_directions(facing_direction(body, np.asarray(cf.q0)))
     lo = {d: 0.0 for d in directions}  # survived (0 N: assumed, checked by the baseline)
     hi = {d: float(max_force) for d in directions}  # not known to be survived

@@ -67,15 +67,14 @@ def replay_scene(controller, env=None, pushes=(), seconds: float = DEFAULT_SECON
     Raises:
         ValueError: a bad controller, environment file or push ("<file>: <field>: ...").
     """
-    from physcap_jax.app.controller import facing_direction, torso_push
-    from physcap_jax.body.models import get_body_model
+    from physcap_jax.app.controller import controller_body, facing_direction, torso_push
 
     cf = load_controller(controller) if isinstance(controller, (str, Path)) else controller
     if env is not None:
         cf = apply_env_file(cf, load_env_file(env, cf.body, cf.height, cf.mass, cf.dt))
     if not (np.isfinite(seconds) and seconds > 0):
         raise ValueError(f"--seconds: must be > 0, got {seconds}")
-    body = get_body_model(cf.body, cf.height, cf.mass)
+    body = controller_body(cf)
     facing = facing_direction(body, np.asarray(cf.q0))
     extra = tuple(torso_push(body, d, f, t, dur, facing) for t, f, d, dur in pushes)
     cf = dataclasses.replace(cf, pushes=tuple(cf.pushes) + extra)

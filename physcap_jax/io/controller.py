@@ -9,6 +9,7 @@ PCA basis when the targets are PCA coefficients (thesis 5.4.1, eqs. 5.4-5.12)::
 
     {"format": "physcap-controller/1",
      "body": "vondrak18", "height": 1.75, "mass": 75.0, "dt": 0.008333333333333333,
+     "body_scale": [[sx, sy, sz] x B], "marker_offsets": [[x, y, z] x 15],  (optional)
      "environment": {...}, "objects": [...], "pushes": [...], "attachments": [...],
      "gamma": 120.0,
      "groups": ["root", "spine", ...],
@@ -18,6 +19,11 @@ PCA basis when the targets are PCA coefficients (thesis 5.4.1, eqs. 5.4-5.12)::
                  "alpha": [... G], "softness": [... G], "balance": [b1, b2, b3],
                  "stance": "auto", "transition": "time", "duration": 0.3}, ...],
      "loop": null}
+
+``body_scale`` (optional) stretches each part of the height-scaled body model by its
+three factors (`body.scaling.scale_segments`, the ``body_scale`` of a retargeted motion)
+and ``marker_offsets`` (optional) puts the 15 evaluation markers at calibrated offsets in
+their parts' frames: the subject a controller was captured for (`physcap capture`).
 
 ``encoding`` is ``"angles"`` (a target is the nang joint angles) or a mapping
 ``{"pca": {"basis": [[... npc] x nf], "mean": [... nf], "sincos": true, "root": 0}}``
@@ -71,8 +77,9 @@ __all__ = [
 
 CONTROLLER_FORMAT = "physcap-controller/1"
 WORLD_KEYS = ("environment", "objects", "pushes", "attachments")
-_TOP_KEYS = ("format", "body", "height", "mass", "dt", *WORLD_KEYS, "gamma", "groups",
-             "encoding", "initial", "states", "loop")
+_TOP_KEYS = ("format", "body", "height", "mass", "dt", "body_scale", "marker_offsets",
+             *WORLD_KEYS, "gamma", "groups", "encoding", "initial", "states", "loop")
+N_MARKERS = 15
 _STATE_KEYS = ("name", "target", "root", "alpha", "softness", "balance", "stance",
                "transition", "duration")
 _KINDS = ("time", "left", "right")
@@ -120,6 +127,8 @@ class ControllerFile:
     pca_mean: tuple = ()
     pca_sincos: bool = True
     pca_root: int = 0
+    body_scale: tuple = ()  # (B, 3) per-part stretch of the height-scaled model, or ()
+    marker_offsets: tuple = ()  # (15, 3) calibrated marker offsets in their parts, or ()
     source: str = field(default="<controller>", compare=False)
 
     @property
@@ -184,6 +193,20 @@ def _vec(v: Any, err: _Err, n: int | None = None, lo: float | None = None) -> tu
     if n is not None and len(v) != n:
         raise err(f"must have {n} numbers, got {len(v)}")
     return tuple(_num(x, err.index(i), lo) for i, x in enumerate(v))
+
+
+def _rows(v: Any, err: _Err, n: int, lo: float | None = None, lo_open: bool = False
+          ) -> tuple:
+    """n rows of 3 numbers (each > lo with lo_open)."""
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        got = len(v) if isinstance(v, (list, tuple)) else type(v).__name__
+        raise err(f"must be a list of {n} rows of 3 numbers, got {got}")
+    out = []
+    for i, r in enumerate(v):
+        e = err.index(i)
+        row = _vec(r, e, 3)
+        out.append(tuple(_num(x, e.index(j), lo, lo_open) for j, x in enumerate(row)))
+    return tuple(out)
 
 
 def _int(v: Any, err: _Err, lo: int, hi: int) -> int:
@@ -271,6 +294,10 @@ def parse_controller(d: Any, source: str = "<controller>") -> ControllerFile:
     height = _num(d.get("height", 1.75), err.key("height"), 0.5)
     mass = _num(d.get("mass", 75.0), err.key("mass"), 0.0, lo_open=True)
     dt = _num(d.get("dt", 1.0 / 120.0), err.key("dt"), 0.0, lo_open=True)
+    body_scale = _rows(d["body_scale"], err.key("body_scale"), BODY_MODELS[body].nbody, 0.0,
+                       lo_open=True) if d.get("body_scale") is not None else ()
+    offsets = _rows(d["marker_offsets"], err.key("marker_offsets"), N_MARKERS) \
+        if d.get("marker_offsets") is not None else ()
     env, objects, pushes, attachments = _world(d, source, body, height, mass, dt)
     gamma = _num(d.get("gamma", 120.0), err.key("gamma"), 0.0)
     groups = d["groups"]
@@ -306,7 +333,7 @@ def parse_controller(d: Any, source: str = "<controller>") -> ControllerFile:
                           gamma=gamma, groups=tuple(groups), encoding=enc, q0=q0,
                           qdot0=qdot0, states=specs, initial_state=init_state, loop=loop,
                           pca_basis=basis, pca_mean=mean, pca_sincos=sincos, pca_root=root,
-                          source=source)
+                          body_scale=body_scale, marker_offsets=offsets, source=source)
 
 
 def _read_json(path: str | os.PathLike, what: str) -> Any:
@@ -353,9 +380,14 @@ def controller_to_dict(c: ControllerFile) -> dict:
                "alpha": list(s.alpha), "softness": list(s.softness),
                "balance": list(s.balance), "stance": s.stance, "transition": s.transition,
                "duration": s.duration} for s in c.states]
+    scale = {}
+    if c.body_scale:
+        scale["body_scale"] = [list(r) for r in c.body_scale]
+    if c.marker_offsets:
+        scale["marker_offsets"] = [list(r) for r in c.marker_offsets]
     return _plain({
         "format": CONTROLLER_FORMAT, "body": c.body, "height": c.height, "mass": c.mass,
-        "dt": c.dt, **{k: world[k] for k in WORLD_KEYS}, "gamma": c.gamma,
+        "dt": c.dt, **scale, **{k: world[k] for k in WORLD_KEYS}, "gamma": c.gamma,
         "groups": list(c.groups), "encoding": enc,
         "initial": {"q": list(c.q0), "qdot": list(c.qdot0), "state": c.initial_state},
         "states": states, "loop": c.loop})
