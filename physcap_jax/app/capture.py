@@ -1,0 +1,351 @@
+"""`physcap capture --mocap CLIP --out DIR`: controller capture from a motion-capture clip
+(thesis ch. 5; `inference.capture`).
+
+1. The clip (BVH, or AMC with its ASF) is retargeted onto the body model
+   (`mocap.retarget.retarget_clip`: per-part scale, calibrated markers, the floor height).
+   The controller's world is the clip's: its ground plane at the clip's floor height, the
+   subject's scaled body (`body_scale`, `marker_offsets` in controller.json), so the
+   simulated markers compare with the clip's frame by frame.
+2. Incremental optimisation (Algorithm 5) over stages of `stage_frames` frames,
+   checkpointed after every stage (DIR/capture.ckpt, written atomically; `resume`
+   continues after the last finished stage).
+3. Refinement (Algorithm 6): time transitions near foot-contact events become contact
+   transitions; a loop back to a matching earlier state; each kept when E' < E (1 + 15 %).
+4. Outputs: DIR/controller.json (replayable alone), DIR/motion.npz and preview.mp4 (the
+   controller replayed by `physcap replay`'s code, so `physcap replay
+   DIR/controller.json --seconds S --fps F` writes the same motion), DIR/capture.json
+   (structure found, objective terms per stage, timings, errors) and DIR/objective.png.
+
+Only motion-capture input is built: capture from silhouettes (a capture directory) is
+not available yet, and PCA pose priors are not used (targets are joint angles).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["CHECKPOINT", "capture_mocap", "parse_frames"]
+
+CHECKPOINT = "capture.ckpt"
+_CKPT_FORMAT = "physcap-capture-checkpoint/1"
+SIM_RATE = 120.0
+
+
+def parse_frames(text: str | None, n: int) -> tuple[int, int]:
+    """"A:B" (either side optional) -> (start, stop) within n frames; ValueError naming
+    --frames otherwise."""
+    if text is None:
+        return 0, n
+    parts = str(text).split(":")
+    if len(parts) != 2:
+        raise ValueError(f"--frames {text!r}: expected A:B (e.g. 0:200)")
+    try:
+        a = int(parts[0]) if parts[0].strip() else 0
+        b = int(parts[1]) if parts[1].strip() else n
+    except ValueError:
+        raise ValueError(f"--frames {text!r}: A and B must be integers") from None
+    if not (0 <= a < b <= n):
+        raise ValueError(f"--frames {text!r}: out of range for a clip of {n} frames "
+                         "(need 0 <= A < B <= frames)")
+    if b - a < 2:
+        raise ValueError(f"--frames {text!r}: need at least 2 frames")
+    return a, b
+
+
+def _digest(*arrays) -> str:
+    h = hashlib.sha1()
+    for a in arrays:
+        h.update(np.ascontiguousarray(np.asarray(a, np.float64)).tobytes())
+    return h.hexdigest()
+
+
+def _load_checkpoint(path: Path, key: dict):
+    """The CaptureState of a checkpoint made with the same inputs and settings
+    (ValueError with the reason otherwise)."""
+    try:
+        with open(path, "rb") as f:
+            d = pickle.load(f)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is refused the same way
+        raise ValueError(f"{path}: not a capture checkpoint ({type(e).__name__})") from None
+    if not isinstance(d, dict) or d.get("format") != _CKPT_FORMAT:
+        raise ValueError(f"{path}: not a capture checkpoint of this version")
+    for k, v in key.items():
+        if d.get("key", {}).get(k) != v:
+            raise ValueError(f"{path}: made for another {k} (refusing to resume)")
+    return d["state"]
+
+
+def _save_checkpoint(path: Path, key: dict, state) -> None:
+    from physcap_jax.io.atomic import atomic_write_bytes
+
+    atomic_write_bytes(path, pickle.dumps({"format": _CKPT_FORMAT, "key": key,
+                                           "state": state}))
+
+
+def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
+                  resume: bool = False, progress: bool = True, preview: bool = True,
+                  asf=None) -> dict:
+    """Capture a controller from a mocap clip into `out_dir`; returns the summary dict
+    (also written to DIR/capture.json).
+
+    Raises:
+        ValueError: bad input (one line naming the file or option), before any output.
+    """
+    from physcap_jax.inference.capture import CaptureSettings
+
+    s = settings or CaptureSettings()
+    s.check()
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: --out exists and is not a directory")
+    ckpt = out / CHECKPOINT
+    if resume and not ckpt.exists():
+        raise ValueError(f"{ckpt}: --resume: no checkpoint to resume from")
+    from physcap_jax.mocap.load import load_clip
+
+    clip = load_clip(clip_path, asf=asf)
+    a, b = parse_frames(frames, clip.n_frames)
+    clip = clip.frames(a, b)
+    fps = float(clip.fps)
+    steps = max(1, int(round(SIM_RATE / fps)))
+    ts = s.stage_frames if s.stage_frames is not None else max(1, int(round(0.33 * fps)))
+    import dataclasses
+
+    s = dataclasses.replace(s, stage_frames=int(ts))
+    t_start = time.perf_counter()
+    if progress:
+        print(f"capture: retargeting {Path(clip_path).name} ({b - a} frames at {fps:g} fps)",
+              file=sys.stderr, flush=True)
+    from physcap_jax.mocap.retarget import retarget_clip
+
+    res = retarget_clip(clip)
+    retarget_s = time.perf_counter() - t_start
+    return _capture(res, Path(clip_path), (a, b), fps, steps, s, out, ckpt, resume,
+                    progress, preview, retarget_s)
+
+
+def _world(res, fps: float, steps: int):
+    """The capture world of a retargeted clip: (WorldSpec, marker offsets (15, 3), floor
+    height)."""
+    from physcap_jax.app.controller import WorldSpec
+    from physcap_jax.io.scene import Environment, Ground
+
+    body = res.body
+    ground = float(res.info.get("contact_params", (0.0,))[0])
+    env = Environment(ground=Ground(offset=ground))
+    world = WorldSpec(body=body.name, height=float(body.height),
+                      mass=float(body.total_mass), dt=1.0 / (fps * steps), environment=env)
+    return world, np.array([o for _, o in body.markers], float), ground
+
+
+def _capture(res, clip_path: Path, frames, fps, steps, s, out: Path, ckpt: Path,
+             resume: bool, progress: bool, preview: bool, retarget_s: float) -> dict:
+    from physcap_jax.app.controller import controller_body, controller_file, controller_world
+    from physcap_jax.control.params import default_params, make_structure
+    from physcap_jax.inference.capture import (
+        Problem,
+        host_params,
+        incremental,
+        refine,
+        trim,
+    )
+    from physcap_jax.inference.capture_objective import part_markers_np
+
+    world, offsets, ground = _world(res, fps, steps)
+    T = res.q.shape[0]
+    n_frames = T - 1  # frames simulated after the initial pose
+    nst = -(-n_frames // s.stage_frames)
+    m_max = s.max_states or max(2, nst)
+    structure = make_structure(res.body, ("time",) * m_max, stance="auto")
+    q0, qd0 = np.asarray(res.q[0], float), np.asarray(res.qdot[0], float)
+    params = default_params(structure, q0, alpha=0.1, softness=1e-4, duration=0.25,
+                            qdot0=qd0)
+    hp = host_params(params)
+    hp["root_target"][:] = [0.0, q0[4], q0[5]]
+    cf0 = controller_file(structure, params, world, body_scale=res.body_scale,
+                          marker_offsets=offsets, source=str(out / "controller.json"))
+    sim_body = controller_body(cf0)
+    if not np.allclose([p.com for p in sim_body.parts], [p.com for p in res.body.parts],
+                       atol=1e-9):
+        raise RuntimeError("capture: the controller file does not rebuild the retargeted "
+                           "body")
+    model, info = controller_world(cf0)
+    nchar = structure.layout.nchar
+    ref = part_markers_np(res.body_pos[1:], res.body_quat[1:], nchar)
+    problem = Problem(model, info, ref, steps, fps, s,
+                      target_box=None, target_scale=tuple([0.1] * structure.ntarget))
+    key = {"clip": _digest(res.target), "frames": list(frames),
+           "settings": repr(s)}
+    out.mkdir(parents=True, exist_ok=True)
+    state = _load_checkpoint(ckpt, key) if resume else None
+    if progress and state is not None:
+        print(f"capture: resuming after stage {state.stage} of {nst}", file=sys.stderr,
+              flush=True)
+
+    bar = _StageBar(nst, s.generations) if progress else None
+
+    def on_stage(st):
+        _save_checkpoint(ckpt, key, st)
+        if bar:
+            bar.stage_done(st)
+
+    t0 = time.perf_counter()
+    state = incremental(problem, structure, hp, n_frames, state, on_stage,
+                        bar.generation if bar else None)
+    incr_s = time.perf_counter() - t0
+    best = state.current
+    refine_log = []
+    seconds = n_frames / fps
+    st_chain, p_chain = trim(best.structure, best.params, best.chain)
+    motion = _replay(st_chain, p_chain, world, res, offsets, out, seconds, fps, False)
+    chain_err = _errors(motion, res)
+    if s.refine and best.chain >= 1:
+        t1 = time.perf_counter()
+        feet = _foot_contact(motion, structure.layout)
+        refined, refine_log = refine(problem, best, n_frames, feet)
+        refine_s = time.perf_counter() - t1
+        final = refined
+    else:
+        refine_s = 0.0
+        final = best
+    st_f, p_f = trim(final.structure, final.params, final.chain) \
+        if final.structure.nstates > final.chain else (final.structure, final.params)
+    motion = _replay(st_f, p_f, world, res, offsets, out, seconds, fps, preview)
+    err = _errors(motion, res)
+    summary = {
+        "input": str(clip_path), "frames": list(frames), "fps": fps,
+        "sim_steps_per_frame": steps, "ground_height": ground,
+        "structure": {"states": st_f.nstates, "transitions": list(st_f.kinds),
+                      "loop": st_f.loop},
+        "chain_structure": {"states": st_chain.nstates, "transitions": list(st_chain.kinds)},
+        "objective": final.terms, "stages": state.history, "refinement": refine_log,
+        "errors": err, "chain_errors": chain_err,
+        "retarget_marker_error_mm": 1000.0 * float(res.marker_error.mean()),
+        "settings": {k: (list(v) if isinstance(v, tuple) else v)
+                     for k, v in dataclasses_asdict(s).items()},
+        "timings": {"retarget_s": retarget_s, "incremental_s": incr_s, "refine_s": refine_s,
+                    "simulation_s": problem.sim_s, "cma_s": problem.cma_s,
+                    "evaluations": problem.evaluations,
+                    "total_s": retarget_s + incr_s + refine_s},
+        "outputs": ["controller.json", "motion.npz", "capture.json"]
+        + (["preview.mp4"] if preview else []) + ["objective.png"],
+    }
+    from physcap_jax.io.atomic import atomic_write_text
+
+    atomic_write_text(out / "capture.json", json.dumps(_plain(summary), indent=1) + "\n")
+    _plot(state.history, out / "objective.png")
+    return summary
+
+
+def dataclasses_asdict(s) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(s)
+
+
+def _plain(x):
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def _replay(structure, params: dict, world, res, offsets, out: Path, seconds: float,
+            fps: float, preview: bool):
+    """Writes DIR/controller.json and replays it into DIR (motion.npz); returns the
+    motion arrays."""
+    import jax.numpy as jnp
+
+    from physcap_jax.app.controller import controller_file
+    from physcap_jax.app.replay import replay
+    from physcap_jax.control.params import ControllerParams
+    from physcap_jax.io.controller import load_controller, save_controller
+
+    cp = ControllerParams(**{k: jnp.asarray(v, jnp.float32) for k, v in params.items()})
+    names = [f"state{i}" for i in range(structure.nstates)]
+    cf = controller_file(structure, cp, world, names=names, body_scale=res.body_scale,
+                         marker_offsets=offsets, source=str(out / "controller.json"))
+    save_controller(out / "controller.json", cf)
+    cf = load_controller(out / "controller.json")
+    replay(cf, out, seconds=seconds, fps=fps, preview=preview, progress=False)
+    with np.load(out / "motion.npz", allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _errors(motion: dict, res) -> dict:
+    """Mean 15-marker distances (mm) of the simulated motion to the clip's markers and
+    to the retargeted motion's, frame by frame from the first frame."""
+    j = np.asarray(motion["joints"], float)
+    n = min(len(j), len(res.target))
+    clip = np.linalg.norm(j[:n] - res.target[:n], axis=-1)
+    ret = np.linalg.norm(j[:n] - res.joints[:n], axis=-1)
+    return {"frames_compared": int(n), "mean_joint_error_mm": 1000.0 * float(clip.mean()),
+            "mean_joint_error_vs_retargeted_mm": 1000.0 * float(ret.mean()),
+            "final_frame_error_mm": 1000.0 * float(clip[-1].mean())}
+
+
+def _foot_contact(motion: dict, layout) -> np.ndarray:
+    c = np.asarray(motion["contact"], bool)
+    return np.stack([c[:, list(p)].any(1) for p in layout.foot_parts], 1)
+
+
+def _plot(history: list, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from physcap_jax.io.atomic import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    st = [h["stage"] for h in history]
+    for k in ("like", "stability", "torque"):
+        ax.plot(st, [h["terms"].get(k, np.nan) for h in history], marker="o", label=k)
+    ax.set_xlabel("stage")
+    ax.set_ylabel("objective term")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title("controller capture: objective terms of the chosen controller")
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+class _StageBar:
+    """One progress line per generation: stage, generation, best E so far."""
+
+    def __init__(self, stages: int, generations: int):
+        self.stages, self.generations = stages, generations
+        self.t0 = time.perf_counter()
+
+    def generation(self, stage: int, gen: int, energy: float) -> None:
+        el = time.perf_counter() - self.t0
+        print(f"\rcapture: stage {stage + 1}/{self.stages} generation {gen}/"
+              f"{self.generations} best E {energy:.4g} ({el:.0f} s)", end="",
+              file=sys.stderr, flush=True)
+
+    def stage_done(self, st) -> None:
+        print(f"\rcapture: stage {st.stage}/{self.stages} done: {st.current.chain} "
+              f"state(s), E {st.current.energy:.4g}" + " " * 20, file=sys.stderr,
+              flush=True)
+

@@ -1,0 +1,573 @@
+"""Controller capture from motion capture (thesis 5.5.1): batch optimisation with CMA-ES
+(Algorithm 4), incremental optimisation of a chain over an expanding window (Algorithm
+5) and structure refinement (Algorithm 6).
+
+The controller being estimated is a chain of "time" states. To keep one compiled
+program for the whole incremental phase, the chain is held in a structure of
+`max_states` states whose states past the current chain length M are never reached: the
+M-th state's duration is set beyond the window (`_INF_DURATION`), so it is the end of
+the chain (the thesis' S_M). Adding a state (S_M+) is giving the M-th state a finite
+duration. Refinement changes the transition kinds (a new structure, one more compile).
+
+Parameter vectors (`Codec`): CMA-ES searches, in scaled units, the parameters of the
+last one or two states of the chain (thesis: "each of the local optimizations only
+optimizes the last one or two states"): per state the joint-angle targets (or PCA
+coefficients), the root orientation target, alpha and log10 softness per DOF group, the
+balance vartheta and the duration; and the initial pose and velocity while the first
+state is among them (Algorithm 4 optimises q0 and qdot0; once the first state is fixed
+they are fixed with it). Decoded values are clipped into the simulator's valid ranges;
+E_prior (eq. 5.27) is the linear penalty of the unclipped values outside the thesis'
+uniform priors (eqs. 5.20-5.26).
+
+CMA-ES is the `cma` package (pycma, N. Hansen's reference implementation), one
+instance per (variant, seed); the candidates of all instances of a stage are simulated
+as ONE batch (`inference.capture_objective.run_window`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+from physcap_jax.control.params import ControllerParams, Structure, make_structure
+from physcap_jax.inference.capture_objective import FAILED, Weights, run_window
+
+__all__ = ["CaptureSettings", "CaptureState", "Codec", "Candidate", "batch_op",
+           "evaluate", "incremental", "prior_penalty", "refine", "stack_params"]
+
+_INF_DURATION = 1e4  # s: a duration no window reaches (the end of the chain)
+ALPHA_RANGE = (0.001, 0.2)  # eq. (5.20)
+SOFTNESS_RANGE = (1e-5, 0.05)  # eq. (5.21)
+DURATION_RANGE = (0.05, 1.0)  # eq. (5.22)
+BALANCE_RANGE = ((-1.0, 1.0), (-1.0, 1.0), (0.0, 1.0))  # eqs. (5.23)-(5.25)
+
+
+@dataclass(frozen=True)
+class CaptureSettings:
+    """Settings of a capture (defaults: the thesis' where it gives them).
+
+    Attributes:
+        stage_frames: T_s, frames added per stage (None: 0.33 s worth, the thesis' 40
+            frames of 120 Hz data).
+        seeds: CMA-ES runs per optimised variant (thesis: 3).
+        population: candidates per CMA-ES run (None: pycma's default 4 + 3 ln n).
+        generations: CMA-ES generations per BatchOp.
+        sigma: CMA-ES initial step size in scaled units (`Codec.scale`).
+        tail_s: Delta T of the stability term (s).
+        lambdas: (like, stability, prior, contact, torque) weights of eq. (5.13).
+        max_states: most states the chain may reach (None: one per stage).
+        refine: run Algorithm 6's contact-transition and loop refinements.
+        delta: refinement acceptance, E' < E (1 + delta) (thesis: 15 %).
+        contact_window_s: a time transition within this of a contact event becomes a
+            transition on that contact (thesis: 0.2 s).
+        chunk: frames per compiled simulation call.
+        seed: random seed (CMA-ES seeds derive from it).
+    """
+
+    stage_frames: int | None = None
+    seeds: int = 3
+    population: int | None = None
+    generations: int = 20
+    sigma: float = 0.5
+    tail_s: float = 0.1
+    lambdas: tuple = (1.0, 1.0, 1.0, 1.0, 1e-4)
+    max_states: int | None = None
+    refine: bool = True
+    delta: float = 0.15
+    contact_window_s: float = 0.2
+    chunk: int = 10
+    seed: int = 0
+
+    def check(self) -> None:
+        """Raises ValueError naming the first setting out of range."""
+        if self.stage_frames is not None and self.stage_frames < 1:
+            raise ValueError(f"--stage-frames: must be >= 1, got {self.stage_frames}")
+        if self.seeds < 1:
+            raise ValueError(f"--seeds: must be >= 1, got {self.seeds}")
+        if self.population is not None and self.population < 4:
+            raise ValueError(f"--population: must be >= 4, got {self.population}")
+        if self.generations < 1:
+            raise ValueError(f"--generations: must be >= 1, got {self.generations}")
+        if not (self.sigma > 0 and math.isfinite(self.sigma)):
+            raise ValueError(f"sigma: must be > 0, got {self.sigma}")
+        if not self.tail_s >= 0:
+            raise ValueError(f"tail_s: must be >= 0, got {self.tail_s}")
+        if len(self.lambdas) != 5 or any(not (v >= 0) for v in self.lambdas):
+            raise ValueError("lambdas: five weights >= 0 (like, stability, prior, contact, "
+                             "torque)")
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+@dataclass(frozen=True)
+class Codec:
+    """Flat, scaled parameter vectors <-> the varied entries of `ControllerParams`.
+
+    Attributes:
+        states: the optimised FSM states (indices).
+        initial: q0 and qdot0 are varied too.
+        ntarget, ngroups, ndof: sizes.
+        pca: targets are PCA coefficients (scale: `target_scale` each) else angles.
+        target_scale: (nt,) scale of a target entry (rad, or coefficient sigma).
+    """
+
+    states: tuple
+    initial: bool
+    ntarget: int
+    ngroups: int
+    ndof: int
+    target_scale: tuple
+
+    # per-state block: target, root (3), alpha (G), log10 softness (G), balance (3),
+    # duration (1)
+    @property
+    def block(self) -> int:
+        return self.ntarget + 3 + 2 * self.ngroups + 3 + 1
+
+    @property
+    def size(self) -> int:
+        return len(self.states) * self.block + (2 * self.ndof if self.initial else 0)
+
+    def scale(self) -> np.ndarray:
+        """(size,) the value change of one unit of each vector entry."""
+        g = self.ngroups
+        blk = np.concatenate([np.asarray(self.target_scale, float), np.full(3, 0.1),
+                              np.full(g, 0.03), np.full(g, 0.5), np.full(3, 0.2), [0.05]])
+        parts = [blk] * len(self.states)
+        if self.initial:
+            q = np.full(self.ndof, 0.05)
+            q[:3] = 0.02
+            qd = np.full(self.ndof, 0.3)
+            qd[:3] = 0.1
+            parts += [q, qd]
+        return np.concatenate(parts)
+
+    def values(self, p: dict) -> np.ndarray:
+        """The unscaled values (size,) of host parameters `p` (numpy dict)."""
+        out = []
+        for i in self.states:
+            d = p["duration"][i]
+            out += [p["target"][i], p["root_target"][i], p["alpha"][i],
+                    np.log10(np.maximum(p["softness"][i], 1e-12)), p["balance"][i],
+                    [0.25 if d >= _INF_DURATION else d]]  # an end-of-chain state's is unused
+        if self.initial:
+            out += [p["q0"], p["qdot0"]]
+        return np.concatenate([np.asarray(v, float).ravel() for v in out])
+
+    def apply(self, p: dict, v: np.ndarray, clip: bool = True) -> dict:
+        """A copy of host parameters `p` with the entries of values `v` (size,) set,
+        clipped into the valid ranges when `clip`."""
+        p = {k: np.array(x, float, copy=True) for k, x in p.items()}
+        nt, g = self.ntarget, self.ngroups
+        o = 0
+        for i in self.states:
+            blk = v[o:o + self.block]
+            o += self.block
+            p["target"][i] = blk[:nt]
+            p["root_target"][i] = blk[nt:nt + 3]
+            a = blk[nt + 3:nt + 3 + g]
+            s = 10.0 ** np.clip(blk[nt + 3 + g:nt + 3 + 2 * g], -8.0, 0.0)
+            b = blk[nt + 3 + 2 * g:nt + 6 + 2 * g]
+            d = blk[nt + 6 + 2 * g]
+            if clip:
+                a = np.clip(a, ALPHA_RANGE[0], 1.0)
+                b = np.array([np.clip(b[0], -2, 2), np.clip(b[1], -2, 2), np.clip(b[2], 0, 1)])
+                d = max(float(d), 0.02)
+            p["alpha"][i], p["softness"][i], p["balance"][i] = a, s, b
+            if p["duration"][i] < _INF_DURATION:
+                p["duration"][i] = d
+        if self.initial:
+            p["q0"] = v[o:o + self.ndof]
+            p["qdot0"] = v[o + self.ndof:o + 2 * self.ndof]
+        return p
+
+
+def prior_penalty(codec: Codec, v: np.ndarray, target_box=None) -> float:
+    """E_prior (eq. 5.27) of the values v (size,): the linear penalty outside the uniform
+    priors of eqs. (5.20)-(5.26) (`target_box`: (lo, hi) of the targets; None: no box)."""
+    def out(x, lo, hi):
+        x = np.asarray(x, float)
+        return float(np.sum(np.maximum(0.0, x - hi) + np.maximum(0.0, lo - x)))
+
+    nt, g = codec.ntarget, codec.ngroups
+    e, o = 0.0, 0
+    for _ in codec.states:
+        blk = v[o:o + codec.block]
+        o += codec.block
+        if target_box is not None:
+            e += out(blk[:nt], target_box[0], target_box[1])
+        e += out(blk[nt + 3:nt + 3 + g], *ALPHA_RANGE)
+        e += out(10.0 ** blk[nt + 3 + g:nt + 3 + 2 * g], *SOFTNESS_RANGE)
+        b = blk[nt + 3 + 2 * g:nt + 6 + 2 * g]
+        for k in range(3):
+            e += out(b[k], *BALANCE_RANGE[k])
+        e += out(blk[nt + 6 + 2 * g], *DURATION_RANGE)
+    return e
+
+
+def host_params(params: ControllerParams) -> dict:
+    """Numpy copies of a single controller's parameter leaves."""
+    return {f.name: np.array(getattr(params, f.name), float)
+            for f in dataclasses.fields(params)}
+
+
+def stack_params(ps: list[dict]) -> ControllerParams:
+    """A batched `ControllerParams` (leading axis B) of host parameter dicts."""
+    return ControllerParams(**{k: jnp.asarray(np.stack([p[k] for p in ps]), jnp.float32)
+                               for k in ps[0]})
+
+
+# --------------------------------------------------------------------------- problem
+
+
+@dataclass(eq=False)
+class Problem:
+    """What every evaluation needs: the world, the reference and the settings."""
+
+    model: object
+    info: object
+    ref: np.ndarray  # (T, 3 nchar, 3) reference part markers, frame 1 .. T
+    steps: int  # simulator steps per frame
+    fps: float
+    settings: CaptureSettings
+    target_box: tuple | None = None
+    target_scale: tuple = ()
+    evaluations: int = 0
+    sim_s: float = 0.0
+    cma_s: float = 0.0
+
+    @property
+    def n_tail(self) -> int:
+        return int(round(self.settings.tail_s * self.fps))
+
+    def weights(self) -> Weights:
+        lam = self.settings.lambdas
+        return Weights(*(jnp.asarray(x, jnp.float32) for x in (lam[0], lam[1], lam[3],
+                                                              lam[4])))
+
+
+def evaluate(problem: Problem, structure: Structure, plist: list[dict], n_obs: int,
+             batch: int | None = None) -> dict:
+    """Objective terms of host parameter dicts over the first n_obs frames (one batch,
+    padded to `batch` candidates with copies of the first so that the compiled program
+    is reused)."""
+    n = len(plist)
+    pad = plist + [plist[0]] * max(0, (batch or n) - n)
+    t0 = time.perf_counter()
+    out = run_window(structure, problem.model, problem.info, stack_params(pad),
+                     problem.ref, n_obs, problem.n_tail, problem.steps,
+                     problem.settings.chunk, problem.weights())
+    problem.sim_s += time.perf_counter() - t0
+    problem.evaluations += n
+    return {k: v[:n] for k, v in out.items()}
+
+
+@dataclass
+class Candidate:
+    """A controller: structure, host parameters, objective value and its terms."""
+
+    structure: Structure
+    params: dict
+    energy: float
+    terms: dict = field(default_factory=dict)
+    chain: int = 1  # states in use (the chain length M)
+
+
+def _terms(out: dict, j: int, prior: float, lam) -> dict:
+    return {"like": float(out["like"][j]), "stability": float(out["stability"][j]),
+            "prior": float(prior), "contact": float(out["contact"][j]),
+            "torque": float(out["torque"][j]), "failed": bool(out["failed"][j]),
+            "energy": float(out["energy"][j] + lam[2] * prior)}
+
+
+def batch_op(problem: Problem, jobs: list[tuple], n_obs: int, batch: int | None = None,
+             progress=None) -> list[Candidate]:
+    """Algorithm 4 for several (structure, start Candidate, codec, seed) jobs at once:
+    one pycma instance per job; every generation the candidates of all jobs are
+    simulated as one batch. Returns the best candidate found by each job (the start
+    itself when nothing better was found)."""
+    import cma
+
+    s = problem.settings
+    lam = s.lambdas
+    structure = jobs[0][0]
+    if any(j[0] != structure for j in jobs):
+        raise ValueError("batch_op: the jobs of one batch share one structure")
+    es, best = [], []
+    for _, start, codec, seed in jobs:
+        x0 = np.zeros(codec.size)
+        opts = {"seed": int(seed) + 1, "verbose": -9, "maxiter": s.generations}
+        if s.population is not None:
+            opts["popsize"] = int(s.population)
+        es.append(cma.CMAEvolutionStrategy(x0, s.sigma, opts))
+        best.append(start)
+    base = [(codec.values(start.params), codec.scale()) for _, start, codec, _ in jobs]
+    for gen in range(s.generations):
+        t0 = time.perf_counter()
+        asks = [e.ask() for e in es]
+        plist, priors = [], []
+        for (_, start, codec, _), (v0, sc), xs in zip(jobs, base, asks):
+            for x in xs:
+                v = v0 + sc * np.asarray(x)
+                plist.append(codec.apply(start.params, v))
+                priors.append(prior_penalty(codec, v, problem.target_box))
+        problem.cma_s += time.perf_counter() - t0
+        out = evaluate(problem, structure, plist, n_obs, batch)
+        t0 = time.perf_counter()
+        e_all = out["energy"] + lam[2] * np.asarray(priors)
+        o = 0
+        for k, (e, xs) in enumerate(zip(es, asks)):
+            ek = e_all[o:o + len(xs)]
+            e.tell(xs, [float(v) for v in ek])
+            j = int(np.argmin(ek))
+            if ek[j] < best[k].energy:
+                best[k] = Candidate(structure, plist[o + j], float(ek[j]),
+                                    _terms(out, o + j, priors[o + j], lam), best[k].chain)
+            o += len(xs)
+        problem.cma_s += time.perf_counter() - t0
+        if progress:
+            progress(gen + 1, min(c.energy for c in best))
+    return best
+
+
+def _popsize(codec: Codec, s: CaptureSettings) -> int:
+    return int(s.population) if s.population is not None else 4 + int(3 * math.log(codec.size))
+
+
+# --------------------------------------------------------------------------- Algorithm 5
+
+
+@dataclass
+class CaptureState:
+    """The result of the stages done so far (checkpointed by the app after each)."""
+
+    stage: int
+    current: Candidate
+    history: list = field(default_factory=list)  # per stage: dict of what was tried
+
+
+def _codec(problem: Problem, structure: Structure, states: tuple) -> Codec:
+    lay = structure.layout
+    return Codec(tuple(states), 0 in states, structure.ntarget, lay.ngroups, lay.ndof,
+                 problem.target_scale)
+
+
+def _with_chain(params: dict, m: int) -> dict:
+    """Host parameters with state m - 1 the end of the chain (duration beyond any
+    window) and states m .. copies of it (never reached)."""
+    p = {k: np.array(v, float, copy=True) for k, v in params.items()}
+    last = m - 1
+    for k in ("target", "root_target", "alpha", "softness", "balance"):
+        p[k][m:] = p[k][last]
+    p["duration"][last:] = _INF_DURATION
+    return p
+
+
+def _grow(params: dict, m: int) -> dict:
+    """S_M -> S_M+: state m - 1 gets the initial duration 0.25 s of Algorithm 4 (line 4)
+    and state m (a copy of it) becomes the end of the chain."""
+    p = _with_chain(params, m + 1)
+    p["duration"][m - 1] = 0.25
+    return p
+
+
+def stage_jobs(problem: Problem, structure: Structure, current: Candidate, n_obs: int,
+               seed: int, grow: bool) -> tuple[list, list]:
+    """The BatchOp jobs of one stage: re-optimise S_M and (grow) try S_M+, each with the
+    last one and the last two states varied, each with `seeds` seeds; returns (jobs,
+    labels)."""
+    s = problem.settings
+    jobs, labels = [], []
+    variants = [("keep", current.chain, current.params)]
+    if grow:
+        variants.append(("add", current.chain + 1, _grow(current.params, current.chain)))
+    for name, m, p in variants:
+        for last in (1, 2):
+            if last > m:
+                continue
+            states = tuple(range(m - last, m))
+            codec = _codec(problem, structure, states)
+            start = Candidate(structure, p, math.inf, {}, m)
+            for k in range(s.seeds):
+                jobs.append((structure, start, codec, seed + 1000 * len(jobs) + k))
+                labels.append({"variant": name, "states": m, "optimised": list(states),
+                               "seed": k})
+    return jobs, labels
+
+
+def incremental(problem: Problem, structure: Structure, init: dict, n_frames: int,
+                state: CaptureState | None = None, on_stage=None, progress=None
+                ) -> CaptureState:
+    """Algorithm 5 from the start or from a checkpointed `state`: stages of T_s frames;
+    at each stage re-optimise the chain and try adding a state (every variant one
+    BatchOp, all in one batch), keep the lowest E.
+
+    `on_stage(state)` is called after every finished stage (the app checkpoints there).
+    """
+    s = problem.settings
+    ts = s.stage_frames
+    nst = -(-n_frames // ts)
+    m_max = structure.nstates
+    if state is None:
+        state = CaptureState(0, Candidate(structure, _with_chain(init, 1), math.inf, {}, 1))
+    # one batch size for every stage: the largest stage's (2 variants x 2 x seeds jobs)
+    codec2 = _codec(problem, structure, (0, 1))
+    batch = 4 * s.seeds * _popsize(codec2, s)
+    for i in range(state.stage, nst):
+        n_obs = min((i + 1) * ts, n_frames)
+        grow = i > 0 and state.current.chain < m_max
+        jobs, labels = stage_jobs(problem, structure, state.current, n_obs,
+                                  s.seed + 7919 * i, grow)
+        t0 = time.perf_counter()
+        res = batch_op(problem, jobs, n_obs, batch,
+                       progress=(lambda g, e, i=i: progress(i, g, e)) if progress else None)
+        # the current controller itself re-evaluated on the longer window
+        cur = evaluate(problem, structure, [state.current.params], n_obs, batch)
+        keep = Candidate(structure, state.current.params, float(cur["energy"][0]),
+                         _terms(cur, 0, 0.0, s.lambdas), state.current.chain)
+        best = min(res + [keep], key=lambda c: c.energy)
+        state = CaptureState(i + 1, best, state.history + [{
+            "stage": i + 1, "frames": n_obs, "seconds": time.perf_counter() - t0,
+            "tried": [{**lab, "energy": c.energy} for lab, c in zip(labels, res)],
+            "chosen_states": best.chain, "energy": best.energy, "terms": best.terms}])
+        if on_stage:
+            on_stage(state)
+    return state
+
+
+# --------------------------------------------------------------------------- Algorithm 6
+
+
+def contact_events(contact: np.ndarray, fps: float) -> list[tuple[float, str]]:
+    """(time s, "left" | "right") of the frames where a foot becomes supported, from
+    per-frame (T, 2) bool (right, left) foot support."""
+    ev = []
+    for side, name in ((0, "right"), (1, "left")):
+        c = np.asarray(contact[:, side], bool)
+        on = np.flatnonzero(c[1:] & ~c[:-1]) + 1
+        ev += [(float(t) / fps, name) for t in on]
+    return sorted(ev)
+
+
+def contact_structure(structure: Structure, params: dict, chain: int, events, window: float
+                      ) -> tuple[Structure, list]:
+    """T_perp (thesis 5.5.1.3): the time transitions of the chain that happen within
+    `window` s of exactly one foot-contact event become transitions on that contact.
+    Returns the new structure and the states changed."""
+    kinds = list(structure.kinds)
+    t, changed = 0.0, []
+    for i in range(chain - 1):
+        t += float(params["duration"][i])
+        near = [e for e in events if abs(e[0] - t) <= window]
+        if len(near) == 1:
+            kinds[i] = near[0][1]
+            changed.append(i)
+    return make_structure(structure.layout, kinds, structure.stance, structure.loop,
+                          structure.encoding, structure.npc, structure.pca_sincos,
+                          structure.pca_root, structure.heading,
+                          structure.root_torque), changed
+
+
+def _action_distance(p: dict, i: int, j: int) -> float:
+    return float(np.max(np.abs(p["target"][i] - p["target"][j])))
+
+
+def loop_structure(structure: Structure, params: dict, chain: int, tol: float = 0.1
+                   ) -> tuple[Structure, dict, int] | None:
+    """T_inf: the chain's last state loops back to the earliest state k whose action
+    (transition kind and target pose within `tol` rad) matches the state after the last
+    one; the chain is cut to that last state. None when no state qualifies."""
+    if chain < 3:
+        return None
+    for cut in range(chain - 1, 1, -1):  # the new last state index: cut - 1
+        nxt = cut  # the state that would follow
+        for k in range(0, cut - 1):
+            if (structure.kinds[k] == structure.kinds[nxt]
+                    and _action_distance(params, k, nxt) < tol):
+                kinds = structure.kinds[:cut]
+                st = make_structure(structure.layout, kinds, structure.stance[:cut], k,
+                                    structure.encoding, structure.npc,
+                                    structure.pca_sincos, structure.pca_root,
+                                    structure.heading, structure.root_torque)
+                p = {key: (v[:cut] if np.ndim(v) >= 1 and key in
+                           ("target", "root_target", "alpha", "softness", "balance",
+                            "duration") else v) for key, v in params.items()}
+                p["duration"] = np.array(params["duration"][:cut], float)
+                return st, p, k
+    return None
+
+
+def trim(structure: Structure, params: dict, chain: int) -> tuple[Structure, dict]:
+    """The controller with only its chain's states (the unreached padding states
+    dropped)."""
+    st = make_structure(structure.layout, structure.kinds[:chain], structure.stance[:chain],
+                        structure.loop if structure.loop is not None and
+                        structure.loop < chain else None,
+                        structure.encoding, structure.npc, structure.pca_sincos,
+                        structure.pca_root, structure.heading, structure.root_torque)
+    p = {k: (np.array(v[:chain]) if k in ("target", "root_target", "alpha", "softness",
+                                          "balance", "duration") else v)
+         for k, v in params.items()}
+    return st, p
+
+
+def refine(problem: Problem, current: Candidate, n_frames: int, foot_contact: np.ndarray,
+           progress=None) -> tuple[Candidate, list]:
+    """Algorithm 6 lines 2-9 on the captured chain: T_perp, then T_inf, each re-optimised
+    over the whole window (all chain states varied, `seeds` seeds in one batch) and
+    accepted when E' < E (1 + delta). `foot_contact` (T, 2): the simulated chain's
+    per-frame (right, left) support. Returns the result and a log of what was tried."""
+    s = problem.settings
+    log = []
+    st0, p0 = trim(current.structure, current.params, current.chain)
+    cur = Candidate(st0, p0, current.energy, current.terms, current.chain)
+    events = contact_events(foot_contact, problem.fps)
+    st1, changed = contact_structure(st0, p0, cur.chain, events, s.contact_window_s)
+    tries = []
+    if changed:
+        tries.append(("contact", st1, p0, {"states": changed}))
+    for name, st, p, extra in tries:
+        res = _reoptimise(problem, st, p, cur.chain, n_frames, progress)
+        ok = res.energy < cur.energy * (1 + s.delta)
+        log.append({"transform": name, **extra, "energy": res.energy,
+                    "before": cur.energy, "accepted": bool(ok)})
+        if ok:
+            cur = res
+    lp = loop_structure(cur.structure, cur.params, cur.chain)
+    if lp is not None:
+        st, p, k = lp
+        res = _reoptimise(problem, st, p, st.nstates, n_frames, progress)
+        ok = res.energy < cur.energy * (1 + s.delta)
+        log.append({"transform": "loop", "to": k, "states": st.nstates,
+                    "energy": res.energy, "before": cur.energy, "accepted": bool(ok)})
+        if ok:
+            cur = res
+    else:
+        log.append({"transform": "loop", "accepted": False, "reason": "no matching state"})
+    return cur, log
+
+
+def _reoptimise(problem: Problem, structure: Structure, params: dict, chain: int,
+                n_frames: int, progress=None) -> Candidate:
+    s = problem.settings
+    states = tuple(range(max(0, chain - 2), chain))
+    codec = _codec(problem, structure, states)
+    start = Candidate(structure, params, math.inf, {}, chain)
+    jobs = [(structure, start, codec, s.seed + 31 * k) for k in range(s.seeds)]
+    res = batch_op(problem, jobs, n_frames, None, progress)
+    cur = evaluate(problem, structure, [params], n_frames)
+    keep = Candidate(structure, params, float(cur["energy"][0]),
+                     _terms(cur, 0, 0.0, s.lambdas), chain)
+    return min(res + [keep], key=lambda c: c.energy)
+
+
+def failed(c: Candidate) -> bool:
+    """Whether the candidate's simulation broke down."""
+    return c.energy >= FAILED
+
