@@ -16,6 +16,23 @@ from physcap_jax.sim.model import State, hold_control, joint_angles, passive_con
 from physcap_jax.sim.setup import standing_world
 from physcap_jax.sim.step import rollout, rollout_batch, step
 
+CHUNK = 120  # steps (1 s) of one compiled rollout, shared by the tests below
+
+# model, state and control are arguments: the drop, the standing body and both arm tests
+# run on this one program (one XLA compile of the humanoid rollout instead of four)
+_chunk = jax.jit(lambda m, s, c: rollout(m, s, c, CHUNK))
+
+
+def _rollout(model, s, ctrl, nsteps):
+    """`rollout(model, s, ctrl, nsteps)` as nsteps / CHUNK consecutive calls of one
+    compiled program: (final state, (states, infos) stacked over all nsteps)."""
+    assert nsteps % CHUNK == 0, nsteps
+    outs = []
+    for _ in range(nsteps // CHUNK):
+        s, out = _chunk(model, s, ctrl)
+        outs.append(out)
+    return s, jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *outs)
+
 
 @pytest.fixture(scope="session")
 def humanoid():
@@ -29,7 +46,7 @@ def drop(humanoid):
     model, s = humanoid.model, humanoid.state
     s = State(s.xpos.at[:, 2].add(0.3), s.xquat, s.vel.at[:, 1].add(0.3),
               s.angvel.at[:, 0].add(0.5), s.time, s.lam)
-    _, (traj, infos) = jax.jit(lambda s: rollout(model, s, passive_control(model), 600))(s)
+    _, (traj, infos) = _rollout(model, s, passive_control(model), 600)
     return traj, infos
 
 
@@ -63,7 +80,7 @@ def test_passive_drop_joints_hold(humanoid, drop):
 
 def test_standing_with_motors_rests_on_ground(humanoid):
     model, s, ctrl = humanoid.model, humanoid.state, humanoid.ctrl  # hold motors, gamma 120
-    _, (traj, infos) = jax.jit(lambda s: rollout(model, s, ctrl, 240))(s)
+    _, (traj, infos) = _rollout(model, s, ctrl, 240)
     cp = infos.contact_point[-120:]
     pressed = infos.contact_force[-120:] > 0
     # issue target: a resting body penetrates < 2 mm. 75 kg on two light feet: plain PGS
@@ -87,7 +104,7 @@ def _arm_test(world, gamma):
     # only the shoulder is weak; the rest of the body stays strong
     bound_scale = jnp.ones(model.topo.nang).at[k].set(gamma / 120.0)
     ctrl = eqx.tree_at(lambda c: c.active, ctrl, bound_scale)
-    _, (traj, _) = jax.jit(lambda s: rollout(model, s, ctrl, 240))(s)
+    _, (traj, _) = _rollout(model, s, ctrl, 240)
     ang = jax.vmap(lambda x, q: joint_angles(model, State(x, q, x, x, 0.0, s.lam)))(
         traj.xpos, traj.xquat)
     return float(ang[-1, k]), k
@@ -141,10 +158,11 @@ def test_batch_of_different_worlds_matches_single_worlds(humanoid):
     final, flags = jax.jit(lambda m, s: rollout_batch(m, s, ctrl, 30, model_axes=axes,
                                                       chunk=2))(models, states)
     assert not bool(flags.any())
+    single = jax.jit(lambda m, s: rollout(m, s, ctrl, 30))  # one program for both worlds
     for i in (0, 3):
         mi = eqx.tree_at(lambda m: m.plane_friction, model, models.plane_friction[i])
         si = jax.tree_util.tree_map(lambda a, i=i: a[i], states)
-        fi, _ = jax.jit(lambda m, s: rollout(m, s, ctrl, 30))(mi, si)
+        fi, _ = single(mi, si)
         np.testing.assert_allclose(np.asarray(final.xpos[i]), np.asarray(fi.xpos), atol=2e-4)
 
 
