@@ -6,14 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from physcap_jax.body.models import get_body_model
-from physcap_jax.sim.model import (
-    SolverOptions,
-    build_model,
-    hold_control,
-    initial_state,
-    joint_angles,
-)
+from physcap_jax.sim.model import SolverOptions
 from physcap_jax.sim.step import step
 
 
@@ -22,10 +15,14 @@ def standing_step(drifting_stand):
     """One step of the standing humanoid with hold motors, a sideways drift and a spin
     (contacts, motors, joints and limits all active)."""
 
+    # the model is an argument: momentum is traced, so both 16-sweep solves (plain and
+    # accelerated) run on one program; one compile per number of sweeps
+    one_step = jax.jit(lambda m, s, c: step(m, s, c))
+
     def run(nsweeps, momentum):
         opt = SolverOptions(nsweeps=nsweeps, momentum=momentum, warmstart=False)
         model, s, ctrl = drifting_stand(opt)
-        s1, inf = jax.jit(lambda s: step(model, s, ctrl))(s)
+        s1, inf = one_step(model, s, ctrl)
         return (np.concatenate([np.asarray(s1.vel), np.asarray(s1.angvel)], 1),
                 float(inf.residual_rms))
 
@@ -61,16 +58,27 @@ def test_momentum_converges_faster_than_plain_pgs(standing_step, converged):
     assert r_mom < r_plain, (r_plain, r_mom)
 
 
+def _sliding_box(opt):
+    """(model, state, ctrl): a box sliding and spinning on the ground (contact and
+    friction rows; a small world that compiles fast)."""
+    from physcap_jax.io.scene import FreeObject
+    from physcap_jax.sim.setup import standing_world
+
+    box = FreeObject("box", (0.4, 0.3, 0.2), mass=5.0, pos=(0, 0, 0.099), vel=(1.0, 0.3, 0),
+                     angvel=(0, 0, 2.0), friction=0.5)
+    w = standing_world(None, objects=(box,), options=opt)
+    return w.model, w.state, w.ctrl
+
+
 def test_momentum_per_world_without_recompiling():
-    """momentum is a traced parameter: worlds of one batch may use different values."""
+    """momentum is a traced parameter: worlds of one batch may use different values (the
+    sliding box with 3 sweeps, few enough that the momentum changes the result)."""
     import equinox as eqx
 
     from physcap_jax.sim.step import batch_axes, step_batch
 
-    model, info = build_model(get_body_model("vondrak13"))
-    s = initial_state(model, info)
+    model, s, ctrl = _sliding_box(SolverOptions(nsweeps=3))
     states = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), s)
-    ctrl = hold_control(model, joint_angles(model, s))
     models = eqx.tree_at(lambda m: m.momentum, model, jnp.array([0.0, 0.8], jnp.float32))
     out, _ = jax.jit(lambda m, s: step_batch(m, s, ctrl, batch_axes(model, ("momentum",)),
                                              None))(models, states)
@@ -79,6 +87,8 @@ def test_momentum_per_world_without_recompiling():
     one = [one_world(s, jnp.float32(b))[0] for b in (0.0, 0.8)]
     for k in range(2):
         np.testing.assert_allclose(np.asarray(out.vel[k]), np.asarray(one[k].vel), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(out.angvel[k]), np.asarray(one[k].angvel),
+                                   atol=1e-4)
     assert float(jnp.abs(out.vel[0] - out.vel[1]).max()) > 1e-6
 
 
@@ -87,16 +97,11 @@ def test_unrolled_sweep_loop_is_the_same_solver(unroll):
     """sweep_unroll only changes how the sweep loop is compiled (7 sweeps leave a
     remainder for either unroll), not the result: a box sliding and spinning on the
     ground (contact and friction rows; a small world that compiles fast)."""
-    from physcap_jax.io.scene import FreeObject
-    from physcap_jax.sim.setup import standing_world
-
-    box = FreeObject("box", (0.4, 0.3, 0.2), mass=5.0, pos=(0, 0, 0.099), vel=(1.0, 0.3, 0),
-                     angvel=(0, 0, 2.0), friction=0.5)
     out = []
     for u in (1, unroll):
-        opt = SolverOptions(nsweeps=7, sweep_unroll=u, warmstart=False)
-        w = standing_world(None, objects=(box,), options=opt)
-        s1, _ = step(w.model, w.state, w.ctrl)
+        model, s, ctrl = _sliding_box(SolverOptions(nsweeps=7, sweep_unroll=u,
+                                                    warmstart=False))
+        s1, _ = step(model, s, ctrl)
         out.append(np.concatenate([np.asarray(s1.vel), np.asarray(s1.angvel)], 1))
     np.testing.assert_allclose(out[1], out[0], atol=1e-5)
     assert np.abs(out[0][0] - [1.0, 0.3, 0, 0, 0, 2.0]).max() > 0.05  # friction acted
