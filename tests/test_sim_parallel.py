@@ -9,11 +9,16 @@ SCRIPT = textwrap.dedent("""
     from physcap_jax.sim.parallel import use_cpu_cores
     assert use_cpu_cores(2) == 2
     import equinox as eqx, jax, jax.numpy as jnp, numpy as np
+    from physcap_jax.io.scene import FreeObject
     from physcap_jax.sim.model import State
     from physcap_jax.sim.setup import standing_world
     from physcap_jax.sim.step import batch_axes, rollout_batch
     assert jax.local_device_count() == 2, jax.local_devices()
-    model, _, s0, ctrl, _ = standing_world("vondrak13", dt=1 / 120, hold=False)
+    # a box dropped on the ground, sliding and spinning (contacts with friction; the split
+    # does not depend on the world, and a box compiles in a fraction of a humanoid's time)
+    box = FreeObject("box", (0.4, 0.3, 0.2), mass=5.0, pos=(0, 0, 0.099), vel=(1.0, 0.3, 0),
+                     angvel=(0, 0, 2.0), friction=0.5)
+    model, _, s0, ctrl, _ = standing_world(None, objects=(box,), dt=1 / 120)
     lifts = jnp.linspace(0.0, 0.2, 8)
     states = jax.vmap(lambda d: State(s0.xpos.at[:, 2].add(d), s0.xquat, s0.vel, s0.angvel,
                                       s0.time, s0.lam))(lifts)
