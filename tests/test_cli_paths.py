@@ -35,6 +35,7 @@ DIR_COMMANDS = {
     "replay": ["replay", "{d}/controller.json", "--out", "{out}"],
     "push-test": ["push-test", "{d}/controller.json", "--out", "{out}"],
     "track": ["track", "{d}/capture", "--out", "{out}"],
+    "capture": ["capture", "--mocap", "{d}/clip.bvh", "--out", "{out}"],
 }
 FILE_COMMANDS = {
     "export --bvh": ["export", "{d}/motion.npz", "--bvh", "{out}.bvh"],

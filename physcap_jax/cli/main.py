@@ -27,6 +27,7 @@ import sys
 from physcap_jax import __version__
 from physcap_jax.cli import (
     bench,
+    capture,
     mocap,
     plot,
     replay,
@@ -39,7 +40,8 @@ from physcap_jax.cli import (
 
 __all__ = ["main"]
 
-COMMAND_GROUPS = (simulate, replay, vision_data, vision, retarget, mocap, plot, track)
+COMMAND_GROUPS = (simulate, replay, vision_data, vision, retarget, mocap, plot, track,
+                  capture)
 
 _NO_CACHE_HELP = ("do not use the compilation cache (default: $PHYSCAP_CACHE_DIR, else "
                   "~/.cache/physcap_jax/xla; PHYSCAP_CACHE_DIR=off also turns it off)")

@@ -1,0 +1,98 @@
+"""`physcap capture`: controller capture (thesis ch. 5) from a mocap clip."""
+
+from __future__ import annotations
+
+from physcap_jax.cli.args import output_dir
+from physcap_jax.cli.args import paragraphs as _paragraphs
+from physcap_jax.cli.args import positive_int as _positive_int
+
+__all__ = ["register"]
+
+_OUTPUTS = ("controller.json", "motion.npz", "capture.json", "preview.mp4", "objective.png",
+            "capture.ckpt")
+
+
+def register(sub, fmt) -> None:
+    """Adds ``capture`` to the ``physcap`` subparsers."""
+    c = sub.add_parser(
+        "capture", formatter_class=fmt,
+        help="estimate a state-space controller from a mocap clip -> controller.json",
+        description=_paragraphs(
+            "Controller capture (thesis 5.5): retarget the clip onto the body model, then "
+            "fit a chain of time-transition states by CMA-ES over an expanding window "
+            "(stages of --stage-frames frames; at each stage the last one or two states "
+            "are re-optimised and a new state is tried, --seeds runs each, all candidates "
+            "of a stage simulated as one batch), then refine the structure (transitions "
+            "on foot contact, a loop) when that costs less than 15 % of the objective.",
+            "Only motion-capture input (--mocap) is available; capture from silhouettes "
+            "(a capture directory) and PCA pose priors are not built yet."),
+        epilog=_paragraphs(
+            "Outputs in DIR: controller.json (replayable alone: `physcap replay "
+            "DIR/controller.json --seconds S --fps F` gives DIR/motion.npz again), "
+            "motion.npz (the controller's simulated motion in the clip's coordinates, the "
+            "ground at the clip's floor height), preview.mp4, capture.json (structure, "
+            "objective terms per stage, joint errors against the clip in mm, timings), "
+            "objective.png, capture.ckpt (the checkpoint after every stage; --resume "
+            "continues from it with the same inputs and options)."))
+    c.add_argument("--mocap", metavar="CLIP", required=True,
+                   help="mocap clip: .bvh, or .amc with its .asf beside it (or --asf)")
+    c.add_argument("--asf", metavar="ASF", default=None, help="skeleton of an .amc clip")
+    c.add_argument("--out", metavar="DIR", required=True, help="output directory")
+    c.add_argument("--frames", metavar="A:B", default=None,
+                   help="frames A (inclusive) to B (exclusive) of the clip (default: all)")
+    c.add_argument("--stage-frames", type=_positive_int, default=None, metavar="N",
+                   help="frames added per stage (default: 0.33 s worth, the thesis' 40 "
+                        "frames at 120 Hz)")
+    c.add_argument("--seeds", type=_positive_int, default=3, metavar="K",
+                   help="CMA-ES runs per variant (default: %(default)s)")
+    c.add_argument("--population", type=int, default=None, metavar="N",
+                   help="candidates per CMA-ES run, >= 4 (default: 4 + 3 ln(dimension))")
+    c.add_argument("--generations", type=_positive_int, default=20, metavar="N",
+                   help="CMA-ES generations per stage (default: %(default)s)")
+    c.add_argument("--no-refine", action="store_true",
+                   help="skip the structure refinement (Algorithm 6)")
+    c.add_argument("--quick", action="store_true",
+                   help="a small run (1 seed, population 8, 4 generations) to try things out")
+    c.add_argument("--resume", action="store_true",
+                   help="continue from DIR/capture.ckpt")
+    c.add_argument("--seed", type=int, default=0, help="random seed (default: %(default)s)")
+    c.add_argument("--no-preview", action="store_true", help="do not render preview.mp4")
+    c.add_argument("--no-progress", action="store_true", help="no progress lines")
+    c.set_defaults(handler=_capture, check=_check)
+
+
+def _check(args) -> None:
+    from pathlib import Path
+
+    output_dir(args.out, files=_OUTPUTS)
+    if not Path(args.mocap).is_file():
+        raise ValueError(f"{args.mocap}: --mocap: file not found")
+    if args.population is not None and args.population < 4:
+        raise ValueError(f"--population: must be >= 4, got {args.population}")
+
+
+def _settings(args):
+    from physcap_jax.inference.capture import CaptureSettings
+
+    s = CaptureSettings(stage_frames=args.stage_frames, seeds=args.seeds,
+                        population=args.population, generations=args.generations,
+                        refine=not args.no_refine, seed=args.seed)
+    if args.quick:
+        import dataclasses
+
+        s = dataclasses.replace(s, seeds=1, population=8, generations=4)
+    return s
+
+
+def _capture(args) -> str:
+    from physcap_jax.app.capture import capture_mocap
+
+    r = capture_mocap(args.mocap, args.out, frames=args.frames, settings=_settings(args),
+                      resume=args.resume, progress=not args.no_progress,
+                      preview=not args.no_preview, asf=args.asf)
+    st, e = r["structure"], r["errors"]
+    loop = "" if st["loop"] is None else f", loop to state {st['loop']}"
+    return (f"capture: {r['input']} -> {args.out}: {st['states']} state(s) "
+            f"({', '.join(st['transitions'])}{loop}); mean joint error "
+            f"{e['mean_joint_error_mm']:.1f} mm over {e['frames_compared']} frames; "
+            f"{r['timings']['total_s']:.0f} s")

@@ -1,0 +1,231 @@
+"""Controller capture (inference.capture, inference.capture_objective, app.capture):
+the parameter encoding and the prior of eq. 5.27, the CMA-ES batch driver on a known
+problem, the refinement transforms, the chunked objective against a plain rollout of the
+same controller, and (slow) a capture end to end through the command line."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from physcap_jax.body.models import get_body_model
+from physcap_jax.control.params import default_params, make_structure
+from physcap_jax.inference import capture as cap
+from physcap_jax.inference.capture import (
+    Candidate,
+    CaptureSettings,
+    Codec,
+    contact_events,
+    contact_structure,
+    host_params,
+    loop_structure,
+    prior_penalty,
+)
+
+BODY = get_body_model("vondrak18")
+
+
+def _structure(m=3, kinds=None):
+    return make_structure(BODY, kinds or ("time",) * m, stance="auto")
+
+
+def _params(st):
+    q0 = np.zeros(BODY.ndof)
+    q0[2] = 1.0
+    return host_params(default_params(st, q0, alpha=0.1, softness=1e-4, duration=0.25))
+
+
+def test_codec_round_trip_and_ranges():
+    st = _structure()
+    p = _params(st)
+    lay = st.layout
+    codec = Codec((1, 2), False, st.ntarget, lay.ngroups, lay.ndof, (0.1,) * st.ntarget)
+    v = codec.values(p)
+    assert v.shape == (codec.size,) and codec.scale().shape == (codec.size,)
+    rng = np.random.default_rng(0)
+    v2 = v + 0.01 * rng.standard_normal(v.size)
+    p2 = codec.apply(p, v2, clip=False)
+    np.testing.assert_allclose(codec.values(p2), v2, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(p2["target"][0], p["target"][0])  # state 0 not optimised
+    # clipping: alpha below its range, a negative duration
+    v3 = v2.copy()
+    nt, g = st.ntarget, lay.ngroups
+    v3[nt + 3] = -1.0
+    v3[codec.block - 1] = -0.5
+    p3 = codec.apply(p, v3)
+    assert p3["alpha"][1][0] == cap.ALPHA_RANGE[0] and p3["duration"][1] == 0.02
+    # with q0, qdot0
+    c0 = Codec((0,), True, st.ntarget, lay.ngroups, lay.ndof, (0.1,) * st.ntarget)
+    assert c0.size == c0.block + 2 * lay.ndof
+    del g
+
+
+def test_prior_penalty_is_linear_outside_the_uniform_priors():
+    st = _structure(1)
+    lay = st.layout
+    codec = Codec((0,), False, st.ntarget, lay.ngroups, lay.ndof, (0.1,) * st.ntarget)
+    v = codec.values(_params(st))
+    assert prior_penalty(codec, v) == 0.0  # alpha 0.1, softness 1e-4, phi 0.25, 0 balance
+    nt, g = st.ntarget, lay.ngroups
+    w = v.copy()
+    w[nt + 3] = 0.5  # alpha 0.3 over its upper bound 0.2 (eq. 5.20)
+    w[nt + 3 + 2 * g + 2] = -0.25  # vartheta_3 0.25 below 0 (eq. 5.25)
+    w[codec.block - 1] = 1.5  # phi 0.5 over 1.0 (eq. 5.22)
+    assert prior_penalty(codec, w) == pytest.approx(0.3 + 0.25 + 0.5)
+    box = (np.full(nt, -0.1), np.full(nt, 0.1))
+    w2 = v.copy()
+    w2[:nt] = 0.0
+    w2[0] = 0.3
+    assert prior_penalty(codec, w2, box) == pytest.approx(0.2)
+
+
+def test_batch_op_minimises_a_known_function(monkeypatch):
+    """The CMA-ES driver (one pycma instance per job, every generation one batch) finds
+    the minimum of a quadratic in the targets: the simulator replaced by the function."""
+    st = _structure(2)
+    lay = st.layout
+    p = _params(st)
+    rng = np.random.default_rng(1)
+    goal = rng.uniform(-0.3, 0.3, st.ntarget)
+    calls = []
+
+    def fake(problem, structure, plist, n_obs, batch=None):
+        calls.append(len(plist))
+        e = np.array([float(np.sum((q["target"][1] - goal) ** 2)) for q in plist])
+        z = np.zeros(len(plist))
+        return {"like": e, "stability": z, "contact": z, "torque": z,
+                "failed": np.zeros(len(plist), bool), "energy": e}
+
+    monkeypatch.setattr(cap, "evaluate", fake)
+    s = CaptureSettings(seeds=2, population=16, generations=150, sigma=1.0)
+    problem = cap.Problem(None, None, None, 1, 120.0, s, None, (0.1,) * st.ntarget)
+    codec = Codec((1,), False, st.ntarget, lay.ngroups, lay.ndof, (0.1,) * st.ntarget)
+    start = Candidate(st, p, math.inf, {}, 2)
+    jobs = [(st, start, codec, k) for k in range(2)]
+    best = cap.batch_op(problem, jobs, 10)
+    e0 = float(np.sum((p["target"][1] - goal) ** 2))
+    assert calls == [32] * 150  # both jobs' candidates in one batch per generation
+    for b in best:
+        assert b.energy < 1e-2 * e0
+        np.testing.assert_allclose(b.params["target"][1], goal, atol=0.02)
+
+
+def test_contact_transitions_and_loop():
+    st = _structure(4)
+    p = _params(st)
+    p["duration"][:] = [0.3, 0.3, 0.3, 1e4]
+    fps = 100.0
+    feet = np.zeros((120, 2), bool)
+    feet[31:, 0] = True  # right foot down at 0.31 s: near the first transition (0.3 s)
+    feet[45:, 1] = True  # left at 0.45 s: two events within 0.2 s of 0.6 s? no: 0.15 away
+    ev = contact_events(feet, fps)
+    assert ev == [(0.31, "right"), (0.45, "left")]
+    st2, changed = contact_structure(st, p, 4, ev, 0.2)
+    # t = 0.3: both events are within 0.2 s -> ambiguous, kept on time; t = 0.6: only the
+    # left one (0.15 s away) -> "left"; t = 0.9: none
+    assert changed == [1] and st2.kinds == ("time", "left", "time", "time")
+    # loop: state 3 repeats state 1's action -> the chain 0, 1, 2 loops back to 1
+    p["target"][3] = p["target"][1] + 0.01
+    p["target"][2] = p["target"][1] + 0.5
+    p["target"][0] = p["target"][1] - 0.5
+    st3, p3, k = loop_structure(st, p, 4)
+    assert k == 1 and st3.nstates == 3 and st3.loop == 1
+    assert p3["target"].shape[0] == 3 and p3["duration"].shape == (3,)
+    p["target"][3] = p["target"][1] + 0.5
+    assert loop_structure(st, p, 4) is None
+
+
+@pytest.fixture(scope="module")
+def window_world():
+    """A standing body in a world with the controller's rows, one 2-state controller."""
+    from physcap_jax.app.controller import WorldSpec, controller_file, controller_world
+
+    st = _structure(2)
+    q0 = np.asarray(__import__("physcap_jax.control.presets", fromlist=["stance_pose"])
+                    .stance_pose(BODY), float)
+    params = default_params(st, q0, alpha=0.1, softness=1e-4, duration=0.05)
+    cf = controller_file(st, params, WorldSpec())
+    model, info = controller_world(cf)
+    return st, host_params(params), model, info
+
+
+def test_window_objective_matches_a_plain_rollout(window_world):
+    """E_like, E_stability and E_torque of `run_window` (chunks of K frames, padded) equal
+    the same sums computed from one `sim.step.rollout` of the controller."""
+    import jax
+
+    from physcap_jax.control.policy import (
+        controller_policy,
+        initial_policy_state,
+        initial_world_state,
+    )
+    from physcap_jax.inference.capture_objective import part_markers_np, run_window
+    from physcap_jax.sim.step import rollout
+
+    st, hp, model, info = window_world
+    steps, n_obs, n_tail, chunk = 2, 5, 2, 4
+    nchar = st.layout.nchar
+    rng = np.random.default_rng(3)
+    p2 = {k: np.array(v) for k, v in hp.items()}
+    p2["target"] = p2["target"] + 0.05 * rng.standard_normal(p2["target"].shape)
+    cands = [hp, p2]
+    ref = rng.normal(0, 0.02, (n_obs, 3 * nchar, 3)) + part_markers_np(
+        np.zeros((1, nchar, 3)) + np.array([0, 0, 1.0]), np.tile([1.0, 0, 0, 0], (1, nchar, 1)),
+        nchar)
+    out = run_window(st, model, info, cap.stack_params(cands), ref, n_obs, n_tail, steps,
+                     chunk)
+    policy = controller_policy(st)
+    m0 = model.topo.motor_row_start
+    for j, hp_j in enumerate(cands):
+        prm = cap.stack_params([hp_j])
+        prm = jax.tree_util.tree_map(lambda x: x[0], prm)
+        s0 = initial_world_state(model, info, prm)
+        ps0 = initial_policy_state(st, model, s0)
+        _, (states, _), _, _ = rollout(model, s0, None, (n_obs + n_tail) * steps,
+                                       policy=policy, params=prm, policy_state=ps0)
+        xp = np.asarray(states.xpos)[steps - 1::steps]
+        xq = np.asarray(states.xquat)[steps - 1::steps]
+        mk = part_markers_np(xp, xq, nchar)
+        like = np.sum((mk[:n_obs] - ref) ** 2)
+        stab = np.sum((mk[n_obs:] - ref[-1]) ** 2)
+        lam = np.asarray(states.lam)[steps - 1::steps][:n_obs, m0:m0 + st.layout.nang]
+        torque = math.sqrt(np.sum((lam / float(model.dt)) ** 2))
+        assert out["like"][j] == pytest.approx(like, rel=1e-4)
+        assert out["stability"][j] == pytest.approx(stab, rel=1e-4)
+        assert out["torque"][j] == pytest.approx(torque, rel=1e-3)
+        assert not out["failed"][j]
+    assert out["like"][0] != out["like"][1]
+
+
+@pytest.mark.slow
+def test_capture_end_to_end(tmp_path):
+    """`physcap capture --mocap` on a short walk clip: every output, the controller
+    replays to the same motion, the motion follows the clip, a bad resume is refused."""
+    from physcap_jax.cli.main import main
+
+    clip = "../shared/data/mocap/cmu/02_01.bvh"
+    out = tmp_path / "cap"
+    argv = ["capture", "--mocap", clip, "--out", str(out), "--frames", "0:25",
+            "--stage-frames", "12", "--seeds", "1", "--population", "8",
+            "--generations", "3", "--no-preview", "--no-progress"]
+    assert main(argv) == 0
+    for f in ("controller.json", "motion.npz", "capture.json", "objective.png",
+              "capture.ckpt"):
+        assert (out / f).is_file(), f
+    rep = json.loads((out / "capture.json").read_text())
+    assert rep["errors"]["frames_compared"] == 25
+    assert rep["errors"]["mean_joint_error_mm"] < 150.0
+    assert len(rep["stages"]) == 2
+    with np.load(out / "motion.npz") as z:
+        joints = z["joints"]
+    assert main(["replay", str(out / "controller.json"), "--out", str(tmp_path / "r"),
+                 "--seconds", str(24 / 120.0), "--fps", "120", "--no-preview",
+                 "--no-plot", "--no-progress"]) == 0
+    with np.load(tmp_path / "r" / "motion.npz") as z:
+        np.testing.assert_array_equal(z["joints"], joints)
+    # resume with other settings: refused, nothing overwritten
+    before = (out / "capture.json").read_bytes()
+    assert main(argv[:-4] + ["--generations", "4", "--resume", "--no-preview",
+                             "--no-progress"]) == 2
+    assert (out / "capture.json").read_bytes() == before
