@@ -125,7 +125,8 @@ def _solve_inputs(batch=None, **options):
 
     model, s0, tgt0, _ = _standing(1, **options)
     if batch is None:
-        pre = sim_step._pre_solve(model, s0, hold_control(model, tgt0))
+        states, ctrls = s0, hold_control(model, tgt0)
+        pre_solve = sim_step._pre_solve
         last = lambda x: x
     else:
         tg = tgt0[None] + 0.05 * jnp.asarray(
@@ -133,18 +134,24 @@ def _solve_inputs(batch=None, **options):
         states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape),
                                         s0)
         ctrls = jax.vmap(lambda t: hold_control(model, t))(tg)
-        pre = jax.vmap(sim_step._pre_solve, in_axes=(None, 0, 0))(model, states, ctrls)
+        pre_solve = jax.vmap(sim_step._pre_solve, in_axes=(None, 0, 0))
         last = lambda x: jnp.moveaxis(x, 0, -1)
-    v, iinv, rows, lam0, _, (minv, omega, beta) = pre
-    v, iinv, lam0, minv = last(v), last(iinv), last(lam0), last(minv)
-    rows = jax.tree_util.tree_map(last, rows)
-    plan = solver._plan(model.topo, v.shape[0])
-    v_ext, minv_ext, iinv_ext = solver._with_world(v, minv, iinv)
-    jac, scal = solver._row_arrays(rows, lam0)
-    cols, v_ext = solver._set_up_colours(plan, jac, scal, minv_ext, iinv_ext, v_ext)
-    dtype = v.dtype
-    return (model.topo, plan, cols, v_ext, jnp.asarray(omega, dtype),
-            jnp.asarray(beta, dtype))
+    plans = []  # the colour plan (static), set while the arrays are traced
+
+    def arrays(model, states, ctrls):
+        v, iinv, rows, lam0, _, (minv, omega, beta) = pre_solve(model, states, ctrls)
+        v, iinv, lam0, minv = last(v), last(iinv), last(lam0), last(minv)
+        rows = jax.tree_util.tree_map(last, rows)
+        plans.append(solver._plan(model.topo, v.shape[0]))
+        v_ext, minv_ext, iinv_ext = solver._with_world(v, minv, iinv)
+        jac, scal = solver._row_arrays(rows, lam0)
+        cols, v_ext = solver._set_up_colours(plans[-1], jac, scal, minv_ext, iinv_ext, v_ext)
+        dtype = v.dtype
+        return cols, v_ext, jnp.asarray(omega, dtype), jnp.asarray(beta, dtype)
+
+    # one compile of the set-up (run op by op it took ~35 s for three worlds)
+    cols, v_ext, omega, beta = jit(arrays)(model, states, ctrls)
+    return model.topo, plans[-1], cols, v_ext, omega, beta
 
 
 @pytest.mark.parametrize("batch,options", [
