@@ -229,3 +229,81 @@ def test_capture_end_to_end(tmp_path):
     assert main(argv[:-4] + ["--generations", "4", "--resume", "--no-preview",
                              "--no-progress"]) == 2
     assert (out / "capture.json").read_bytes() == before
+
+
+@pytest.mark.slow
+def test_capture_from_silhouettes_end_to_end(tmp_path):
+    """`physcap capture CAPTURE` on a tiny synthetic capture of a standing body (hard
+    masks of the soft rasterizer, one side view): the outputs, errors against truth.npz,
+    the image objective reported per stage."""
+    import jax.numpy as jnp
+
+    from physcap_jax.body.kinematics import Kinematics
+    from physcap_jax.cli.main import main
+    from physcap_jax.control.presets import stance_pose
+    from physcap_jax.io.camera import Camera
+    from physcap_jax.io.capture import write_capture
+    from physcap_jax.vision.camera import stack_cameras
+    from physcap_jax.vision.raster import Rasterizer
+
+    W, H = 48, 32
+    R = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    c = np.array([0.0, -5.0, 0.9])
+    K = np.array([[30.0, 0, (W - 1) / 2], [0, 30.0, (H - 1) / 2], [0, 0, 1]])
+    cam = Camera(W, H, K, R, -R @ c, np.zeros(5))
+    kin = Kinematics(BODY)
+    q = np.asarray(stance_pose(BODY), float)
+    qs = np.tile(q, (7, 1))
+    masks = np.asarray(Rasterizer(BODY).masks_from_q(jnp.asarray(qs, jnp.float32),
+                                                     stack_cameras([cam]), hard=True))
+    masks = (masks[:, 0] > 0.5).astype(np.uint8)[None]
+    pos, mats = kin.forward_np(qs)
+    joints = pos[:, kin.markers_part] + np.einsum("tkij,kj->tki", mats[:, kin.markers_part],
+                                                  kin.markers_local)
+    d = tmp_path / "capture"
+    write_capture(d, [cam], masks, 30.0, joints[0], joints, 30.0)
+    out = tmp_path / "cap"
+    assert main(["capture", str(d), "--out", str(out), "--stage-frames", "3", "--seeds", "1",
+                 "--population", "8", "--generations", "2", "--no-preview",
+                 "--no-progress"]) == 0
+    rep = json.loads((out / "capture.json").read_text())
+    assert rep["kind"] == "images" and rep["errors"]["frames_compared"] == 7
+    assert rep["errors"]["mean_joint_error_mm"] < 150.0  # a standing body stays near
+    assert 0 <= rep["stages"][-1]["terms"]["like"] < 2.0 * 6  # <= 2 per view and frame
+    assert (out / "controller.json").is_file() and (out / "motion.npz").is_file()
+
+
+def test_capture_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
+    from physcap_jax.cli.main import main
+
+    out = tmp_path / "out"
+    for argv, msg in (
+            (["capture", "--out", str(out)], "give a CAPTURE directory or --mocap"),
+            (["capture", str(tmp_path), "--mocap", "x.bvh", "--out", str(out)],
+             "one of them"),
+            (["capture", "--mocap", str(tmp_path / "no.bvh"), "--out", str(out)],
+             "file not found"),
+            (["capture", str(tmp_path / "nodir"), "--out", str(out)],
+             "not a capture directory"),
+            (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
+              "--population", "3"], "--population: must be >= 4"),
+            (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
+              "--frames", "5:2"], "--frames"),
+            (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
+              "--resume"], "no checkpoint to resume from")):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], err
+        assert not out.exists()
+    # a capture directory without init.json: the message says how to make one
+    from physcap_jax.io.camera import Camera
+    from physcap_jax.io.capture import write_capture
+
+    cam = Camera.look_at([0, -6, 1.0], [0, 0, 0.9], 16, 12, fov_x_deg=40.0)
+    d = tmp_path / "cap"
+    write_capture(d, [cam], np.zeros((1, 3, 12, 16), np.uint8), 30.0, np.zeros((15, 3)))
+    (d / "init.json").unlink()
+    assert main(["capture", str(d), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "init.json: file not found" in err[0] and "render" in err[0]
+    assert not out.exists()

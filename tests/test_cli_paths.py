@@ -36,6 +36,7 @@ DIR_COMMANDS = {
     "push-test": ["push-test", "{d}/controller.json", "--out", "{out}"],
     "track": ["track", "{d}/capture", "--out", "{out}"],
     "capture": ["capture", "--mocap", "{d}/clip.bvh", "--out", "{out}"],
+    "capture CAPTURE": ["capture", "{d}/capture", "--out", "{out}"],
 }
 FILE_COMMANDS = {
     "export --bvh": ["export", "{d}/motion.npz", "--bvh", "{out}.bvh"],

@@ -28,11 +28,12 @@ import math
 import pickle
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CHECKPOINT", "capture_mocap", "parse_frames"]
+__all__ = ["CHECKPOINT", "capture_images", "capture_mocap", "parse_frames"]
 
 CHECKPOINT = "capture.ckpt"
 _CKPT_FORMAT = "physcap-capture-checkpoint/1"
@@ -90,15 +91,34 @@ def _save_checkpoint(path: Path, key: dict, state) -> None:
                                            "state": state}))
 
 
-def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
-                  resume: bool = False, progress: bool = True, preview: bool = True,
-                  asf=None) -> dict:
-    """Capture a controller from a mocap clip into `out_dir`; returns the summary dict
-    (also written to DIR/capture.json).
+@dataclass(eq=False)
+class _Subject:
+    """What a capture needs from its input, mocap or silhouettes."""
 
-    Raises:
-        ValueError: bad input (one line naming the file or option), before any output.
-    """
+    kind: str  # "mocap" | "images"
+    source: Path
+    frames: tuple  # (A, B) of the input
+    fps: float
+    body: object  # the subject's scaled body model (with calibrated markers)
+    body_scale: np.ndarray  # (B, 3) relative to the height-scaled model
+    q0: np.ndarray
+    qdot0: np.ndarray
+    ground: float  # floor height (m)
+    ref: np.ndarray  # frames 1 .. T - 1: part markers (T-1, 3 nchar, 3) or masks
+    truth: np.ndarray | None  # (T, 15, 3) markers to report errors against
+    retargeted: np.ndarray | None  # (T, 15, 3) the retargeted clip's own markers
+    digest: str
+    prep_s: float = 0.0
+    info: dict = field(default_factory=dict)
+    rast: object = None
+    cams: object = None
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.ref.shape[0]) + 1
+
+
+def _open_output(out_dir, settings, resume: bool):
     from physcap_jax.inference.capture import CaptureSettings
 
     s = settings or CaptureSettings()
@@ -109,45 +129,114 @@ def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
     ckpt = out / CHECKPOINT
     if resume and not ckpt.exists():
         raise ValueError(f"{ckpt}: --resume: no checkpoint to resume from")
+    return s, out, ckpt
+
+
+def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
+                  resume: bool = False, progress: bool = True, preview: bool = True,
+                  asf=None) -> dict:
+    """Capture a controller from a mocap clip into `out_dir`; returns the summary dict
+    (also written to DIR/capture.json).
+
+    Raises:
+        ValueError: bad input (one line naming the file or option), before any output.
+    """
+    s, out, ckpt = _open_output(out_dir, settings, resume)
     from physcap_jax.mocap.load import load_clip
 
     clip = load_clip(clip_path, asf=asf)
     a, b = parse_frames(frames, clip.n_frames)
     clip = clip.frames(a, b)
     fps = float(clip.fps)
-    steps = max(1, int(round(SIM_RATE / fps)))
-    ts = s.stage_frames if s.stage_frames is not None else max(1, int(round(0.33 * fps)))
-    import dataclasses
-
-    s = dataclasses.replace(s, stage_frames=int(ts))
     t_start = time.perf_counter()
     if progress:
         print(f"capture: retargeting {Path(clip_path).name} ({b - a} frames at {fps:g} fps)",
               file=sys.stderr, flush=True)
+    from physcap_jax.inference.capture_objective import part_markers_np
     from physcap_jax.mocap.retarget import retarget_clip
 
     res = retarget_clip(clip)
-    retarget_s = time.perf_counter() - t_start
-    return _capture(res, Path(clip_path), (a, b), fps, steps, s, out, ckpt, resume,
-                    progress, preview, retarget_s)
+    nchar = res.body.nbody
+    sub = _Subject(
+        "mocap", Path(clip_path), (a, b), fps, res.body, np.asarray(res.body_scale),
+        np.asarray(res.q[0], float), np.asarray(res.qdot[0], float),
+        float(res.info.get("contact_params", (0.0,))[0]),
+        part_markers_np(res.body_pos[1:], res.body_quat[1:], nchar), np.asarray(res.target),
+        np.asarray(res.joints), _digest(res.target), time.perf_counter() - t_start,
+        {"retarget_marker_error_mm": 1000.0 * float(res.marker_error.mean())})
+    return _capture(sub, s, out, ckpt, resume, progress, preview)
 
 
-def _world(res, fps: float, steps: int):
-    """The capture world of a retargeted clip: (WorldSpec, marker offsets (15, 3), floor
-    height)."""
+def capture_images(capture_dir, out_dir, frames: str | None = None, settings=None,
+                   resume: bool = False, progress: bool = True, preview: bool = True,
+                   views: str | None = None, image_width: int | None = 80) -> dict:
+    """Capture a controller from the silhouettes of a capture directory (SPEC: masks,
+    cameras, init.json; truth.npz optional, for the reported errors) into `out_dir`.
+
+    The subject's body and initial pose come from init.json (`inference.tracker.
+    subject_from_init`); the initial velocity starts at 0 (Algorithm 4, line 3); the
+    ground is z = 0. Masks wider than `image_width` are area-averaged down to it.
+    """
+    s, out, ckpt = _open_output(out_dir, settings, resume)
+    from physcap_jax.app.track import parse_frames as track_frames
+    from physcap_jax.app.track import parse_views, prepare_masks, truth_for
+    from physcap_jax.io.capture import load_capture
+
+    try:
+        cap = load_capture(capture_dir)
+    except FileNotFoundError as e:
+        if "init.json" not in str(e):
+            raise
+        raise FileNotFoundError(
+            f"{Path(capture_dir) / 'init.json'}: file not found; capture needs the rough "
+            "first-frame pose: write {\"joints\": [[x, y, z] x 15]} (docs/formats.md "
+            "marker order), e.g. with physcap silhouettes --init-joints, or physcap "
+            "render, which writes it from the motion's first frame") from None
+    vsel = parse_views(views, cap.n_views)
+    lo, hi = track_frames(frames, cap.n_frames)
+    if hi - lo < 2:
+        raise ValueError(f"--frames {frames}: need at least 2 frames")
+    truth = truth_for(cap, lo, hi)
+    if lo != 0 and truth is None:
+        raise ValueError(f"--frames {frames}: init.json is the pose of frame 0; starting "
+                         "later needs truth.npz (its markers at frame A) or --frames 0:B")
+    init = cap.init_joints if lo == 0 else truth[0]
+    t_start = time.perf_counter()
+    from physcap_jax.inference.tracker import subject_from_init
+    from physcap_jax.vision.camera import stack_cameras
+    from physcap_jax.vision.raster import Rasterizer
+
+    body, q0, fit, body_scale = subject_from_init(init, cap.fps, "vondrak18")
+    masks, cams = prepare_masks(cap.masks[vsel][:, lo:hi], [cap.cameras[v] for v in vsel],
+                                image_width)
+    sub = _Subject(
+        "images", Path(capture_dir), (lo, hi), float(cap.fps), body,
+        np.asarray(body_scale), np.asarray(q0, float), np.zeros_like(np.asarray(q0, float)),
+        0.0, np.asarray(masks[1:], np.float32), truth, None, _digest(masks),
+        time.perf_counter() - t_start,
+        {"init_fit_error_mm": 1000.0 * float(fit), "views": vsel,
+         "image_size": [int(masks.shape[-1]), int(masks.shape[-2])]},
+        Rasterizer(body), stack_cameras(list(cams)))
+    return _capture(sub, s, out, ckpt, resume, progress, preview)
+
+
+def _world(sub: _Subject, steps: int):
+    """The capture world: (WorldSpec, marker offsets (15, 3))."""
     from physcap_jax.app.controller import WorldSpec
     from physcap_jax.io.scene import Environment, Ground
 
-    body = res.body
-    ground = float(res.info.get("contact_params", (0.0,))[0])
-    env = Environment(ground=Ground(offset=ground))
+    body = sub.body
+    env = Environment(ground=Ground(offset=sub.ground))
     world = WorldSpec(body=body.name, height=float(body.height),
-                      mass=float(body.total_mass), dt=1.0 / (fps * steps), environment=env)
-    return world, np.array([o for _, o in body.markers], float), ground
+                      mass=float(body.total_mass), dt=1.0 / (sub.fps * steps),
+                      environment=env)
+    return world, np.array([o for _, o in body.markers], float)
 
 
-def _capture(res, clip_path: Path, frames, fps, steps, s, out: Path, ckpt: Path,
-             resume: bool, progress: bool, preview: bool, retarget_s: float) -> dict:
+def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bool,
+             preview: bool) -> dict:
+    import dataclasses
+
     from physcap_jax.app.controller import controller_body, controller_file, controller_world
     from physcap_jax.control.params import default_params, make_structure
     from physcap_jax.inference.capture import (
@@ -157,33 +246,33 @@ def _capture(res, clip_path: Path, frames, fps, steps, s, out: Path, ckpt: Path,
         refine,
         trim,
     )
-    from physcap_jax.inference.capture_objective import part_markers_np
 
-    world, offsets, ground = _world(res, fps, steps)
-    T = res.q.shape[0]
-    n_frames = T - 1  # frames simulated after the initial pose
+    fps = sub.fps
+    steps = max(1, int(round(SIM_RATE / fps)))
+    ts = s.stage_frames if s.stage_frames is not None else max(1, int(round(0.33 * fps)))
+    s = dataclasses.replace(s, stage_frames=int(ts))
+    world, offsets = _world(sub, steps)
+    n_frames = sub.n_frames - 1  # frames simulated after the initial pose
     nst = -(-n_frames // s.stage_frames)
     m_max = s.max_states or max(2, nst)
-    structure = make_structure(res.body, ("time",) * m_max, stance="auto")
-    q0, qd0 = np.asarray(res.q[0], float), np.asarray(res.qdot[0], float)
+    structure = make_structure(sub.body, ("time",) * m_max, stance="auto")
+    q0, qd0 = sub.q0, sub.qdot0
     params = default_params(structure, q0, alpha=0.1, softness=1e-4, duration=0.25,
                             qdot0=qd0)
     hp = host_params(params)
     hp["root_target"][:] = [0.0, q0[4], q0[5]]
-    cf0 = controller_file(structure, params, world, body_scale=res.body_scale,
+    cf0 = controller_file(structure, params, world, body_scale=sub.body_scale,
                           marker_offsets=offsets, source=str(out / "controller.json"))
     sim_body = controller_body(cf0)
-    if not np.allclose([p.com for p in sim_body.parts], [p.com for p in res.body.parts],
+    if not np.allclose([p.com for p in sim_body.parts], [p.com for p in sub.body.parts],
                        atol=1e-9):
-        raise RuntimeError("capture: the controller file does not rebuild the retargeted "
+        raise RuntimeError("capture: the controller file does not rebuild the subject's "
                            "body")
     model, info = controller_world(cf0)
-    nchar = structure.layout.nchar
-    ref = part_markers_np(res.body_pos[1:], res.body_quat[1:], nchar)
-    problem = Problem(model, info, ref, steps, fps, s,
-                      target_box=None, target_scale=tuple([0.1] * structure.ntarget))
-    key = {"clip": _digest(res.target), "frames": list(frames),
-           "settings": repr(s)}
+    problem = Problem(model, info, sub.ref, steps, fps, s, target_box=None,
+                      target_scale=tuple([0.1] * structure.ntarget), rast=sub.rast,
+                      cams=sub.cams)
+    key = {"input": sub.digest, "frames": list(sub.frames), "settings": repr(s)}
     out.mkdir(parents=True, exist_ok=True)
     state = _load_checkpoint(ckpt, key) if resume else None
     if progress and state is not None:
@@ -205,8 +294,8 @@ def _capture(res, clip_path: Path, frames, fps, steps, s, out: Path, ckpt: Path,
     refine_log = []
     seconds = n_frames / fps
     st_chain, p_chain = trim(best.structure, best.params, best.chain)
-    motion = _replay(st_chain, p_chain, world, res, offsets, out, seconds, fps, False)
-    chain_err = _errors(motion, res)
+    motion = _replay(st_chain, p_chain, world, sub, offsets, out, seconds, fps, False)
+    chain_err = _errors(motion, sub)
     if s.refine and best.chain >= 1:
         t1 = time.perf_counter()
         feet = _foot_contact(motion, structure.layout)
@@ -218,23 +307,22 @@ def _capture(res, clip_path: Path, frames, fps, steps, s, out: Path, ckpt: Path,
         final = best
     st_f, p_f = trim(final.structure, final.params, final.chain) \
         if final.structure.nstates > final.chain else (final.structure, final.params)
-    motion = _replay(st_f, p_f, world, res, offsets, out, seconds, fps, preview)
-    err = _errors(motion, res)
+    motion = _replay(st_f, p_f, world, sub, offsets, out, seconds, fps, preview)
+    err = _errors(motion, sub)
     summary = {
-        "input": str(clip_path), "frames": list(frames), "fps": fps,
-        "sim_steps_per_frame": steps, "ground_height": ground,
+        "input": str(sub.source), "kind": sub.kind, "frames": list(sub.frames), "fps": fps,
+        "sim_steps_per_frame": steps, "ground_height": sub.ground, **sub.info,
         "structure": {"states": st_f.nstates, "transitions": list(st_f.kinds),
                       "loop": st_f.loop},
         "chain_structure": {"states": st_chain.nstates, "transitions": list(st_chain.kinds)},
         "objective": final.terms, "stages": state.history, "refinement": refine_log,
         "errors": err, "chain_errors": chain_err,
-        "retarget_marker_error_mm": 1000.0 * float(res.marker_error.mean()),
         "settings": {k: (list(v) if isinstance(v, tuple) else v)
-                     for k, v in dataclasses_asdict(s).items()},
-        "timings": {"retarget_s": retarget_s, "incremental_s": incr_s, "refine_s": refine_s,
+                     for k, v in dataclasses.asdict(s).items()},
+        "timings": {"prepare_s": sub.prep_s, "incremental_s": incr_s, "refine_s": refine_s,
                     "simulation_s": problem.sim_s, "cma_s": problem.cma_s,
                     "evaluations": problem.evaluations,
-                    "total_s": retarget_s + incr_s + refine_s},
+                    "total_s": sub.prep_s + incr_s + refine_s},
         "outputs": ["controller.json", "motion.npz", "capture.json"]
         + (["preview.mp4"] if preview else []) + ["objective.png"],
     }
@@ -243,12 +331,6 @@ def _capture(res, clip_path: Path, frames, fps, steps, s, out: Path, ckpt: Path,
     atomic_write_text(out / "capture.json", json.dumps(_plain(summary), indent=1) + "\n")
     _plot(state.history, out / "objective.png")
     return summary
-
-
-def dataclasses_asdict(s) -> dict:
-    import dataclasses
-
-    return dataclasses.asdict(s)
 
 
 def _plain(x):
@@ -266,7 +348,7 @@ def _plain(x):
     return x
 
 
-def _replay(structure, params: dict, world, res, offsets, out: Path, seconds: float,
+def _replay(structure, params: dict, world, sub, offsets, out: Path, seconds: float,
             fps: float, preview: bool):
     """Writes DIR/controller.json and replays it into DIR (motion.npz); returns the
     motion arrays."""
@@ -279,7 +361,7 @@ def _replay(structure, params: dict, world, res, offsets, out: Path, seconds: fl
 
     cp = ControllerParams(**{k: jnp.asarray(v, jnp.float32) for k, v in params.items()})
     names = [f"state{i}" for i in range(structure.nstates)]
-    cf = controller_file(structure, cp, world, names=names, body_scale=res.body_scale,
+    cf = controller_file(structure, cp, world, names=names, body_scale=sub.body_scale,
                          marker_offsets=offsets, source=str(out / "controller.json"))
     save_controller(out / "controller.json", cf)
     cf = load_controller(out / "controller.json")
@@ -288,16 +370,23 @@ def _replay(structure, params: dict, world, res, offsets, out: Path, seconds: fl
         return {k: z[k] for k in z.files}
 
 
-def _errors(motion: dict, res) -> dict:
-    """Mean 15-marker distances (mm) of the simulated motion to the clip's markers and
-    to the retargeted motion's, frame by frame from the first frame."""
+def _errors(motion: dict, sub) -> dict:
+    """Mean 15-marker distances (mm) of the simulated motion to the input's markers (the
+    clip's, or truth.npz of a capture), frame by frame from the first frame, and for
+    mocap to the retargeted motion's; {} when there is nothing to compare with."""
+    if sub.truth is None:
+        return {}
     j = np.asarray(motion["joints"], float)
-    n = min(len(j), len(res.target))
-    clip = np.linalg.norm(j[:n] - res.target[:n], axis=-1)
-    ret = np.linalg.norm(j[:n] - res.joints[:n], axis=-1)
-    return {"frames_compared": int(n), "mean_joint_error_mm": 1000.0 * float(clip.mean()),
-            "mean_joint_error_vs_retargeted_mm": 1000.0 * float(ret.mean()),
-            "final_frame_error_mm": 1000.0 * float(clip[-1].mean())}
+    n = min(len(j), len(sub.truth))
+    d = np.linalg.norm(j[:n] - sub.truth[:n], axis=-1)
+    rel = np.linalg.norm((j[:n] - j[:n, :1]) - (sub.truth[:n] - sub.truth[:n, :1]), axis=-1)
+    out = {"frames_compared": int(n), "mean_joint_error_mm": 1000.0 * float(d.mean()),
+           "mean_joint_error_pelvis_relative_mm": 1000.0 * float(rel.mean()),
+           "final_frame_error_mm": 1000.0 * float(d[-1].mean())}
+    if sub.retargeted is not None:
+        ret = np.linalg.norm(j[:n] - sub.retargeted[:n], axis=-1)
+        out["mean_joint_error_vs_retargeted_mm"] = 1000.0 * float(ret.mean())
+    return out
 
 
 def _foot_contact(motion: dict, layout) -> np.ndarray:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["parse_frames", "parse_views", "prepare_masks", "track_capture"]
+__all__ = ["parse_frames", "parse_views", "prepare_masks", "track_capture", "truth_for"]
 
 
 def parse_views(text: str | None, n_views: int) -> list[int]:
@@ -81,7 +81,7 @@ def prepare_masks(masks: np.ndarray, cameras, width: int | None):
     return out, [c.resized(width, h) for c in cameras]
 
 
-def _truth_for(cap, lo: int, hi: int):
+def truth_for(cap, lo: int, hi: int):
     """Truth markers (hi - lo, 15, 3) matched by time to frames lo..hi-1, or None."""
     if cap.truth_joints is None:
         return None
@@ -226,7 +226,7 @@ def track_capture(capture, out, *, method: str = "physics", prior: str = "mocap"
         raise
     vsel = parse_views(views, cap.n_views)
     lo, hi = parse_frames(frames, cap.n_frames)
-    truth = _truth_for(cap, lo, hi)
+    truth = truth_for(cap, lo, hi)
     if lo == 0:
         init = cap.init_joints
     elif truth is not None:

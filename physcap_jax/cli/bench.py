@@ -52,6 +52,31 @@ def register(bench_sub, fmt) -> None:
             "physcap_jax/bench/track.py for the method."))
     add_track_arguments(bt)
     bt.set_defaults(handler=lambda args: run_track(args)[1])
+    bc = bench_sub.add_parser(
+        "capture", formatter_class=fmt,
+        help="controller-capture throughput (thesis ch. 5)",
+        description=_paragraphs(
+            "Runs `physcap capture --mocap` (no refinement) on the first --frames frames of "
+            "a clip (default: CMU 02_01 of the shared data) in stages of --stage-frames "
+            "frames, and reports from the stages after the first (which compiles) "
+            "generations/s and candidate-steps/s, the shares of simulation and CMA-ES, the "
+            "total time and the joint error reached. One row capture/mocap; batch = "
+            "simulated worlds per generation. See physcap_jax/bench/capture.py."))
+    bc.add_argument("--json", action="store_true",
+                    help="print the JSON list of rows on stdout; default: a table")
+    bc.add_argument("--clip", default=None, metavar="CLIP", help="mocap clip (default: "
+                    "cmu/02_01.bvh of the shared data)")
+    bc.add_argument("--frames", type=_positive_int, default=81, metavar="N",
+                    help="frames of the clip (default: %(default)s)")
+    bc.add_argument("--stage-frames", type=_positive_int, default=40, metavar="N",
+                    help="frames per stage (default: %(default)s)")
+    bc.add_argument("--generations", type=_positive_int, default=5, metavar="N",
+                    help="CMA-ES generations per stage (default: %(default)s)")
+    bc.add_argument("--seeds", type=_positive_int, default=3, metavar="K",
+                    help="CMA-ES runs per variant (default: %(default)s)")
+    bc.add_argument("--population", type=int, default=None, metavar="N",
+                    help="candidates per CMA-ES run (default: pycma's)")
+    bc.set_defaults(handler=lambda args: run_capture(args)[1])
     bp = bench_sub.add_parser(
         "replay", formatter_class=fmt, help="controlled steps per second (the walk)",
         description=_paragraphs(
@@ -276,3 +301,26 @@ def run_track(args) -> tuple[list[dict], str]:
     return rows, (f"bench track: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; "
                   f"fastest {best['per_s']:.2f} frames/s ({best['name']}, {best['batch']} "
                   "particles)")
+
+
+def run_capture(args) -> tuple[list[dict], str]:
+    """Run `bench capture` for parsed arguments; print the rows; return them and a
+    summary."""
+    from physcap_jax.bench.capture import bench_capture
+
+    if args.population is not None and args.population < 4:
+        raise ValueError(f"--population: must be >= 4, got {args.population}")
+    rows = bench_capture(args.clip, args.frames, args.stage_frames, args.population,
+                         args.generations, args.seeds, progress=sys.stderr)
+    r = rows[0]
+    if args.json:
+        print(json.dumps(rows, indent=1))
+    else:
+        head = ("name", "worlds", "cand-steps/s", "gen/s", "sim share", "CMA share",
+                "total s", "error mm")
+        print(text_table(head, [(r["name"], str(r["batch"]), f"{r['per_s']:.0f}",
+                                 f"{r['generations_per_s']:.3f}",
+                                 f"{r['simulation_share']:.2f}", f"{r['cma_share']:.3f}",
+                                 f"{r['total_s']:.0f}", f"{r['mean_joint_error_mm']:.1f}")]))
+    return rows, (f"bench capture: {r['frames']} frames in {r['total_s']:.0f} s; "
+                  f"{r['per_s']:.0f} candidate-steps/s on {r['cpu']} ({r['isa']})")

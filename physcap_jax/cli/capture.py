@@ -1,4 +1,5 @@
-"""`physcap capture`: controller capture (thesis ch. 5) from a mocap clip."""
+"""`physcap capture`: controller capture (thesis ch. 5) from a mocap clip or from the
+silhouettes of a capture directory."""
 
 from __future__ import annotations
 
@@ -16,26 +17,37 @@ def register(sub, fmt) -> None:
     """Adds ``capture`` to the ``physcap`` subparsers."""
     c = sub.add_parser(
         "capture", formatter_class=fmt,
-        help="estimate a state-space controller from a mocap clip -> controller.json",
+        help="estimate a state-space controller from silhouettes or a mocap clip -> "
+             "controller.json",
         description=_paragraphs(
-            "Controller capture (thesis 5.5): retarget the clip onto the body model, then "
+            "Controller capture (thesis 5.5): from a capture directory (silhouettes, "
+            "cameras, init.json; the image likelihood of eq. 5.14) or from a mocap clip "
+            "(--mocap: retargeted onto the body model; the marker likelihood of eq. 5.18), "
             "fit a chain of time-transition states by CMA-ES over an expanding window "
             "(stages of --stage-frames frames; at each stage the last one or two states "
             "are re-optimised and a new state is tried, --seeds runs each, all candidates "
             "of a stage simulated as one batch), then refine the structure (transitions "
             "on foot contact, a loop) when that costs less than 15 % of the objective.",
-            "Only motion-capture input (--mocap) is available; capture from silhouettes "
-            "(a capture directory) and PCA pose priors are not built yet."),
+            "PCA pose priors (--prior) and gradient refinement are not built yet: the "
+            "targets are joint angles."),
         epilog=_paragraphs(
             "Outputs in DIR: controller.json (replayable alone: `physcap replay "
             "DIR/controller.json --seconds S --fps F` gives DIR/motion.npz again), "
-            "motion.npz (the controller's simulated motion in the clip's coordinates, the "
-            "ground at the clip's floor height), preview.mp4, capture.json (structure, "
-            "objective terms per stage, joint errors against the clip in mm, timings), "
+            "motion.npz (the controller's simulated motion in the input's coordinates; for "
+            "a clip the ground at its floor height), preview.mp4, capture.json (structure, "
+            "objective terms per stage, joint errors in mm against the clip or the "
+            "capture's truth.npz, timings), "
             "objective.png, capture.ckpt (the checkpoint after every stage; --resume "
             "continues from it with the same inputs and options)."))
-    c.add_argument("--mocap", metavar="CLIP", required=True,
+    c.add_argument("capture", metavar="CAPTURE", nargs="?", default=None,
+                   help="capture directory (docs/formats.md); or give --mocap")
+    c.add_argument("--mocap", metavar="CLIP", default=None,
                    help="mocap clip: .bvh, or .amc with its .asf beside it (or --asf)")
+    c.add_argument("--views", default="all", metavar="V,...",
+                   help="views of the capture to use (default: all)")
+    c.add_argument("--image-width", type=_positive_int, default=80, metavar="W",
+                   help="masks wider than W pixels are averaged down to W (default: "
+                        "%(default)s)")
     c.add_argument("--asf", metavar="ASF", default=None, help="skeleton of an .amc clip")
     c.add_argument("--out", metavar="DIR", required=True, help="output directory")
     c.add_argument("--frames", metavar="A:B", default=None,
@@ -65,8 +77,12 @@ def _check(args) -> None:
     from pathlib import Path
 
     output_dir(args.out, files=_OUTPUTS)
-    if not Path(args.mocap).is_file():
+    if (args.capture is None) == (args.mocap is None):
+        raise ValueError("capture: give a CAPTURE directory or --mocap CLIP (one of them)")
+    if args.mocap is not None and not Path(args.mocap).is_file():
         raise ValueError(f"{args.mocap}: --mocap: file not found")
+    if args.capture is not None and not Path(args.capture).is_dir():
+        raise ValueError(f"{args.capture}: not a capture directory")
     if args.population is not None and args.population < 4:
         raise ValueError(f"--population: must be >= 4, got {args.population}")
 
@@ -85,14 +101,19 @@ def _settings(args):
 
 
 def _capture(args) -> str:
-    from physcap_jax.app.capture import capture_mocap
+    from physcap_jax.app.capture import capture_images, capture_mocap
 
-    r = capture_mocap(args.mocap, args.out, frames=args.frames, settings=_settings(args),
-                      resume=args.resume, progress=not args.no_progress,
-                      preview=not args.no_preview, asf=args.asf)
+    common = dict(frames=args.frames, settings=_settings(args), resume=args.resume,
+                  progress=not args.no_progress, preview=not args.no_preview)
+    if args.mocap is not None:
+        r = capture_mocap(args.mocap, args.out, asf=args.asf, **common)
+    else:
+        r = capture_images(args.capture, args.out, views=args.views,
+                           image_width=args.image_width, **common)
     st, e = r["structure"], r["errors"]
     loop = "" if st["loop"] is None else f", loop to state {st['loop']}"
+    err = (f"mean joint error {e['mean_joint_error_mm']:.1f} mm over "
+           f"{e['frames_compared']} frames" if e else "no truth to compare with")
     return (f"capture: {r['input']} -> {args.out}: {st['states']} state(s) "
-            f"({', '.join(st['transitions'])}{loop}); mean joint error "
-            f"{e['mean_joint_error_mm']:.1f} mm over {e['frames_compared']} frames; "
+            f"({', '.join(st['transitions'])}{loop}); {err}; "
             f"{r['timings']['total_s']:.0f} s")

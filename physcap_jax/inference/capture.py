@@ -232,12 +232,14 @@ class Problem:
 
     model: object
     info: object
-    ref: np.ndarray  # (T, 3 nchar, 3) reference part markers, frame 1 .. T
+    ref: np.ndarray  # (T, 3 nchar, 3) reference part markers, or (T, V, H, W) masks
     steps: int  # simulator steps per frame
     fps: float
     settings: CaptureSettings
     target_box: tuple | None = None
     target_scale: tuple = ()
+    rast: object = None  # the body's Rasterizer when `ref` holds silhouettes
+    cams: object = None  # their CameraArrays
     evaluations: int = 0
     sim_s: float = 0.0
     cma_s: float = 0.0
@@ -262,7 +264,8 @@ def evaluate(problem: Problem, structure: Structure, plist: list[dict], n_obs: i
     t0 = time.perf_counter()
     out = run_window(structure, problem.model, problem.info, stack_params(pad),
                      problem.ref, n_obs, problem.n_tail, problem.steps,
-                     problem.settings.chunk, problem.weights())
+                     problem.settings.chunk, problem.weights(), problem.rast,
+                     problem.cams)
     problem.sim_s += time.perf_counter() - t0
     problem.evaluations += n
     return {k: v[:n] for k, v in out.items()}
@@ -432,8 +435,10 @@ def incremental(problem: Problem, structure: Structure, init: dict, n_frames: in
         keep = Candidate(structure, state.current.params, float(cur["energy"][0]),
                          _terms(cur, 0, 0.0, s.lambdas), state.current.chain)
         best = min(res + [keep], key=lambda c: c.energy)
+        ncand = sum(_popsize(j[2], s) for j in jobs)
         state = CaptureState(i + 1, best, state.history + [{
             "stage": i + 1, "frames": n_obs, "seconds": time.perf_counter() - t0,
+            "candidates": ncand, "batch": max(batch, ncand),
             "tried": [{**lab, "energy": c.energy} for lab, c in zip(labels, res)],
             "chosen_states": best.chain, "energy": best.energy, "terms": best.terms}])
         if on_stage:

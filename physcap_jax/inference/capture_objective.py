@@ -4,14 +4,16 @@ controllers, evaluated on the simulator in fixed-length chunks of frames.
 E = lambda_l E_like + lambda_s E_stability + lambda_p E_prior + lambda_c E_contact
     + lambda_t E_torque
 
+- E_like, images (eq. 5.14): per observed frame the silhouette energy
+  A / (A + C) + B / (B + C) of every view (`vision.likelihood.frame_energy`), the
+  simulated body drawn by the soft rasterizer, summed over frames and views.
 - E_like, motion capture (eq. 5.18): the squared distances between three markers per
   body part of the simulated character and of the reference motion, summed over the
   observed frames. The three markers of a part are its centre of mass and the points
   `MARKER_ARM` metres along its local x and y axes (the thesis does not say where its
   markers sit; these see the part's position and orientation).
-- E_stability (eq. 5.19, mocap form): the same distances between the simulated frames
-  T + 1 .. T + Delta T after the window and the reference markers of the last observed
-  frame T.
+- E_stability (eq. 5.19): the same energy (or distances) between the simulated frames
+  T + 1 .. T + Delta T after the window and the last observed frame T.
 - E_contact (eq. 5.28): 10 000 for every completed FSM state during which the contact
   state of the character (the set of its parts supported by the environment, sampled at
   every frame) changed more than once.
@@ -102,16 +104,26 @@ def part_markers_np(body_pos, body_quat, nchar: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _chunk_fn(structure, frames: int, steps: int):
-    """The compiled chunk: `frames` frames of `steps` simulator steps for a batch."""
+def _chunk_fn(structure, frames: int, steps: int, rast=None):
+    """The compiled chunk: `frames` frames of `steps` simulator steps for a batch; with
+    a rasterizer `rast` the references are silhouettes (image likelihood)."""
     from physcap_jax.sim.compile import jit
+    from physcap_jax.vision.likelihood import frame_energy
 
     policy = controller_policy(structure)
     nchar = structure.layout.nchar
     nang = structure.layout.nang
 
+    def distances(states, ref_t, stab_ref, cams):
+        if rast is None:
+            mk = part_markers(states.xpos, states.xquat, nchar)  # (B, K, 3)
+            return (jnp.sum((mk - ref_t[None]) ** 2, (-1, -2)),
+                    jnp.sum((mk - stab_ref[None]) ** 2, (-1, -2)))
+        hyp = rast(states.xpos[:, :nchar], states.xquat[:, :nchar], cams)  # (B, V, H, W)
+        return frame_energy(hyp, ref_t), frame_energy(hyp, stab_ref)
+
     def chunk(model, states, ps, info, acc: Accumulators, params, ref, w_obs, w_stab,
-              stab_ref):
+              stab_ref, cams):
         m0 = model.topo.motor_row_start
 
         def frame(carry, xs):
@@ -121,9 +133,7 @@ def _chunk_fn(structure, frames: int, steps: int):
                 model, states, None, steps, policy=policy, params=params, policy_state=ps,
                 info=info, params_axes=0, devices=None)
             live = (wo + ws) > 0
-            mk = part_markers(states.xpos, states.xquat, nchar)  # (B, K, 3)
-            d_obs = jnp.sum((mk - ref_t[None]) ** 2, (-1, -2))
-            d_stab = jnp.sum((mk - stab_ref[None]) ** 2, (-1, -2))
+            d_obs, d_stab = distances(states, ref_t, stab_ref, cams)
             tau = states.lam[:, m0:m0 + nang] / model.dt
             bad = jnp.any(nonfinite, 0) | ~jnp.all(jnp.isfinite(states.xpos), (1, 2))
             sup = info.supported[:, :nchar]
@@ -147,6 +157,8 @@ def _chunk_fn(structure, frames: int, steps: int):
                                                   (ref, w_obs, w_stab))
         return states, ps, info, acc
 
+    # the rasterizer runs faster without the simulator's XLA options (docs/design.md),
+    # but one program holds both here; the simulator's options are kept
     return jit(chunk)
 
 
@@ -179,7 +191,7 @@ def _initial_impl(structure, model, params, info):
 
 
 def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, steps: int,
-               chunk: int, weights: Weights | None = None):
+               chunk: int, weights: Weights | None = None, rast=None, cams=None):
     """The window's objective terms for a batch of candidates.
 
     Args:
@@ -191,6 +203,8 @@ def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, ste
         n_obs: observed frames T; n_tail: frames Delta T of the stability term.
         steps: simulator steps per frame; chunk: frames per compiled call K.
         weights: lambda_l, lambda_s, lambda_c, lambda_t (default all 1).
+        rast, cams: the body's `vision.raster.Rasterizer` and the V views
+            (`CameraArrays`) for silhouette references; None for markers.
 
     Returns:
         dict of (B,) numpy arrays: like, stability, contact, torque (eq. 5.29), failed,
@@ -205,12 +219,13 @@ def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, ste
     w_stab = ((np.arange(nfr) >= n_obs) & (np.arange(nfr) < total)).astype(np.float32)
     refs = ref[jnp.asarray(idx)]
     stab_ref = ref[n_obs - 1]
-    fn = _chunk_fn(structure, int(chunk), int(steps))
+    fn = _chunk_fn(structure, int(chunk), int(steps), rast)
     states, ps, inf, acc = _initial(structure, model, info, params)
     for c in range(nchunks):
         sl = slice(c * chunk, (c + 1) * chunk)
         states, ps, inf, acc = fn(model, states, ps, inf, acc, params, refs[sl],
-                                  jnp.asarray(w_obs[sl]), jnp.asarray(w_stab[sl]), stab_ref)
+                                  jnp.asarray(w_obs[sl]), jnp.asarray(w_stab[sl]), stab_ref,
+                                  cams)
     w = weights or Weights(*(jnp.ones(()),) * 4)
     like = np.asarray(acc.like, np.float64)
     stab = np.asarray(acc.stability, np.float64)
