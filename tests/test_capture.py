@@ -210,7 +210,7 @@ def test_capture_end_to_end(tmp_path):
             "--stage-frames", "12", "--seeds", "1", "--population", "8",
             "--generations", "3", "--no-preview", "--no-progress"]
     assert main(argv) == 0
-    for f in ("controller.json", "motion.npz", "capture.json", "objective.png",
+    for f in ("controller.json", "motion.npz", "capture.json", "objective.png", "plot.png",
               "capture.ckpt"):
         assert (out / f).is_file(), f
     rep = json.loads((out / "capture.json").read_text())

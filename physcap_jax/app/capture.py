@@ -14,7 +14,9 @@
 4. Outputs: DIR/controller.json (replayable alone), DIR/motion.npz and preview.mp4 (the
    controller replayed by `physcap replay`'s code, so `physcap replay
    DIR/controller.json --seconds S --fps F` writes the same motion), DIR/capture.json
-   (structure found, objective terms per stage, timings, errors) and DIR/objective.png.
+   (structure found, objective terms per stage, timings, errors), DIR/objective.png and
+   DIR/plot.png (joint angles, contacts and ground reaction force over time, as
+   `physcap plot`).
 
 Only motion-capture input is built: capture from silhouettes (a capture directory) is
 not available yet, and PCA pose priors are not used (targets are joint angles).
@@ -106,6 +108,7 @@ class _Subject:
     ground: float  # floor height (m)
     ref: np.ndarray  # frames 1 .. T - 1: part markers (T-1, 3 nchar, 3) or masks
     truth: np.ndarray | None  # (T, 15, 3) markers to report errors against
+    q_ref: np.ndarray | None  # (T, ndof) reference poses (mocap): initial state targets
     retargeted: np.ndarray | None  # (T, 15, 3) the retargeted clip's own markers
     digest: str
     prep_s: float = 0.0
@@ -162,7 +165,8 @@ def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
         np.asarray(res.q[0], float), np.asarray(res.qdot[0], float),
         float(res.info.get("contact_params", (0.0,))[0]),
         part_markers_np(res.body_pos[1:], res.body_quat[1:], nchar), np.asarray(res.target),
-        np.asarray(res.joints), _digest(res.target), time.perf_counter() - t_start,
+        np.asarray(res.q, float), np.asarray(res.joints), _digest(res.target),
+        time.perf_counter() - t_start,
         {"retarget_marker_error_mm": 1000.0 * float(res.marker_error.mean())})
     return _capture(sub, s, out, ckpt, resume, progress, preview)
 
@@ -212,7 +216,7 @@ def capture_images(capture_dir, out_dir, frames: str | None = None, settings=Non
     sub = _Subject(
         "images", Path(capture_dir), (lo, hi), float(cap.fps), body,
         np.asarray(body_scale), np.asarray(q0, float), np.zeros_like(np.asarray(q0, float)),
-        0.0, np.asarray(masks[1:], np.float32), truth, None, _digest(masks),
+        0.0, np.asarray(masks[1:], np.float32), truth, None, None, _digest(masks),
         time.perf_counter() - t_start,
         {"init_fit_error_mm": 1000.0 * float(fit), "views": vsel,
          "image_size": [int(masks.shape[-1]), int(masks.shape[-2])]},
@@ -287,8 +291,12 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
             bar.stage_done(st)
 
     t0 = time.perf_counter()
+    hint = None
+    if sub.q_ref is not None:
+        def hint(n):  # a new state aims at the reference pose where its window ends
+            return sub.q_ref[min(n, len(sub.q_ref) - 1), 6:]
     state = incremental(problem, structure, hp, n_frames, state, on_stage,
-                        bar.generation if bar else None)
+                        bar.generation if bar else None, target_hint=hint)
     incr_s = time.perf_counter() - t0
     best = state.current
     refine_log = []
@@ -324,12 +332,16 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
                     "evaluations": problem.evaluations,
                     "total_s": sub.prep_s + incr_s + refine_s},
         "outputs": ["controller.json", "motion.npz", "capture.json"]
-        + (["preview.mp4"] if preview else []) + ["objective.png"],
+        + (["preview.mp4"] if preview else []) + ["objective.png", "plot.png"],
     }
     from physcap_jax.io.atomic import atomic_write_text
 
     atomic_write_text(out / "capture.json", json.dumps(_plain(summary), indent=1) + "\n")
     _plot(state.history, out / "objective.png")
+    from physcap_jax.app.plot import load_plot_motion, plot_motion
+
+    plot_motion(load_plot_motion(out / "motion.npz"), out / "plot.png",
+                source=str(out / "motion.npz"))  # contacts and ground forces over time
     return summary
 
 

@@ -10,7 +10,7 @@ from physcap_jax.cli.args import positive_int as _positive_int
 __all__ = ["register"]
 
 _OUTPUTS = ("controller.json", "motion.npz", "capture.json", "preview.mp4", "objective.png",
-            "capture.ckpt")
+            "plot.png", "capture.ckpt")
 
 
 def register(sub, fmt) -> None:
@@ -37,8 +37,9 @@ def register(sub, fmt) -> None:
             "a clip the ground at its floor height), preview.mp4, capture.json (structure, "
             "objective terms per stage, joint errors in mm against the clip or the "
             "capture's truth.npz, timings), "
-            "objective.png, capture.ckpt (the checkpoint after every stage; --resume "
-            "continues from it with the same inputs and options)."))
+            "objective.png, plot.png (as `physcap plot`), capture.ckpt (the checkpoint "
+            "after every stage; --resume continues from it with the same inputs and "
+            "options)."))
     c.add_argument("capture", metavar="CAPTURE", nargs="?", default=None,
                    help="capture directory (docs/formats.md); or give --mocap")
     c.add_argument("--mocap", metavar="CLIP", default=None,

@@ -372,16 +372,19 @@ def _with_chain(params: dict, m: int) -> dict:
     return p
 
 
-def _grow(params: dict, m: int) -> dict:
+def _grow(params: dict, m: int, target=None) -> dict:
     """S_M -> S_M+: state m - 1 gets the initial duration 0.25 s of Algorithm 4 (line 4)
-    and state m (a copy of it) becomes the end of the chain."""
+    and state m (a copy of it, or with the joint-angle `target` when given) becomes the
+    end of the chain."""
     p = _with_chain(params, m + 1)
     p["duration"][m - 1] = 0.25
+    if target is not None:
+        p["target"][m:] = target
     return p
 
 
 def stage_jobs(problem: Problem, structure: Structure, current: Candidate, n_obs: int,
-               seed: int, grow: bool) -> tuple[list, list]:
+               seed: int, grow: bool, target=None) -> tuple[list, list]:
     """The BatchOp jobs of one stage: re-optimise S_M and (grow) try S_M+, each with the
     last one and the last two states varied, each with `seeds` seeds; returns (jobs,
     labels)."""
@@ -389,7 +392,8 @@ def stage_jobs(problem: Problem, structure: Structure, current: Candidate, n_obs
     jobs, labels = [], []
     variants = [("keep", current.chain, current.params)]
     if grow:
-        variants.append(("add", current.chain + 1, _grow(current.params, current.chain)))
+        variants.append(("add", current.chain + 1, _grow(current.params, current.chain,
+                                                          target)))
     for name, m, p in variants:
         for last in (1, 2):
             if last > m:
@@ -405,11 +409,16 @@ def stage_jobs(problem: Problem, structure: Structure, current: Candidate, n_obs
 
 
 def incremental(problem: Problem, structure: Structure, init: dict, n_frames: int,
-                state: CaptureState | None = None, on_stage=None, progress=None
-                ) -> CaptureState:
+                state: CaptureState | None = None, on_stage=None, progress=None,
+                target_hint=None) -> CaptureState:
     """Algorithm 5 from the start or from a checkpointed `state`: stages of T_s frames;
     at each stage re-optimise the chain and try adding a state (every variant one
     BatchOp, all in one batch), keep the lowest E.
+
+    `target_hint(n)` (optional, joint-angle targets only): the initial target (nt,) of a
+    state added at a stage whose window ends at frame n, e.g. the reference pose there
+    (for mocap input; the thesis starts every state at the initial pose, Algorithm 4
+    line 4). The first state starts at `init`'s target unless a hint is given.
 
     `on_stage(state)` is called after every finished stage (the app checkpoints there).
     """
@@ -418,15 +427,19 @@ def incremental(problem: Problem, structure: Structure, init: dict, n_frames: in
     nst = -(-n_frames // ts)
     m_max = structure.nstates
     if state is None:
-        state = CaptureState(0, Candidate(structure, _with_chain(init, 1), math.inf, {}, 1))
+        p0 = _with_chain(init, 1)
+        if target_hint is not None:
+            p0["target"][:] = target_hint(min(ts, n_frames))
+        state = CaptureState(0, Candidate(structure, p0, math.inf, {}, 1))
     # one batch size for every stage: the largest stage's (2 variants x 2 x seeds jobs)
     codec2 = _codec(problem, structure, (0, 1))
     batch = 4 * s.seeds * _popsize(codec2, s)
     for i in range(state.stage, nst):
         n_obs = min((i + 1) * ts, n_frames)
         grow = i > 0 and state.current.chain < m_max
+        hint = target_hint(n_obs) if (target_hint is not None and grow) else None
         jobs, labels = stage_jobs(problem, structure, state.current, n_obs,
-                                  s.seed + 7919 * i, grow)
+                                  s.seed + 7919 * i, grow, hint)
         t0 = time.perf_counter()
         res = batch_op(problem, jobs, n_obs, batch,
                        progress=(lambda g, e, i=i: progress(i, g, e)) if progress else None)
