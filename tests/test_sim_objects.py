@@ -63,7 +63,8 @@ def test_segment_points_match_brute_force_with_points():
     s = np.linspace(0, 1, 401)[:, None]
     a = p[:, None, 0] + s * (p[:, None, 1] - p[:, None, 0])  # (120, 401, 3)
     b = p[:, None, 2] + s * (p[:, None, 3] - p[:, None, 2])
-    brute = np.min(np.linalg.norm(a[:, :, None] - b[:, None], axis=-1), axis=(1, 2))
+    # the least sampled distance, one segment pair at a time (all at once: 460 MB, 4 s)
+    brute = np.sqrt([np.min(np.sum((ai[:, None] - bi[None]) ** 2, -1)) for ai, bi in zip(a, b)])
     step = (np.linalg.norm(p[:, 1] - p[:, 0], axis=-1)
             + np.linalg.norm(p[:, 3] - p[:, 2], axis=-1)) / 400
     assert np.all(brute - step - 1e-6 <= got) and np.all(got <= brute + 1e-5)
@@ -84,12 +85,15 @@ def test_segment_box_points_pairwise_match_sampling():
     rot = np.stack([quat_to_mat_np(q / np.linalg.norm(q)) for q in rng.normal(size=(m, 4))])
     h = rng.uniform(0.05, 0.3, (m, 3))
     args = [jnp.asarray(x, jnp.float32) for x in (c, rot, h)]
-    pts = segment_box_points(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32), *args)
-    d, _ = point_box_distance(pts, *args)
+    # compiled: run op by op, the search and the 40 samplings took most of the test's time
+    distance = jax.jit(point_box_distance)
+    pts = jax.jit(segment_box_points)(jnp.asarray(a, jnp.float32),
+                                      jnp.asarray(b, jnp.float32), *args)
+    d, _ = distance(pts, *args)
     s = np.linspace(0, 1, 2001)[:, None]
     for i in range(m):
         samp = a[i] + s * (b[i] - a[i])
-        ds, _ = point_box_distance(jnp.asarray(samp, jnp.float32),
+        ds, _ = distance(jnp.asarray(samp, jnp.float32),
                                    *(jnp.broadcast_to(x[i], (len(s),) + x.shape[1:])
                                      for x in args))
         # the sampling's own error and the search's (half its final spacing, 1/1024 of
@@ -98,7 +102,7 @@ def test_segment_box_points_pairwise_match_sampling():
         lo, hi = float(jnp.min(ds)) - length / 2000, float(jnp.min(ds)) + length / 2048
         assert lo - 1e-6 <= float(d[i]) <= hi + 1e-6
     np.testing.assert_allclose(np.asarray(pts[:5]), a[:5], atol=1e-6)
-    mid, _ = point_box_distance(jnp.asarray(0.5 * (a + b), jnp.float32), *args)
+    mid, _ = distance(jnp.asarray(0.5 * (a + b), jnp.float32), *args)
     assert float(jnp.max(mid - d)) > 0.05
 
 
