@@ -28,7 +28,8 @@ def test_closest_segment_points_match_brute_force():
     for i in range(200):
         a = p[i, 0] + s[:, None] * (p[i, 1] - p[i, 0])
         b = p[i, 2] + s[:, None] * (p[i, 3] - p[i, 2])
-        brute = np.min(np.linalg.norm(a[:, None] - b[None], axis=-1))  # >= the true minimum
+        # >= the true minimum (min of squares, then one root: the same value, half the time)
+        brute = np.sqrt(np.min(np.sum((a[:, None] - b[None]) ** 2, -1)))
         step = (np.linalg.norm(p[i, 1] - p[i, 0]) + np.linalg.norm(p[i, 3] - p[i, 2])) / 800
         assert brute - step <= got[i] <= brute + 1e-5
     # the points lie on their segments
