@@ -203,10 +203,16 @@ def test_capture_end_to_end(tmp_path):
     """`physcap capture --mocap` on a short walk clip: every output, the controller
     replays to the same motion, the motion follows the clip, a bad resume is refused."""
     from physcap_jax.cli.main import main
+    from physcap_jax.mocap.pca import fit_pca, save_space
 
     clip = "../shared/data/mocap/cmu/02_01.bvh"
     out = tmp_path / "cap"
+    # a PCA prior (eq. 5.12) fitted to poses around the rest pose
+    rng = np.random.default_rng(0)
+    save_space(tmp_path / "space.npz", fit_pca(0.2 * rng.standard_normal((60, BODY.nang)),
+                                               variance=0.6, root="none"))
     argv = ["capture", "--mocap", clip, "--out", str(out), "--frames", "0:25",
+            "--prior", str(tmp_path / "space.npz"),
             "--stage-frames", "12", "--seeds", "1", "--population", "8",
             "--generations", "3", "--no-preview", "--no-progress"]
     assert main(argv) == 0
@@ -215,6 +221,10 @@ def test_capture_end_to_end(tmp_path):
         assert (out / f).is_file(), f
     rep = json.loads((out / "capture.json").read_text())
     assert rep["errors"]["frames_compared"] == 25
+    assert 1 <= rep["prior"]["components"] < BODY.nang
+    ctrl = json.loads((out / "controller.json").read_text())
+    assert "pca" in ctrl["encoding"]
+    assert len(ctrl["states"][0]["target"]) == rep["prior"]["components"]
     assert rep["errors"]["mean_joint_error_mm"] < 150.0
     assert len(rep["stages"]) == 2
     with np.load(out / "motion.npz") as z:
@@ -290,7 +300,13 @@ def test_capture_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
             (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
               "--frames", "5:2"], "--frames"),
             (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
-              "--resume"], "no checkpoint to resume from")):
+              "--resume"], "no checkpoint to resume from"),
+            (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
+              "--prior", "auto"], "--prior auto: not available yet"),
+            (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
+              "--prior", str(tmp_path / "walk.npz")], "--prior: file not found"),
+            (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
+              "--prior", "a.bvh,b.bvh"], "a.bvh: --prior: training clip not found")):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], err

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CHECKPOINT", "capture_images", "capture_mocap", "parse_frames"]
+__all__ = ["CHECKPOINT", "capture_images", "capture_mocap", "load_prior", "parse_frames"]
 
 CHECKPOINT = "capture.ckpt"
 _CKPT_FORMAT = "physcap-capture-checkpoint/1"
@@ -137,7 +137,7 @@ def _open_output(out_dir, settings, resume: bool):
 
 def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
                   resume: bool = False, progress: bool = True, preview: bool = True,
-                  asf=None) -> dict:
+                  asf=None, prior: str | None = None) -> dict:
     """Capture a controller from a mocap clip into `out_dir`; returns the summary dict
     (also written to DIR/capture.json).
 
@@ -145,6 +145,7 @@ def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
         ValueError: bad input (one line naming the file or option), before any output.
     """
     s, out, ckpt = _open_output(out_dir, settings, resume)
+    space = load_prior(prior, progress)
     from physcap_jax.mocap.load import load_clip
 
     clip = load_clip(clip_path, asf=asf)
@@ -168,12 +169,13 @@ def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
         np.asarray(res.q, float), np.asarray(res.joints), _digest(res.target),
         time.perf_counter() - t_start,
         {"retarget_marker_error_mm": 1000.0 * float(res.marker_error.mean())})
-    return _capture(sub, s, out, ckpt, resume, progress, preview)
+    return _capture(sub, s, out, ckpt, resume, progress, preview, space)
 
 
 def capture_images(capture_dir, out_dir, frames: str | None = None, settings=None,
                    resume: bool = False, progress: bool = True, preview: bool = True,
-                   views: str | None = None, image_width: int | None = 80) -> dict:
+                   views: str | None = None, image_width: int | None = 80,
+                   prior: str | None = None) -> dict:
     """Capture a controller from the silhouettes of a capture directory (SPEC: masks,
     cameras, init.json; truth.npz optional, for the reported errors) into `out_dir`.
 
@@ -182,6 +184,7 @@ def capture_images(capture_dir, out_dir, frames: str | None = None, settings=Non
     ground is z = 0. Masks wider than `image_width` are area-averaged down to it.
     """
     s, out, ckpt = _open_output(out_dir, settings, resume)
+    space = load_prior(prior, progress)
     from physcap_jax.app.track import parse_frames as track_frames
     from physcap_jax.app.track import parse_views, prepare_masks, truth_for
     from physcap_jax.io.capture import load_capture
@@ -221,7 +224,7 @@ def capture_images(capture_dir, out_dir, frames: str | None = None, settings=Non
         {"init_fit_error_mm": 1000.0 * float(fit), "views": vsel,
          "image_size": [int(masks.shape[-1]), int(masks.shape[-2])]},
         Rasterizer(body), stack_cameras(list(cams)))
-    return _capture(sub, s, out, ckpt, resume, progress, preview)
+    return _capture(sub, s, out, ckpt, resume, progress, preview, space)
 
 
 def _world(sub: _Subject, steps: int):
@@ -237,8 +240,42 @@ def _world(sub: _Subject, steps: int):
     return world, np.array([o for _, o in body.markers], float)
 
 
+def load_prior(prior: str | None, progress: bool = False):
+    """The PCA pose space of `prior`: None / "none" (joint-angle targets), a space file
+    written by `mocap.pca.save_space` (.npz; e.g. scripts/fit_priors.py), or
+    comma-separated training clips (.bvh / .amc), retargeted onto vondrak18 and fitted
+    here (`mocap.pca.fit_pca` of the joint angles q[6:], 95 % of the variance, box
+    +-4 sigma)."""
+    if prior is None or prior == "none":
+        return None
+    if prior == "auto":
+        raise ValueError("--prior auto: not available yet (give none, a pose-space .npz or "
+                         "training clips)")
+    from physcap_jax.mocap import pca
+
+    if prior.endswith(".npz"):
+        if not Path(prior).is_file():
+            raise ValueError(f"{prior}: --prior: file not found")
+        return pca.load_space(prior)
+    clips = [c.strip() for c in prior.split(",") if c.strip()]
+    for c in clips:
+        if not Path(c).is_file():
+            raise ValueError(f"{c}: --prior: training clip not found")
+    from physcap_jax.mocap.load import load_clip
+    from physcap_jax.mocap.retarget import retarget_clip
+
+    angles = []
+    for c in clips:
+        if progress:
+            print(f"capture: prior: retargeting {Path(c).name}", file=sys.stderr, flush=True)
+        res = retarget_clip(load_clip(c))
+        angles.append(np.asarray(pca.pose_angles(res.q, "none")))
+    return pca.fit_pca(np.concatenate(angles), name=",".join(Path(c).stem for c in clips),
+                       root="none")
+
+
 def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bool,
-             preview: bool) -> dict:
+             preview: bool, space=None) -> dict:
     import dataclasses
 
     from physcap_jax.app.controller import controller_body, controller_file, controller_world
@@ -259,10 +296,34 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
     n_frames = sub.n_frames - 1  # frames simulated after the initial pose
     nst = -(-n_frames // s.stage_frames)
     m_max = s.max_states or max(2, nst)
-    structure = make_structure(sub.body, ("time",) * m_max, stance="auto")
     q0, qd0 = sub.q0, sub.qdot0
-    params = default_params(structure, q0, alpha=0.1, softness=1e-4, duration=0.25,
-                            qdot0=qd0)
+    if space is None:
+        structure = make_structure(sub.body, ("time",) * m_max, stance="auto")
+        params = default_params(structure, q0, alpha=0.1, softness=1e-4, duration=0.25,
+                                qdot0=qd0)
+        box, tscale = None, (0.1,) * structure.ntarget
+
+        def encode(q):
+            return np.asarray(q, float)[6:]
+    else:
+        from physcap_jax.control.params import pca_structure_fields
+        from physcap_jax.mocap.pca import pose_angles
+
+        if space.n_angles != len(pose_angles(q0, space.root)):
+            raise ValueError(f"--prior: the pose space models {space.n_angles} angles, the "
+                             f"body {len(pose_angles(q0, space.root))} (root {space.root!r})")
+        structure = make_structure(sub.body, ("time",) * m_max, stance="auto",
+                                   **pca_structure_fields(space))
+
+        def encode(q):  # Algorithm 4, line 1: t = U^T (g(q) - b)
+            return np.asarray(space.project(pose_angles(np.asarray(q, np.float32),
+                                                        space.root)), float)
+
+        params = default_params(structure, q0, target=encode(q0), alpha=0.1, softness=1e-4,
+                                duration=0.25, qdot0=qd0, pca_basis=space.basis,
+                                pca_mean=space.mean)
+        box = (np.asarray(space.lo, float), np.asarray(space.hi, float))
+        tscale = tuple(float(x) for x in np.asarray(space.sigma))
     hp = host_params(params)
     hp["root_target"][:] = [0.0, q0[4], q0[5]]
     cf0 = controller_file(structure, params, world, body_scale=sub.body_scale,
@@ -273,10 +334,10 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
         raise RuntimeError("capture: the controller file does not rebuild the subject's "
                            "body")
     model, info = controller_world(cf0)
-    problem = Problem(model, info, sub.ref, steps, fps, s, target_box=None,
-                      target_scale=tuple([0.1] * structure.ntarget), rast=sub.rast,
-                      cams=sub.cams)
-    key = {"input": sub.digest, "frames": list(sub.frames), "settings": repr(s)}
+    problem = Problem(model, info, sub.ref, steps, fps, s, target_box=box,
+                      target_scale=tscale, rast=sub.rast, cams=sub.cams)
+    key = {"input": sub.digest, "frames": list(sub.frames), "settings": repr(s),
+           "prior": None if space is None else _digest(space.basis, space.mean)}
     out.mkdir(parents=True, exist_ok=True)
     state = _load_checkpoint(ckpt, key) if resume else None
     if progress and state is not None:
@@ -294,7 +355,7 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
     hint = None
     if sub.q_ref is not None:
         def hint(n):  # a new state aims at the reference pose where its window ends
-            return sub.q_ref[min(n, len(sub.q_ref) - 1), 6:]
+            return encode(sub.q_ref[min(n, len(sub.q_ref) - 1)])
     state = incremental(problem, structure, hp, n_frames, state, on_stage,
                         bar.generation if bar else None, target_hint=hint)
     incr_s = time.perf_counter() - t0
@@ -320,6 +381,8 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
     summary = {
         "input": str(sub.source), "kind": sub.kind, "frames": list(sub.frames), "fps": fps,
         "sim_steps_per_frame": steps, "ground_height": sub.ground, **sub.info,
+        "prior": None if space is None else {"name": space.name, "components": space.dim,
+                                             "root": space.root},
         "structure": {"states": st_f.nstates, "transitions": list(st_f.kinds),
                       "loop": st_f.loop},
         "chain_structure": {"states": st_chain.nstates, "transitions": list(st_chain.kinds)},

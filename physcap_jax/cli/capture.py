@@ -28,8 +28,9 @@ def register(sub, fmt) -> None:
             "are re-optimised and a new state is tried, --seeds runs each, all candidates "
             "of a stage simulated as one batch), then refine the structure (transitions "
             "on foot contact, a loop) when that costs less than 15 % of the objective.",
-            "PCA pose priors (--prior) and gradient refinement are not built yet: the "
-            "targets are joint angles."),
+            "With --prior the state targets are coefficients of a PCA pose space (U t + b, "
+            "eq. 5.12) inside +-4 sigma (eq. 5.26); --prior auto and gradient refinement "
+            "are not built yet."),
         epilog=_paragraphs(
             "Outputs in DIR: controller.json (replayable alone: `physcap replay "
             "DIR/controller.json --seconds S --fps F` gives DIR/motion.npz again), "
@@ -62,6 +63,10 @@ def register(sub, fmt) -> None:
                    help="candidates per CMA-ES run, >= 4 (default: 4 + 3 ln(dimension))")
     c.add_argument("--generations", type=_positive_int, default=20, metavar="N",
                    help="CMA-ES generations per stage (default: %(default)s)")
+    c.add_argument("--prior", default="none", metavar="none|SPACE.npz|CLIP,...",
+                   help="PCA pose prior of the state targets (thesis 5.4.1.2): none (joint "
+                        "angles, default), a pose-space file (scripts/fit_priors.py), or "
+                        "training clips to fit one from (disjoint from the input)")
     c.add_argument("--no-refine", action="store_true",
                    help="skip the structure refinement (Algorithm 6)")
     c.add_argument("--quick", action="store_true",
@@ -105,7 +110,8 @@ def _capture(args) -> str:
     from physcap_jax.app.capture import capture_images, capture_mocap
 
     common = dict(frames=args.frames, settings=_settings(args), resume=args.resume,
-                  progress=not args.no_progress, preview=not args.no_preview)
+                  progress=not args.no_progress, preview=not args.no_preview,
+                  prior=args.prior)
     if args.mocap is not None:
         r = capture_mocap(args.mocap, args.out, asf=args.asf, **common)
     else:
