@@ -138,21 +138,23 @@ def test_contact_transitions_and_loop():
 
 @pytest.fixture(scope="module")
 def window_world():
-    """A standing body in a world with the controller's rows, one 2-state controller."""
+    """A body dropped from 3 cm in a world with the controller's rows, one 2-state
+    controller (the feet land during the first state)."""
     from physcap_jax.app.controller import WorldSpec, controller_file, controller_world
+    from physcap_jax.control.presets import stance_pose
 
     st = _structure(2)
-    q0 = np.asarray(__import__("physcap_jax.control.presets", fromlist=["stance_pose"])
-                    .stance_pose(BODY), float)
-    params = default_params(st, q0, alpha=0.1, softness=1e-4, duration=0.05)
+    q0 = np.asarray(stance_pose(BODY), float)
+    q0[2] += 0.03
+    params = default_params(st, q0, alpha=0.1, softness=1e-4, duration=0.15)
     cf = controller_file(st, params, WorldSpec())
     model, info = controller_world(cf)
     return st, host_params(params), model, info
 
 
 def test_window_objective_matches_a_plain_rollout(window_world):
-    """E_like, E_stability and E_torque of `run_window` (chunks of K frames, padded) equal
-    the same sums computed from one `sim.step.rollout` of the controller."""
+    """E_like, E_stability, E_torque and E_contact of `run_window` (chunks of K frames,
+    padded) equal the same sums computed from one `sim.step.rollout` of the controller."""
     import jax
 
     from physcap_jax.control.policy import (
@@ -160,11 +162,16 @@ def test_window_objective_matches_a_plain_rollout(window_world):
         initial_policy_state,
         initial_world_state,
     )
-    from physcap_jax.inference.capture_objective import part_markers_np, run_window
+    from physcap_jax.inference.capture_objective import (
+        CONTACT_PENALTY,
+        contact_groups,
+        part_markers_np,
+        run_window,
+    )
     from physcap_jax.sim.step import rollout
 
     st, hp, model, info = window_world
-    steps, n_obs, n_tail, chunk = 2, 5, 2, 4
+    steps, n_obs, n_tail, chunk = 2, 10, 2, 4
     nchar = st.layout.nchar
     rng = np.random.default_rng(3)
     p2 = {k: np.array(v) for k, v in hp.items()}
@@ -181,9 +188,26 @@ def test_window_objective_matches_a_plain_rollout(window_world):
         prm = cap.stack_params([hp_j])
         prm = jax.tree_util.tree_map(lambda x: x[0], prm)
         s0 = initial_world_state(model, info, prm)
-        ps0 = initial_policy_state(st, model, s0)
-        _, (states, _), _, _ = rollout(model, s0, None, (n_obs + n_tail) * steps,
-                                       policy=policy, params=prm, policy_state=ps0)
+        nst = (n_obs + n_tail) * steps
+        ps0 = initial_policy_state(st, model, s0, record=nst)
+        _, (states, infos), ps, _ = rollout(model, s0, None, nst, policy=policy,
+                                            params=prm, policy_state=ps0)
+        # E_contact by hand: grouped support and FSM state at every frame's last step
+        ends = np.arange(steps - 1, nst, steps)
+        sup = np.asarray(infos.supported)[ends]
+        grp = np.stack([sup[:, list(g)].any(1) for g in contact_groups(st.layout)], 1)
+        idx = np.asarray(ps.trace_index)[ends]
+        pen, changes, seen_changes, prev_i = 0.0, 0, 0, 0
+        for f in range(len(ends)):
+            changed = f > 0 and bool(np.any(grp[f] != grp[f - 1]))
+            seen_changes += changed
+            if idx[f] != prev_i:
+                pen += CONTACT_PENALTY if changes > 1 else 0.0
+                changes = 0
+            changes += changed
+            prev_i = idx[f]
+        assert seen_changes >= 1 and idx[-1] == 1  # the feet landed; state 1 reached
+        assert out["contact"][j] == pen
         xp = np.asarray(states.xpos)[steps - 1::steps]
         xq = np.asarray(states.xquat)[steps - 1::steps]
         mk = part_markers_np(xp, xq, nchar)

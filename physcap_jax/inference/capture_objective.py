@@ -15,8 +15,10 @@ E = lambda_l E_like + lambda_s E_stability + lambda_p E_prior + lambda_c E_conta
 - E_stability (eq. 5.19): the same energy (or distances) between the simulated frames
   T + 1 .. T + Delta T after the window and the last observed frame T.
 - E_contact (eq. 5.28): 10 000 for every completed FSM state during which the contact
-  state of the character (the set of its parts supported by the environment, sampled at
-  every frame) changed more than once.
+  state of the character changed more than once. The contact state is sampled at every
+  frame: per foot whether any of its parts (foot, toes) is supported by the environment,
+  and for every other part whether it is (`contact_groups`): a foot rolling from heel to
+  toes is one contact, not two changes.
 - E_torque (eq. 5.29): sqrt(sum_t ||tau_t||^2) of the motor torques (the motor rows'
   impulses / dt) at the observed frames.
 - E_prior (eq. 5.27) is computed on the host from the parameter vectors
@@ -47,7 +49,8 @@ from physcap_jax.math.rotations import quat_to_mat
 from physcap_jax.sim.step import rollout_batch, zero_info
 
 __all__ = ["CONTACT_PENALTY", "FAILED", "MARKER_ARM", "Accumulators", "Weights",
-           "part_markers", "part_markers_np", "run_window"]
+           "contact_groups", "grouped_contact", "part_markers", "part_markers_np",
+           "run_window"]
 
 MARKER_ARM = 0.1  # m: the second and third marker of a part, along its local x and y
 CONTACT_PENALTY = 10_000.0  # eq. (5.28)
@@ -73,9 +76,23 @@ class Accumulators(eqx.Module):
     torque_sq: jax.Array  # sum of ||tau||^2 at observed frames
     contact: jax.Array  # E_contact so far
     changes: jax.Array  # (B,) int32 contact changes in the current FSM state
-    prev_contact: jax.Array  # (B, nchar) bool contact state at the previous frame
+    prev_contact: jax.Array  # (B, G) bool contact state at the previous frame
     prev_index: jax.Array  # (B,) int32 FSM state at the previous frame
     failed: jax.Array  # (B,) bool a non-finite state was met
+    seen: jax.Array  # (B,) bool prev_contact holds a simulated frame (not the start)
+
+
+def contact_groups(layout) -> tuple:
+    """The contact groups of a body layout: one tuple of part indices per group, first
+    the right foot's parts, then the left foot's, then every other character part alone."""
+    feet = [tuple(int(i) for i in p) for p in layout.foot_parts]
+    used = {i for f in feet for i in f}
+    return tuple(feet) + tuple((i,) for i in range(layout.nchar) if i not in used)
+
+
+def grouped_contact(supported, groups):
+    """(..., G) bool: per group whether any of its parts is in `supported` (..., nb)."""
+    return jnp.stack([jnp.any(supported[..., list(g)], -1) for g in groups], -1)
 
 
 def _offsets(dtype=jnp.float32):
@@ -113,6 +130,7 @@ def _chunk_fn(structure, frames: int, steps: int, rast=None):
     policy = controller_policy(structure)
     nchar = structure.layout.nchar
     nang = structure.layout.nang
+    groups = contact_groups(structure.layout)
 
     def distances(states, ref_t, stab_ref, cams):
         if rast is None:
@@ -136,8 +154,8 @@ def _chunk_fn(structure, frames: int, steps: int, rast=None):
             d_obs, d_stab = distances(states, ref_t, stab_ref, cams)
             tau = states.lam[:, m0:m0 + nang] / model.dt
             bad = jnp.any(nonfinite, 0) | ~jnp.all(jnp.isfinite(states.xpos), (1, 2))
-            sup = info.supported[:, :nchar]
-            changed = jnp.any(sup != acc.prev_contact, -1) & live
+            sup = grouped_contact(info.supported, groups)
+            changed = jnp.any(sup != acc.prev_contact, -1) & live & acc.seen
             trans = (ps.index != acc.prev_index) & live
             pen = jnp.where(trans & (acc.changes > 1), CONTACT_PENALTY, 0.0)
             changes = jnp.where(trans, 0, acc.changes) + changed.astype(jnp.int32)
@@ -150,7 +168,7 @@ def _chunk_fn(structure, frames: int, steps: int, rast=None):
                 contact=acc.contact + pen, changes=changes,
                 prev_contact=jnp.where(live, sup.T, acc.prev_contact.T).T,
                 prev_index=jnp.where(live, ps.index, acc.prev_index),
-                failed=acc.failed | (bad & live))
+                failed=acc.failed | (bad & live), seen=acc.seen | live)
             return (states, ps, info, acc), None
 
         (states, ps, info, acc), _ = jax.lax.scan(frame, (states, ps, info, acc),
@@ -181,12 +199,12 @@ def _initial_impl(structure, model, params, info):
     nb = states.xpos.shape[0]
     inf = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape),
                                  zero_info(model))
-    nchar = structure.layout.nchar
+    ngroups = len(contact_groups(structure.layout))
     z = jnp.zeros((nb,), states.xpos.dtype)
     acc = Accumulators(like=z, stability=z, torque_sq=z, contact=z,
                        changes=jnp.zeros((nb,), jnp.int32),
-                       prev_contact=jnp.zeros((nb, nchar), bool), prev_index=ps.index,
-                       failed=jnp.zeros((nb,), bool))
+                       prev_contact=jnp.zeros((nb, ngroups), bool), prev_index=ps.index,
+                       failed=jnp.zeros((nb,), bool), seen=jnp.zeros((nb,), bool))
     return states, ps, inf, acc
 
 
