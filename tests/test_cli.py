@@ -141,7 +141,7 @@ def test_nonfinite_simulation_exit_1_and_no_output(tmp_path, capsys):
 
 def test_help_names_formats_and_defaults(capsys):
     for argv in (["--help"], ["simulate", "--help"], ["demo", "--help"],
-                 ["bench", "sim", "--help"]):
+                 ["bench", "sim", "--help"], ["capture", "--help"]):
         with pytest.raises(SystemExit) as e:
             main(argv)
         assert e.value.code == 0
@@ -149,9 +149,10 @@ def test_help_names_formats_and_defaults(capsys):
     for word in ("simulate", "demo", "bench", "motion.npz", "preview.mp4", "runs/demo",
                  "1,64,1024,4096", "--json", "passive_after"):
         assert word in text
-    # commands of the format that are not implemented yet are not offered
-    for cmd in ("capture",):
-        assert f"    {cmd} " not in text
+    # controller capture is offered, with its inputs and outputs named
+    assert "    capture " in text
+    for word in ("--mocap", "CAPTURE", "controller.json", "capture.json", "--resume"):
+        assert word in text
 
 
 def test_demo_scene_is_bundled_and_valid():
