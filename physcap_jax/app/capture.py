@@ -353,7 +353,7 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
 
     t0 = time.perf_counter()
     hint = None
-    if sub.q_ref is not None:
+    if sub.q_ref is not None and s.new_state_target == "reference":
         def hint(n):  # a new state aims at the reference pose where its window ends
             return encode(sub.q_ref[min(n, len(sub.q_ref) - 1)])
     state = incremental(problem, structure, hp, n_frames, state, on_stage,

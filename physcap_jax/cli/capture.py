@@ -67,6 +67,11 @@ def register(sub, fmt) -> None:
                    help="PCA pose prior of the state targets (thesis 5.4.1.2): none (joint "
                         "angles, default), a pose-space file (scripts/fit_priors.py), or "
                         "training clips to fit one from (disjoint from the input)")
+    c.add_argument("--new-state-target", choices=("previous", "reference"),
+                   default="previous",
+                   help="a state added at a stage starts as a copy of the last state, or "
+                        "(mocap) at the clip's pose where the stage ends (default: "
+                        "%(default)s)")
     c.add_argument("--no-refine", action="store_true",
                    help="skip the structure refinement (Algorithm 6)")
     c.add_argument("--quick", action="store_true",
@@ -98,7 +103,8 @@ def _settings(args):
 
     s = CaptureSettings(stage_frames=args.stage_frames, seeds=args.seeds,
                         population=args.population, generations=args.generations,
-                        refine=not args.no_refine, seed=args.seed)
+                        refine=not args.no_refine, seed=args.seed,
+                        new_state_target=args.new_state_target)
     if args.quick:
         import dataclasses
 
