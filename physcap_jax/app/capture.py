@@ -35,29 +35,18 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CHECKPOINT", "capture_images", "capture_mocap", "load_prior", "parse_frames"]
+__all__ = ["CHECKPOINT", "capture_images", "capture_mocap", "frame_range", "load_prior"]
 
 CHECKPOINT = "capture.ckpt"
 _CKPT_FORMAT = "physcap-capture-checkpoint/1"
 SIM_RATE = 120.0
 
 
-def parse_frames(text: str | None, n: int) -> tuple[int, int]:
-    """"A:B" (either side optional) -> (start, stop) within n frames; ValueError naming
-    --frames otherwise."""
-    if text is None:
-        return 0, n
-    parts = str(text).split(":")
-    if len(parts) != 2:
-        raise ValueError(f"--frames {text!r}: expected A:B (e.g. 0:200)")
-    try:
-        a = int(parts[0]) if parts[0].strip() else 0
-        b = int(parts[1]) if parts[1].strip() else n
-    except ValueError:
-        raise ValueError(f"--frames {text!r}: A and B must be integers") from None
-    if not (0 <= a < b <= n):
-        raise ValueError(f"--frames {text!r}: out of range for a clip of {n} frames "
-                         "(need 0 <= A < B <= frames)")
+def frame_range(text: str | None, n: int) -> tuple[int, int]:
+    """`app.track.parse_frames` ("A:B" within n frames) with at least 2 frames."""
+    from physcap_jax.app.track import parse_frames
+
+    a, b = parse_frames(text, n)
     if b - a < 2:
         raise ValueError(f"--frames {text!r}: need at least 2 frames")
     return a, b
@@ -149,7 +138,7 @@ def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
     from physcap_jax.mocap.load import load_clip
 
     clip = load_clip(clip_path, asf=asf)
-    a, b = parse_frames(frames, clip.n_frames)
+    a, b = frame_range(frames, clip.n_frames)
     clip = clip.frames(a, b)
     fps = float(clip.fps)
     t_start = time.perf_counter()
@@ -185,7 +174,6 @@ def capture_images(capture_dir, out_dir, frames: str | None = None, settings=Non
     """
     s, out, ckpt = _open_output(out_dir, settings, resume)
     space = load_prior(prior, progress)
-    from physcap_jax.app.track import parse_frames as track_frames
     from physcap_jax.app.track import parse_views, prepare_masks, truth_for
     from physcap_jax.io.capture import load_capture
 
@@ -200,9 +188,7 @@ def capture_images(capture_dir, out_dir, frames: str | None = None, settings=Non
             "marker order), e.g. with physcap silhouettes --init-joints, or physcap "
             "render, which writes it from the motion's first frame") from None
     vsel = parse_views(views, cap.n_views)
-    lo, hi = track_frames(frames, cap.n_frames)
-    if hi - lo < 2:
-        raise ValueError(f"--frames {frames}: need at least 2 frames")
+    lo, hi = frame_range(frames, cap.n_frames)
     truth = truth_for(cap, lo, hi)
     if lo != 0 and truth is None:
         raise ValueError(f"--frames {frames}: init.json is the pose of frame 0; starting "

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.control.params import ControllerParams, Structure, make_structure
-from physcap_jax.inference.capture_objective import FAILED, Weights, run_window
+from physcap_jax.inference.capture_objective import Weights, run_window
 
 __all__ = ["CaptureSettings", "CaptureState", "Codec", "Candidate", "batch_op",
            "evaluate", "incremental", "prior_penalty", "refine", "stack_params"]
@@ -590,9 +590,4 @@ def _reoptimise(problem: Problem, structure: Structure, params: dict, chain: int
     keep = Candidate(structure, params, float(cur["energy"][0]),
                      _terms(cur, 0, 0.0, s.lambdas), chain)
     return min(res + [keep], key=lambda c: c.energy)
-
-
-def failed(c: Candidate) -> bool:
-    """Whether the candidate's simulation broke down."""
-    return c.energy >= FAILED
 

@@ -400,22 +400,29 @@ def _with_data(model, data):
     return dataclasses.replace(model, db=db, sigma=sigma)
 
 
-def _physics_functions(pm: PhysicsModel, rast, s: TrackSettings, fps: float, devs):
-    """(propagate, loglik) of the physics tracker; `pm`'s database and noise are replaced
-    by the arguments at each call."""
-    from physcap_jax.sim.compile import jit as sim_jit
-
+def _resample_then(propagate, model, devs, resampling: str):
+    """`prop(key, parts, logw, t, data, obs)`: resample, then `propagate(model with the
+    data, key, parts, t)` (split over `devs`)."""
     def move(key, parts, t, data):
-        return physics_propagate(_with_data(pm, data), key, parts, t)
+        return propagate(_with_data(model, data), key, parts, t)
 
     move = _shard(move, devs, keyed=True)
 
     def prop(key, parts, logw, t, data, obs):
         del obs
         k_res, k_prop = jax.random.split(key)
-        anc = resample(k_res, logw, s.resampling)
+        anc = resample(k_res, logw, resampling)
         return move(k_prop, take(parts, anc), t, data), anc
 
+    return prop
+
+
+def _physics_functions(pm: PhysicsModel, rast, s: TrackSettings, fps: float, devs):
+    """(propagate, loglik) of the physics tracker; `pm`'s database and noise are replaced
+    by the arguments at each call."""
+    from physcap_jax.sim.compile import jit as sim_jit
+
+    prop = _resample_then(physics_propagate, pm, devs, s.resampling)
     ll = _shard(_loglik_fn(rast, s, fps, kinematic=False), devs, keyed=False)
     return sim_jit(prop), jax.jit(ll)
 
@@ -424,18 +431,8 @@ def _kinematic_functions(km: KinematicModel, rast, s: TrackSettings, fps: float,
     """(propagate, loglik) of the PF / APF baselines (see `_physics_functions`)."""
     ll_fn = _shard(_loglik_fn(rast, s, fps, kinematic=True), devs, keyed=False)
     if s.method == "pf":
-        def move(key, parts, t, data):
-            return kinematic_propagate(_with_data(km, data), key, parts, t)
-
-        move = _shard(move, devs, keyed=True)
-
-        def prop(key, parts, logw, t, data, obs):
-            del obs
-            k_res, k_prop = jax.random.split(key)
-            anc = resample(k_res, logw, s.resampling)
-            return move(k_prop, take(parts, anc), t, data), anc
-
-        return jax.jit(prop), jax.jit(ll_fn)
+        return (jax.jit(_resample_then(kinematic_propagate, km, devs, s.resampling)),
+                jax.jit(ll_fn))
 
     # APF: the layers need the likelihood inside the frame update: one compiled function
     # for the annealing (prior, layers), then the last layer's likelihood
