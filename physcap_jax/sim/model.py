@@ -97,6 +97,7 @@ class Topology:
     sweep_unroll: int = 1  # PGS sweeps per iteration of the compiled sweep loop
     warmstart_grad: bool = False  # differentiate through the warm-start impulses
     root_motor: bool = False  # three root-orientation rows at the end of the flat layout
+    native: bool = True  # the sweeps as the compiled CPU kernel (sim.native) where it runs
     # object contacts (`SolverOptions.object_contacts`): per pair of geoms of two dynamic
     # bodies (body X, body Y, kind, contact slots); kind "ss" sphere/capsule against
     # sphere/capsule, "pb" a sphere (X) against a box (Y), "sb" a capsule (X) against a box
@@ -350,6 +351,11 @@ class SolverOptions:
     sweep_unroll: int = 1  # sweeps per iteration of the compiled loop (static; speed only)
     warmstart_grad: bool = False  # static; AD through the warm-start impulses (see above)
     root_motor: bool = False  # static; root-orientation rows (`Control.root_*`, eq. 5.7)
+    # static; the PGS sweeps as one compiled CPU kernel (`physcap_jax.sim.native`) when it
+    # is built and the program runs on a CPU in float32; False: the pure-JAX sweeps (the
+    # reference, and what every other platform runs). Same row updates, equal to float32
+    # round-off
+    native: bool = True
     # static; contacts of free objects with the character's geoms and with each other (off:
     # objects collide with the environment only). Off by default like self_collision: every
     # pair is a block of its own that shares the object, so an object adds about one solver
@@ -1105,7 +1111,8 @@ def build_model(
         gyroscopic=bool(options.gyroscopic), split_impulse=bool(options.split_impulse),
         project_limits=bool(options.limit_projection > 0),
         sweep_unroll=int(options.sweep_unroll), warmstart_grad=bool(options.warmstart_grad),
-        root_motor=bool(options.root_motor), obj_pairs=tuple(obj.pairs))
+        root_motor=bool(options.root_motor), obj_pairs=tuple(obj.pairs),
+        native=bool(options.native))
     nj, npair, npush, ncand = len(jnt.child), len(pairs), len(pushes), len(cand.body)
     nop = len(obj.pairs)
     onehot = _push_onehot(body, pushes, nbody)

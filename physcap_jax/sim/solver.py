@@ -51,6 +51,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from physcap_jax.sim import native
+
 __all__ = ["solve"]
 
 # scalar row fields, stacked along one axis for the colour gather; the initial impulse
@@ -147,20 +149,37 @@ def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
         momentum: beta of the momentum (heavy-ball) acceleration between sweeps, () or
             (*bs); 0 gives plain projected Gauss-Seidel.
 
+    On a CPU, with `topo.native` and float32 arrays, the whole solve is the compiled
+    kernel of `physcap_jax.sim.native` (`_solve_native`: the same row updates in the same
+    order, equal to float32 round-off); elsewhere, or without the kernel, `_solve_jax`.
+    Derivatives always come from `_solve_jax` (`_solve_native` has a custom JVP rule).
+
     Returns:
         (v_new (nb, 6, *bs), pseudo velocities (nb, 6, *bs) (zero without split impulse),
          lam (R, *bs), residual_max (*bs), residual_rms (*bs))
     """
-    nb = v.shape[0]
     bs = v.shape[2:]
     dtype = v.dtype
     if topo.nrows == 0:
         z = jnp.zeros(bs, dtype)
         return v, jnp.zeros_like(v), jnp.zeros((0,) + bs, dtype), z, z
-    plan = _plan(topo, nb)
-    v_ext, minv_ext, iinv_ext = _with_world(v, minv, iinv)
     omega = jnp.asarray(omega, dtype)
     momentum = jnp.asarray(momentum, dtype)
+    args = (rows, v, minv, iinv, lam0, omega, momentum)
+    if (topo.native and dtype == jnp.float32 and native.available()
+            and all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(args))):
+        return jax.lax.platform_dependent(
+            *args, cpu=functools.partial(_solve_native, topo),
+            default=functools.partial(_solve_jax, topo))
+    return _solve_jax(topo, *args)
+
+
+def _solve_jax(topo, rows, v, minv, iinv, lam0, omega, momentum):
+    """The pure-JAX solve (the reference): `solve`'s arguments and results."""
+    nb = v.shape[0]
+    bs = v.shape[2:]
+    plan = _plan(topo, nb)
+    v_ext, minv_ext, iinv_ext = _with_world(v, minv, iinv)
     jac, scal = _row_arrays(rows, lam0)
     cols, v_ext = _set_up_colours(plan, jac, scal, minv_ext, iinv_ext, v_ext)
     v_ext, p_ext, lams = _sweeps(topo, plan, cols, v_ext, omega, momentum)
@@ -168,6 +187,49 @@ def solve(topo, rows, v, minv, iinv, lam0, omega, momentum=0.0):
     with jax.named_scope("residual"):
         mx_, rrms = _residual(topo, plan, cols, lams, v_ext)
     return v_ext[:nb], p_ext[:nb], lam, mx_, rrms
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _solve_native(topo, rows, v, minv, iinv, lam0, omega, momentum):
+    """`_solve_jax` as one call of the compiled kernel (`physcap_jax.sim.native.solve`):
+    the rows in the order of the sweeps (`_entries`), set up, swept and checked in it.
+    Its derivative (`_solve_native_jvp`) is the pure-JAX solve's."""
+    jac = jnp.concatenate([rows.jx, rows.jy], 1)
+    scal = jnp.stack([getattr(rows, k) for k in _SCALARS] + [lam0], 1)
+    with jax.named_scope("solve_native"):
+        return native.solve(topo.nsweeps, _entries(topo, v.shape[0]), jac, scal, v, minv,
+                            iinv, omega, momentum)
+
+
+@_solve_native.defjvp
+def _solve_native_jvp(topo, primals, tangents):
+    return jax.jvp(functools.partial(_solve_jax, topo), primals, tangents)
+
+
+@functools.lru_cache(maxsize=64)
+def _entries(topo, nb):
+    """The static order of the kernel's row updates: per entry (a real row of a block,
+    colour by colour, column by column, block by block, the order of `_sweep`) its flat
+    row, its two bodies (nb: the static world), the entry of the normal row bounding a
+    friction row (-1 otherwise) and whether its split-impulse pseudo row is updated."""
+    plan = _plan(topo, nb)
+    row, bx, by, norm, split = [], [], [], [], []
+    for c in plan.colours:
+        rows_t = c["rows"]
+        cby = np.full(c["nblk"], nb, int) if c["world_only"] else c["cby"]
+        at = {}
+        for j in range(c["ncol"]):
+            for i in range(c["nblk"]):
+                if rows_t[j, i] < topo.nrows:
+                    at[j, i] = len(row)
+                    row.append(rows_t[j, i])
+                    bx.append(c["cbx"][i])
+                    by.append(cby[i])
+                    split.append(c["split_col"][j])
+                    f = c["fcol"][j]
+                    norm.append(at[f, i] if f >= 0 else -1)
+    i32 = lambda a: np.asarray(a, np.int32)
+    return i32(row), i32(bx), i32(by), i32(norm), i32(split)
 
 
 def _with_world(v, minv, iinv):
@@ -366,12 +428,17 @@ def _initial_carry(plan, cols, v_ext):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _sweeps(topo, plan, cols, v_ext, omega, momentum):
-    """`topo.nsweeps` accelerated sweeps from the warm-started velocities and impulses
-    (a `jax.lax.fori_loop`, `topo.sweep_unroll` sweeps per iteration); returns the final
-    velocities, pseudo velocities and impulses per colour.
+    """`topo.nsweeps` accelerated sweeps from the warm-started velocities and impulses;
+    returns the final velocities, pseudo velocities and impulses per colour.
 
     Derivatives (`_sweeps_jvp`) go through `_sweeps_compact`, the same arithmetic with
-    loops over columns: the forward program is this one, unchanged."""
+    loops over columns: the forward program (`_sweeps_jax`) is unchanged."""
+    return _sweeps_jax(topo, plan, cols, v_ext, omega, momentum)
+
+
+def _sweeps_jax(topo, plan, cols, v_ext, omega, momentum):
+    """The pure-JAX sweeps: a `jax.lax.fori_loop` over the sweeps, `topo.sweep_unroll`
+    sweeps per iteration, each sweep the unrolled columns of `_sweep`."""
     carry, moving = _initial_carry(plan, cols, v_ext)
     body = functools.partial(_accelerated_sweep, plan=plan, cols=cols, omega=omega,
                              momentum=momentum, nsweeps=topo.nsweeps, moving=moving)

@@ -1,0 +1,127 @@
+"""The projected Gauss-Seidel sweeps as one compiled CPU kernel (an XLA FFI custom call).
+
+The pure-JAX sweeps (`physcap_jax.sim.solver`) are a chain of about 130 small XLA kernels
+per sweep, 16 sweeps per step, and their cost is the number of kernels, not their size
+(docs/performance.md). `pgs.cc` (built with the package, `setup.py`) runs the same row
+updates in the same order as the reference `solver._sweeps_compact`, for a whole batch of
+worlds in one call: tiles of worlds whose rows stay in cache for all sweeps, the row
+updates vectorised over the tile's worlds.
+
+Used by `solver.solve` when the topology asks for it (`SolverOptions.native`, on by
+default), the arrays are float32 and the program runs on a CPU (`jax.lax.platform_dependent`:
+other platforms run the pure-JAX sweeps of the same program). Derivatives never go through
+the kernel: `solver._sweeps` has a custom JVP rule on the pure-JAX compact sweeps.
+`jax.vmap` of a step moves the mapped axis into the kernel's batch of worlds
+(`jax.custom_batching.custom_vmap`), so a vmapped single-world step is one kernel call too.
+
+`available()` says whether the kernel was built and loads; ``PHYSCAP_NATIVE=0`` in the
+environment turns it off for the process (the pure-JAX sweeps everywhere).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import importlib.machinery
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["ENV", "available", "library_path", "solve"]
+
+ENV = "PHYSCAP_NATIVE"  # "0", "off", "no" or "false": never use the kernel
+_TARGET = "physcap_pgs_solve"
+_HERE = Path(__file__).resolve().parent / "_native"
+
+
+def library_path() -> Path | None:
+    """The built kernel library (`physcap_jax/sim/_native/_pgs*.so`), or None."""
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        p = _HERE / f"_pgs{suffix}"
+        if p.is_file():
+            return p
+    return None
+
+
+@functools.lru_cache(maxsize=1)
+def _load() -> bool:
+    if os.environ.get(ENV, "").strip().lower() in ("0", "off", "no", "false"):
+        return False
+    path = library_path()
+    if path is None:
+        return False
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(path))
+        jax.ffi.register_ffi_target(_TARGET, jax.ffi.pycapsule(lib.PhyscapPgsSolve),
+                                    platform="cpu")
+    except (OSError, AttributeError):
+        return False
+    return True
+
+
+def available() -> bool:
+    """True when the kernel is built, loads, and is not turned off by ``PHYSCAP_NATIVE``."""
+    return _load()
+
+
+def _call(nsweeps, index, *args):
+    """The custom call on batch-last arrays whose batch is one trailing axis W."""
+    jac, _, v0 = args[:3]
+    r, w = jac.shape[0], jac.shape[-1]
+    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
+    out = (f32(*v0.shape), f32(*v0.shape), f32(r, w), f32(w), f32(w))
+    return jax.ffi.ffi_call(_TARGET, out)(
+        *args, *(jnp.asarray(a, jnp.int32) for a in index), nsweeps=np.int64(nsweeps))
+
+
+def _kernel(nsweeps, index):
+    """`_call` for this plan, with a vmap rule: the mapped axis joins the worlds (moved
+    in front of W and merged with it) and is split off again, in front, in the results."""
+
+    @jax.custom_batching.custom_vmap
+    def kernel(*args):
+        return _call(nsweeps, index, *args)
+
+    @kernel.def_vmap
+    def rule(axis_size, in_batched, *args):
+        w = args[0].shape[-1]  # jac (R, 12, W)
+        full = []
+        for a, b in zip(args, in_batched):
+            if not b:
+                a = jnp.broadcast_to(a, (axis_size,) + a.shape)
+            a = jnp.moveaxis(a, 0, -2)  # (..., L, W): world l * W + w
+            full.append(a.reshape(a.shape[:-2] + (axis_size * w,)))
+        outs = kernel(*full)
+        res = tuple(jnp.moveaxis(o.reshape(o.shape[:-1] + (axis_size, w)), -2, 0)
+                    for o in outs)
+        return res, (True,) * len(res)
+
+    return kernel
+
+
+def solve(nsweeps, index, jac, scal, v, minv, iinv, omega, momentum):
+    """The constraint solve of `solver._solve_jax` (set-up, `nsweeps` accelerated sweeps,
+    residual) as one kernel call.
+
+    Arrays are float32, batch-last with any trailing batch axes `bs`: jac (R, 12, *bs)
+    ([J_x, J_y]), scal (R, 9, *bs) (the fields `solver._SCALARS` and the initial impulse),
+    v (nb, 6, *bs), minv (nb, *bs), iinv (nb, 3, 3, *bs); omega and momentum () or (*bs).
+    `index` = (row, bx, by, norm, split) per entry of the sweep order (static numpy,
+    `solver._entries`). Returns (v, p, lam (R, *bs), residual max (*bs), rms (*bs)).
+    """
+    if not _load():
+        raise RuntimeError("the physcap_jax CPU kernel is not available "
+                           f"(built: {library_path() is not None}; ${ENV}: "
+                           f"{os.environ.get(ENV, 'unset')})")
+    bs = v.shape[2:]
+    w = int(np.prod(bs)) if bs else 1
+    flat = lambda a, k: a.reshape(a.shape[:k] + (w,))
+    per_world = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), bs).reshape(w)
+    v1, p, lam, rmax, rrms = _kernel(int(nsweeps), index)(
+        flat(jac, 2), flat(scal, 2), flat(v, 2), flat(minv, 1), flat(iinv, 3),
+        per_world(omega), per_world(momentum))
+    return (v1.reshape(v.shape), p.reshape(v.shape), lam.reshape(jac.shape[:1] + bs),
+            rmax.reshape(bs), rrms.reshape(bs))

@@ -1,0 +1,135 @@
+"""The compiled CPU kernel of the PGS sweeps (physcap_jax.sim.native) inside whole steps:
+built, the same simulation as the pure-JAX sweeps, a world's result independent of its
+batch, vmap of a single-world step one kernel call, and a switch that turns it off.
+(The kernel against the reference sweeps, row by row: tests/test_sim_grad.py,
+test_compact_sweeps_equal_the_forward_sweeps.)"""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from physcap_jax.sim import native
+from physcap_jax.sim.compile import jit
+from physcap_jax.sim.model import SolverOptions
+from physcap_jax.sim.step import step, step_batch
+
+
+def test_the_kernel_is_built_and_loads():
+    assert native.library_path() is not None, "physcap_jax/sim/_native/_pgs*.so missing"
+    assert native.available()
+
+
+@pytest.fixture(scope="module")
+def worlds(drifting_stand):
+    """(native, pure-JAX) (model, states (B,...), ctrl) of 5 drifting standing worlds,
+    each pushed sideways at its own speed, and (model, state, ctrl) of one with split
+    impulse."""
+    out = []
+    b = 5
+    push = jnp.linspace(-0.4, 0.4, b)[:, None]
+    for nat in (True, False):
+        model, s, ctrl = drifting_stand(SolverOptions(native=nat))
+        states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (5,) + x.shape), s)
+        states = states.__class__(states.xpos, states.xquat, states.vel.at[:, :, 0].add(push),
+                                  states.angvel, states.time, states.lam)
+        out.append((model, states, ctrl))
+    out.append(drifting_stand(SolverOptions(split_impulse=True)))
+    return out
+
+
+def _steps(model, states, ctrl, n):
+    def run(states):
+        for _ in range(n):
+            states, info = step_batch(model, states, ctrl, ctrl_axes=None)
+        return states, info
+    return jit(run)(states)
+
+
+def test_kernel_steps_match_the_pure_jax_steps(worlds):
+    """Ten steps of five worlds (contacts with friction, joints, limits, motors) with the
+    kernel and with the pure-JAX sweeps: the same motion to float32 round-off."""
+    (m1, s1, c1), (m0, s0, c0) = worlds[:2]
+    a, ia = _steps(m1, s1, c1, 10)
+    b, ib = _steps(m0, s0, c0, 10)
+    np.testing.assert_allclose(np.asarray(a.xpos), np.asarray(b.xpos), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(a.vel), np.asarray(b.vel), atol=2e-3)
+    assert np.abs(np.asarray(a.vel) - np.asarray(s1.vel)).max() > 0.05  # it moved
+    np.testing.assert_allclose(np.asarray(ia.residual_max), np.asarray(ib.residual_max),
+                               rtol=0.2, atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def solve_args(worlds):
+    """The arguments of `solver.solve` for the first step of 11 drifting standing worlds
+    (batch-last, as `step_batch` solves), with split impulse: (topo, args)."""
+    from physcap_jax.sim import step as sim_step
+
+    model, s, ctrl = worlds[2]
+    b = 11
+    states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), s)
+    states = states.__class__(states.xpos, states.xquat,
+                              states.vel.at[:, :, 1].add(jnp.linspace(-1, 1, b)[:, None]),
+                              states.angvel, states.time, states.lam)
+    last = lambda x: jnp.moveaxis(x, 0, -1)
+
+    def arrays(states):
+        pre = jax.vmap(sim_step._pre_solve, in_axes=(None, 0, None))
+        v, iinv, rows, lam0, _, (minv, omega, beta) = pre(model, states, ctrl)
+        return (jax.tree_util.tree_map(last, rows), last(v), last(minv), last(iinv),
+                last(lam0), omega, beta)
+
+    return model.topo, jit(arrays)(states)
+
+
+def test_kernel_solve_matches_the_pure_jax_solve(solve_args):
+    """The kernel's solve (set-up, 16 sweeps with momentum, split-impulse pseudo rows,
+    residual) against the pure-JAX solve on the same rows: equal to float32 round-off."""
+    from physcap_jax.sim import solver
+
+    topo, args = solve_args
+    got = jit(lambda a: solver._solve_native(topo, *a))(args)
+    ref = jit(lambda a: solver._solve_jax(topo, *a))(args)
+    for name, a, b in zip(("v", "p", "lam", "rmax", "rrms"), ref, got):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape, name
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * (np.abs(a).max() + 1e-3),
+                                   err_msg=name)
+    assert np.abs(np.asarray(ref[1])).max() > 0  # the pseudo rows did something
+    assert np.abs(np.asarray(ref[2])).max() > 0
+
+
+def test_a_world_gives_the_same_bits_alone_and_in_a_batch(solve_args):
+    """The kernel packs worlds into tiles and vectorises over them: world 9 of a batch of
+    11 (in the second, padded tile) and world 9 solved alone (a batch of one) give
+    identical bits."""
+    from physcap_jax.sim import solver
+
+    topo, args = solve_args
+    run = jit(lambda a: solver._solve_native(topo, *a))
+    a = run(args)
+    b = run(jax.tree_util.tree_map(lambda x: x[..., 9:10], args))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x)[..., 9], np.asarray(y)[..., 0])
+
+
+def test_vmap_of_the_single_world_step_is_the_batch_step(worlds):
+    """`jax.vmap(step)` reaches the kernel through its batching rule (the mapped axis
+    joins the kernel's worlds): the same states as `step_batch`."""
+    model, states, ctrl = worlds[0]
+    a, _ = jit(jax.vmap(lambda s: step(model, s, ctrl)))(states)
+    b, _ = jit(lambda s: step_batch(model, s, ctrl, ctrl_axes=None))(states)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+
+
+def test_the_environment_switch_turns_the_kernel_off():
+    code = "from physcap_jax.sim import native; print(native.available())"
+    env = dict(os.environ, PHYSCAP_NATIVE="0")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, check=True)
+    assert out.stdout.strip() == "False"
