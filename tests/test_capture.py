@@ -3,6 +3,7 @@ the parameter encoding and the prior of eq. 5.27, the CMA-ES batch driver on a k
 problem, the refinement transforms, the chunked objective against a plain rollout of the
 same controller, and (slow) a capture end to end through the command line."""
 
+import dataclasses
 import json
 import math
 
@@ -149,6 +150,10 @@ def window_world():
     params = default_params(st, q0, alpha=0.1, softness=1e-4, duration=0.15)
     cf = controller_file(st, params, WorldSpec())
     model, info = controller_world(cf)
+    # the pure-JAX solve: the batched window program and the single rollout below then
+    # round alike; with the compiled kernel the landing's contact timing amplified their
+    # round-off differences to 3e-3 in E_stability (the bookkeeping is what is tested)
+    model = dataclasses.replace(model, topo=dataclasses.replace(model.topo, native=False))
     return st, host_params(params), model, info
 
 

@@ -43,11 +43,11 @@ def worlds(drifting_stand):
 
 
 def _steps(model, states, ctrl, n):
-    def run(states):
-        for _ in range(n):
-            states, info = step_batch(model, states, ctrl, ctrl_axes=None)
-        return states, info
-    return jit(run)(states)
+    """n steps of `step_batch` (one compiled step, called n times)."""
+    one = jit(lambda s: step_batch(model, s, ctrl, ctrl_axes=None))
+    for _ in range(n):
+        states, info = one(states)
+    return states, info
 
 
 def test_kernel_steps_match_the_pure_jax_steps(worlds):

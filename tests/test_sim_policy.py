@@ -46,6 +46,15 @@ def _scene():
     return model, initial_state(model, info)
 
 
+def _pure_jax(model):
+    """The model with the pure-JAX solve (`SolverOptions.native` off): the saved
+    reference of `test_open_loop_unchanged` was written by it, and the compiled kernel
+    rounds differently (equal to float32 round-off, not to the 1e-6 of the reference)."""
+    import dataclasses
+
+    return dataclasses.replace(model, topo=dataclasses.replace(model.topo, native=False))
+
+
 def _lifted(s0, d):
     return replace(s0, xpos=s0.xpos.at[:, 2].add(d))
 
@@ -278,6 +287,7 @@ def test_open_loop_unchanged(policy):
     added (tests/data/sim_policy_reference.npz; bit-identical on the machine that wrote
     it, 1e-6 here for other CPUs), and `constant_policy` giving the same."""
     model, s0 = _scene()
+    model = _pure_jax(model)
     ctrl = passive_control(model)
     ctrl = replace(ctrl, force=ctrl.force.at[:, 0].set(jnp.array([3.0, -4.0])))
     out = _open_loop(model, s0, ctrl, policy)
