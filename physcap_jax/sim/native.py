@@ -68,18 +68,18 @@ def available() -> bool:
 
 
 def _call(nsweeps, index, *args):
-    """The custom call on batch-last arrays whose batch is one trailing axis W."""
-    jac, _, v0 = args[:3]
-    r, w = jac.shape[0], jac.shape[-1]
+    """The custom call on batch-first arrays whose batch is one leading axis W."""
+    jx, _, _, v0 = args[:4]
+    w, r = jx.shape[:2]
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
-    out = (f32(*v0.shape), f32(*v0.shape), f32(r, w), f32(w), f32(w))
+    out = (f32(*v0.shape), f32(*v0.shape), f32(w, r), f32(w), f32(w))
     return jax.ffi.ffi_call(_TARGET, out)(
         *args, *(jnp.asarray(a, jnp.int32) for a in index), nsweeps=np.int64(nsweeps))
 
 
 def _kernel(nsweeps, index):
-    """`_call` for this plan, with a vmap rule: the mapped axis joins the worlds (moved
-    in front of W and merged with it) and is split off again, in front, in the results."""
+    """`_call` for this plan, with a vmap rule: the mapped axis joins the worlds (merged
+    with W in front) and is split off again in the results."""
 
     @jax.custom_batching.custom_vmap
     def kernel(*args):
@@ -87,28 +87,28 @@ def _kernel(nsweeps, index):
 
     @kernel.def_vmap
     def rule(axis_size, in_batched, *args):
-        w = args[0].shape[-1]  # jac (R, 12, W)
+        w = args[0].shape[1 if in_batched[0] else 0]  # jx ([L,] W, R, 6)
         full = []
         for a, b in zip(args, in_batched):
             if not b:
                 a = jnp.broadcast_to(a, (axis_size,) + a.shape)
-            a = jnp.moveaxis(a, 0, -2)  # (..., L, W): world l * W + w
-            full.append(a.reshape(a.shape[:-2] + (axis_size * w,)))
+            full.append(a.reshape((axis_size * w,) + a.shape[2:]))  # world l * W + w
         outs = kernel(*full)
-        res = tuple(jnp.moveaxis(o.reshape(o.shape[:-1] + (axis_size, w)), -2, 0)
-                    for o in outs)
+        res = tuple(o.reshape((axis_size, w) + o.shape[1:]) for o in outs)
         return res, (True,) * len(res)
 
     return kernel
 
 
-def solve(nsweeps, index, jac, scal, v, minv, iinv, omega, momentum):
+def solve(nsweeps, index, jx, jy, scal, v, minv, iinv, omega, momentum):
     """The constraint solve of `solver._solve_jax` (set-up, `nsweeps` accelerated sweeps,
     residual) as one kernel call.
 
-    Arrays are float32, batch-last with any trailing batch axes `bs`: jac (R, 12, *bs)
-    ([J_x, J_y]), scal (R, 9, *bs) (the fields `solver._SCALARS` and the initial impulse),
-    v (nb, 6, *bs), minv (nb, *bs), iinv (nb, 3, 3, *bs); omega and momentum () or (*bs).
+    Arrays are float32, batch-last with any trailing batch axes `bs` (the solver's
+    layout): jx, jy (R, 6, *bs), scal (R, 9, *bs) (the fields `solver._SCALARS` and the
+    initial impulse), v (nb, 6, *bs), minv (nb, *bs), iinv (nb, 3, 3, *bs); omega and
+    momentum () or (*bs). The kernel reads them batch-first (each world contiguous; in
+    `step_batch` the transposes cancel against those that made them batch-last).
     `index` = (row, bx, by, norm, split) per entry of the sweep order (static numpy,
     `solver._entries`). Returns (v, p, lam (R, *bs), residual max (*bs), rms (*bs)).
     """
@@ -117,11 +117,21 @@ def solve(nsweeps, index, jac, scal, v, minv, iinv, omega, momentum):
                            f"(built: {library_path() is not None}; ${ENV}: "
                            f"{os.environ.get(ENV, 'unset')})")
     bs = v.shape[2:]
+    nbs = len(bs)
     w = int(np.prod(bs)) if bs else 1
-    flat = lambda a, k: a.reshape(a.shape[:k] + (w,))
+
+    def first(a, k):  # (k item axes, *bs) -> (W, item axes)
+        a = jnp.moveaxis(a, tuple(range(k, k + nbs)), tuple(range(nbs)))
+        return a.reshape((w,) + a.shape[nbs:])
+
+    def last(a):  # (W, item axes) -> (item axes, *bs)
+        a = a.reshape(bs + a.shape[1:])
+        return jnp.moveaxis(a, tuple(range(nbs)), tuple(range(a.ndim - nbs, a.ndim)))
+
     per_world = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), bs).reshape(w)
-    v1, p, lam, rmax, rrms = _kernel(int(nsweeps), index)(
-        flat(jac, 2), flat(scal, 2), flat(v, 2), flat(minv, 1), flat(iinv, 3),
-        per_world(omega), per_world(momentum))
-    return (v1.reshape(v.shape), p.reshape(v.shape), lam.reshape(jac.shape[:1] + bs),
-            rmax.reshape(bs), rrms.reshape(bs))
+    nb = v.shape[0]
+    outs = _kernel(int(nsweeps), index)(
+        first(jx, 2), first(jy, 2), first(scal, 2), first(v, 2), first(minv, 1),
+        first(iinv, 3).reshape(w, nb, 9), per_world(omega), per_world(momentum))
+    v1, p, lam, rmax, rrms = (last(o) for o in outs)
+    return v1, p, lam, rmax.reshape(bs), rrms.reshape(bs)

@@ -194,11 +194,10 @@ def _solve_native(topo, rows, v, minv, iinv, lam0, omega, momentum):
     """`_solve_jax` as one call of the compiled kernel (`physcap_jax.sim.native.solve`):
     the rows in the order of the sweeps (`_entries`), set up, swept and checked in it.
     Its derivative (`_solve_native_jvp`) is the pure-JAX solve's."""
-    jac = jnp.concatenate([rows.jx, rows.jy], 1)
     scal = jnp.stack([getattr(rows, k) for k in _SCALARS] + [lam0], 1)
     with jax.named_scope("solve_native"):
-        return native.solve(topo.nsweeps, _entries(topo, v.shape[0]), jac, scal, v, minv,
-                            iinv, omega, momentum)
+        return native.solve(topo.nsweeps, _entries(topo, v.shape[0]), rows.jx, rows.jy,
+                            scal, v, minv, iinv, omega, momentum)
 
 
 @_solve_native.defjvp

@@ -5,17 +5,17 @@
 // arithmetic, row by row and in the same order, as the pure-JAX reference
 // `physcap_jax.sim.solver._solve_jax` with its compact sweeps (`_sweeps_compact`).
 //
-// Arrays are batch-last, W worlds; R rows, nb bodies:
-//   jac    (R, 12, W)  the row Jacobians [J_x (6), J_y (6)] on the row's two bodies
-//   scal   (R, 9, W)   rhs, cfm, lo, hi, mu, prhs, plo, phi (solver._SCALARS), lam0
-//   v      (nb, 6, W)  velocities before the constraint impulses [linear, angular]
-//   minv   (nb, W), iinv (nb, 3, 3, W)  inverse masses and world inverse inertias
+// Arrays are batch-first, W worlds (each world's data contiguous); R rows, nb bodies:
+//   jx, jy (W, R, 6)   the row Jacobians on the row's two bodies
+//   scal   (W, R, 9)   rhs, cfm, lo, hi, mu, prhs, plo, phi (solver._SCALARS), lam0
+//   v      (W, nb, 6)  velocities before the constraint impulses [linear, angular]
+//   minv   (W, nb), iinv (W, nb, 3, 3)  inverse masses and world inverse inertias
 //   omega, momentum (W)
 //   static, per entry e of the sweep order (colour by colour, column by column, the
 //   blocks of a column): erow (the flat row), ebx, eby (its bodies; nb = the static
 //   world), enorm (for a friction row the entry of its normal row, else -1), esplit
 //   (1: the split-impulse pseudo row is updated too).
-// Results: v (nb, 6, W), p (nb, 6, W) pseudo velocities, lam (R, W), residual max and
+// Results: v (W, nb, 6), p (W, nb, 6) pseudo velocities, lam (W, R), residual max and
 // rms (W).
 //
 // Each sweep starts from x_k + beta (x_k - x_{k-1}) (heavy-ball momentum; none before
@@ -110,21 +110,20 @@ inline void Apply(const vf* r, vf* vx, vf* vy, vf d) {
   for (int k = 0; k < 6; ++k) vy[k] += r[kMy + k] * d;
 }
 
-// src (n, W) rows from world w0 -> dst (n) tile vectors; worlds past W are zero
-void Load(vf* dst, const float* src, int64_t n, int64_t W, int64_t w0, int nt) {
-  for (int64_t j = 0; j < n; ++j) {
-    float buf[kTile] = {};
-    std::memcpy(buf, src + j * W + w0, sizeof(float) * nt);
-    std::memcpy(&dst[j], buf, sizeof(buf));
+// lane t of dst[i * stride + k] = src[map[i] * stride + k] (map null: i), for the n
+// items of `stride` floats of one world's contiguous data
+inline void Gather(vf* dst, const float* src, int64_t n, int stride, const int32_t* map,
+                   int t) {
+  for (int64_t i = 0; i < n; ++i) {
+    const float* s = src + (map ? map[i] : i) * stride;
+    vf* d = dst + i * stride;
+    for (int k = 0; k < stride; ++k) d[k][t] = s[k];
   }
 }
 
-void Store(float* dst, const vf* src, int64_t n, int64_t W, int64_t w0, int nt) {
-  for (int64_t j = 0; j < n; ++j) {
-    float buf[kTile];
-    std::memcpy(buf, &src[j], sizeof(buf));
-    std::memcpy(dst + j * W + w0, buf, sizeof(float) * nt);
-  }
+// the inverse of Gather without a map: dst[i] = lane t of src[i], i < n
+inline void Scatter(float* dst, const vf* src, int64_t n, int t) {
+  for (int64_t i = 0; i < n; ++i) dst[i] = src[i][t];
 }
 
 struct Tile {
@@ -253,21 +252,21 @@ PHYSCAP_CLONES void Residual(const Index& I, const vf* rows, const vf* v, const 
   *sq = s;
 }
 
-ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jac, ffi::Buffer<ffi::F32> scal,
-                     ffi::Buffer<ffi::F32> v0, ffi::Buffer<ffi::F32> minv,
-                     ffi::Buffer<ffi::F32> iinv, ffi::Buffer<ffi::F32> omega,
-                     ffi::Buffer<ffi::F32> momentum, ffi::Buffer<ffi::S32> erow,
-                     ffi::Buffer<ffi::S32> ebx, ffi::Buffer<ffi::S32> eby,
-                     ffi::Buffer<ffi::S32> enorm, ffi::Buffer<ffi::S32> esplit,
-                     ffi::ResultBuffer<ffi::F32> v_out, ffi::ResultBuffer<ffi::F32> p_out,
-                     ffi::ResultBuffer<ffi::F32> lam_out,
+ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jx, ffi::Buffer<ffi::F32> jy,
+                     ffi::Buffer<ffi::F32> scal, ffi::Buffer<ffi::F32> v0,
+                     ffi::Buffer<ffi::F32> minv, ffi::Buffer<ffi::F32> iinv,
+                     ffi::Buffer<ffi::F32> omega, ffi::Buffer<ffi::F32> momentum,
+                     ffi::Buffer<ffi::S32> erow, ffi::Buffer<ffi::S32> ebx,
+                     ffi::Buffer<ffi::S32> eby, ffi::Buffer<ffi::S32> enorm,
+                     ffi::Buffer<ffi::S32> esplit, ffi::ResultBuffer<ffi::F32> v_out,
+                     ffi::ResultBuffer<ffi::F32> p_out, ffi::ResultBuffer<ffi::F32> lam_out,
                      ffi::ResultBuffer<ffi::F32> rmax_out,
                      ffi::ResultBuffer<ffi::F32> rrms_out, int64_t nsweeps) {
-  const auto dj = jac.dimensions();
+  const auto dj = jx.dimensions();
   const auto dv = v0.dimensions();
-  if (dj.size() != 3 || dj[1] != 12 || scal.dimensions()[1] != kNScal || dv.size() != 3)
-    return ffi::Error::InvalidArgument("physcap pgs: jac (R, 12, W), scal (R, 9, W)");
-  const int64_t R = dj[0], W = dj[2], nb = dv[0];
+  if (dj.size() != 3 || dj[2] != 6 || scal.dimensions()[2] != kNScal || dv.size() != 3)
+    return ffi::Error::InvalidArgument("physcap pgs: jx (W, R, 6), scal (W, R, 9)");
+  const int64_t W = dj[0], R = dj[1], nb = dv[1];
   Index I;
   I.ne = static_cast<int64_t>(erow.element_count());
   I.row = erow.typed_data();
@@ -285,26 +284,36 @@ ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jac, ffi::Buffer<ffi::F32> scal,
   for (auto* x : {&t.lam, &t.lprev, &t.plam, &t.plprev}) x->resize(I.ne);
   t.minv.resize(nb);
   t.iinv.resize(nb * 9);
-  const float* J = jac.typed_data();
-  const float* S = scal.typed_data();
-  float* lam_o = lam_out->typed_data();
-  std::memset(lam_o, 0, sizeof(float) * R * W);
-  VBuf lam_rows;
+  VBuf jxs, jys, scs, lam_rows, om, mo;
+  jxs.resize(I.ne * 6);
+  jys.resize(I.ne * 6);
+  scs.resize(I.ne * kNScal);
   lam_rows.resize(R);
+  om.resize(1);
+  mo.resize(1);
   const float rows_n = static_cast<float>(R > 0 ? R : 1);
   for (int64_t w0 = 0; w0 < W; w0 += kTile) {
     const int nt = static_cast<int>(W - w0 < kTile ? W - w0 : kTile);
-    for (int64_t e = 0; e < I.ne; ++e) {
-      const int64_t r = I.row[e];
-      Load(t.raw.data() + e * 21, J + r * 12 * W, 12, W, w0, nt);
-      Load(t.raw.data() + e * 21 + 12, S + r * kNScal * W, kNScal, W, w0, nt);
+    if (nt < kTile) {  // a partial tile: the unused lanes are zero
+      for (auto* x : {&jxs, &jys, &scs, &t.v, &t.minv, &t.iinv, &om, &mo}) x->zero();
     }
-    Load(t.v.data(), v0.typed_data(), nb * 6, W, w0, nt);
-    Load(t.minv.data(), minv.typed_data(), nb, W, w0, nt);
-    Load(t.iinv.data(), iinv.typed_data(), nb * 9, W, w0, nt);
-    vf om, mo;
-    Load(&om, omega.typed_data(), 1, W, w0, nt);
-    Load(&mo, momentum.typed_data(), 1, W, w0, nt);
+    for (int l = 0; l < nt; ++l) {
+      const int64_t w = w0 + l;
+      Gather(jxs.data(), jx.typed_data() + w * R * 6, I.ne, 6, I.row, l);
+      Gather(jys.data(), jy.typed_data() + w * R * 6, I.ne, 6, I.row, l);
+      Gather(scs.data(), scal.typed_data() + w * R * kNScal, I.ne, kNScal, I.row, l);
+      Gather(t.v.data(), v0.typed_data() + w * nb * 6, nb, 6, nullptr, l);
+      Gather(t.minv.data(), minv.typed_data() + w * nb, nb, 1, nullptr, l);
+      Gather(t.iinv.data(), iinv.typed_data() + w * nb * 9, nb, 9, nullptr, l);
+      om[0][l] = omega.typed_data()[w];
+      mo[0][l] = momentum.typed_data()[w];
+    }
+    for (int64_t e = 0; e < I.ne; ++e) {
+      vf* r = t.raw.data() + e * 21;
+      for (int k = 0; k < 6; ++k) r[k] = jxs[e * 6 + k];
+      for (int k = 0; k < 6; ++k) r[6 + k] = jys[e * 6 + k];
+      for (int k = 0; k < kNScal; ++k) r[12 + k] = scs[e * kNScal + k];
+    }
     SetUp(I, nb, t.raw.data(), t);
     t.p.zero();
     t.plam.zero();
@@ -312,29 +321,28 @@ ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jac, ffi::Buffer<ffi::F32> scal,
     t.lprev.copy_from(t.lam);
     t.pprev.copy_from(t.p);
     t.plprev.copy_from(t.plam);
+    const vf zero = vf{};
     for (int64_t k = 0; k < nsweeps; ++k) {
-      const vf b = (k > 0 && k < nsweeps - 1) ? mo : vf{};
+      const vf& b = (k > 0 && k < nsweeps - 1) ? mo[0] : zero;
       Extrapolate(t.v.data(), t.vprev.data(), nv, b);
       Extrapolate(t.lam.data(), t.lprev.data(), I.ne, b);
       if (I.any_split) {
         Extrapolate(t.p.data(), t.pprev.data(), nv, b);
         Extrapolate(t.plam.data(), t.plprev.data(), I.ne, b);
       }
-      Sweep(I, t.rows.data(), om, t.v.data(), t.p.data(), t.lam.data(), t.plam.data());
+      Sweep(I, t.rows.data(), om[0], t.v.data(), t.p.data(), t.lam.data(), t.plam.data());
     }
     vf mx, sq;
     Residual(I, t.rows.data(), t.v.data(), t.lam.data(), &mx, &sq);
-    float m[kTile], s[kTile];
-    std::memcpy(m, &mx, sizeof(m));
-    std::memcpy(s, &sq, sizeof(s));
-    for (int i = 0; i < nt; ++i) {
-      rmax_out->typed_data()[w0 + i] = m[i];
-      rrms_out->typed_data()[w0 + i] = std::sqrt(s[i] / rows_n);
-    }
-    Store(v_out->typed_data(), t.v.data(), nb * 6, W, w0, nt);
-    Store(p_out->typed_data(), t.p.data(), nb * 6, W, w0, nt);
     for (int64_t e = 0; e < I.ne; ++e) lam_rows[I.row[e]] = t.lam[e];
-    Store(lam_o, lam_rows.data(), R, W, w0, nt);
+    for (int l = 0; l < nt; ++l) {
+      const int64_t w = w0 + l;
+      rmax_out->typed_data()[w] = mx[l];
+      rrms_out->typed_data()[w] = std::sqrt(sq[l] / rows_n);
+      Scatter(v_out->typed_data() + w * nb * 6, t.v.data(), nb * 6, l);
+      Scatter(p_out->typed_data() + w * nb * 6, t.p.data(), nb * 6, l);
+      Scatter(lam_out->typed_data() + w * R, lam_rows.data(), R, l);
+    }
   }
   return ffi::Error::Success();
 }
@@ -343,7 +351,8 @@ ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jac, ffi::Buffer<ffi::F32> scal,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PhyscapPgsSolve, SolveImpl,
                               ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()  // jac
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // jx
+                                  .Arg<ffi::Buffer<ffi::F32>>()  // jy
                                   .Arg<ffi::Buffer<ffi::F32>>()  // scal
                                   .Arg<ffi::Buffer<ffi::F32>>()  // v
                                   .Arg<ffi::Buffer<ffi::F32>>()  // minv
