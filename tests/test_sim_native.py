@@ -133,3 +133,17 @@ def test_the_environment_switch_turns_the_kernel_off():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_the_kernel_is_in_cpu_programs_only(worlds):
+    """`jax.lax.platform_dependent` keeps the kernel out of programs lowered for other
+    platforms: a step lowered for CUDA (no GPU needed) has no custom call and runs the
+    pure-JAX solve; the same step lowered for the CPU calls the kernel."""
+    from jax import export
+
+    model, states, ctrl = worlds[0]
+    s = jax.tree_util.tree_map(lambda x: x[0], states)
+    f = jax.jit(lambda s: step(model, s, ctrl))
+    assert native._TARGET in f.lower(s).as_text()
+    cuda = export.export(f, platforms=["cuda"])(s).mlir_module()
+    assert native._TARGET not in cuda and "stablehlo.while" in cuda
