@@ -1,21 +1,23 @@
-"""The projected Gauss-Seidel sweeps as one compiled CPU kernel (an XLA FFI custom call).
+"""The constraint solve of a step as one compiled CPU kernel (an XLA FFI custom call).
 
-The pure-JAX sweeps (`physcap_jax.sim.solver`) are a chain of about 130 small XLA kernels
-per sweep, 16 sweeps per step, and their cost is the number of kernels, not their size
-(docs/performance.md). `pgs.cc` (built with the package, `setup.py`) runs the same row
-updates in the same order as the reference `solver._sweeps_compact`, for a whole batch of
-worlds in one call: tiles of worlds whose rows stay in cache for all sweeps, the row
-updates vectorised over the tile's worlds.
+The pure-JAX solve (`physcap_jax.sim.solver`) is a chain of about 130 small XLA kernels
+per sweep, 16 sweeps per step, and its cost is the number of kernels, not their size
+(docs/performance.md). `_native/pgs.cc` (built with the package by `setup.py`) does the
+row set-up, the sweeps and the residual of the pure-JAX solve, the row updates in the
+same order (`solver._solve_jax` with its compact sweeps), for a whole batch of worlds in
+one call: tiles of 8 worlds whose rows stay in cache for all sweeps, every operation
+vectorised over the tile's worlds.
 
 Used by `solver.solve` when the topology asks for it (`SolverOptions.native`, on by
-default), the arrays are float32 and the program runs on a CPU (`jax.lax.platform_dependent`:
-other platforms run the pure-JAX sweeps of the same program). Derivatives never go through
-the kernel: `solver._sweeps` has a custom JVP rule on the pure-JAX compact sweeps.
-`jax.vmap` of a step moves the mapped axis into the kernel's batch of worlds
-(`jax.custom_batching.custom_vmap`), so a vmapped single-world step is one kernel call too.
+default), the arrays are float32 and the program runs on a CPU
+(`jax.lax.platform_dependent`: other platforms run the pure-JAX solve of the same
+program). Derivatives never go through the kernel: `solver._solve_native` has a custom
+JVP rule on the pure-JAX solve. `jax.vmap` of a step moves the mapped axis into the
+kernel's batch of worlds (`jax.custom_batching.custom_vmap`), so a vmapped single-world
+step is one kernel call too.
 
 `available()` says whether the kernel was built and loads; ``PHYSCAP_NATIVE=0`` in the
-environment turns it off for the process (the pure-JAX sweeps everywhere).
+environment turns it off for the process (the pure-JAX solve everywhere).
 """
 
 from __future__ import annotations

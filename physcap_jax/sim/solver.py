@@ -40,7 +40,9 @@ The pieces of `solve`, in order: `_with_world` and `_row_arrays` (the solve's in
 the padded layout), `_set_up_colours` (per colour the gathered rows, M^-1 J^T, the
 inverse diagonal and the warm start), `_sweeps` (the fixed number of sweeps, each
 `_sweep` a `_colour_update` per colour, each of those a `_pseudo_row` and `_real_row` per
-column), `_flat_impulses` and `_residual`.
+column), `_flat_impulses` and `_residual`: together `_solve_jax`, the reference. On a
+CPU `solve` runs `_solve_native` instead, the same solve as one compiled kernel
+(`physcap_jax.sim.native`), its rows in the order of `_entries`.
 """
 
 from __future__ import annotations
