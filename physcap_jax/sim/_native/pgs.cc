@@ -82,8 +82,8 @@ class VBuf {
 
 // scalar fields of scal, the order of solver._SCALARS; the warm-start impulse follows
 enum { kRhs = 0, kCfm, kLo, kHi, kMu, kPrhs, kPlo, kPhi, kLam0, kNScal };
-// packed fields of an entry
-enum { kJx = 0, kJy = 6, kMx = 12, kMy = 18, kDinv = 24, kSc = 25, kFields = kSc + 8 };
+// packed fields of an entry: the gathered jx, jy and scal, and M^-1 J^T and dinv of the set-up
+enum { kJx = 0, kJy = 6, kMx = 12, kMy = 18, kDinv = 24, kSc = 25, kFields = kSc + kNScal };
 
 struct Index {
   int64_t ne;
@@ -110,13 +110,13 @@ inline void Apply(const vf* r, vf* vx, vf* vy, vf d) {
   for (int k = 0; k < 6; ++k) vy[k] += r[kMy + k] * d;
 }
 
-// lane t of dst[i * stride + k] = src[map[i] * stride + k] (map null: i), for the n
-// items of `stride` floats of one world's contiguous data
+// lane t of dst[i * dst_stride + k] = src[map[i] * stride + k] (map null: i), k < stride,
+// for the n items of `stride` floats of one world's contiguous data
 inline void Gather(vf* dst, const float* src, int64_t n, int stride, const int32_t* map,
-                   int t) {
+                   int t, int64_t dst_stride) {
   for (int64_t i = 0; i < n; ++i) {
     const float* s = src + (map ? map[i] : i) * stride;
-    vf* d = dst + i * stride;
+    vf* d = dst + i * dst_stride;
     for (int k = 0; k < stride; ++k) d[k][t] = s[k];
   }
 }
@@ -126,18 +126,29 @@ inline void Scatter(float* dst, const vf* src, int64_t n, int t) {
   for (int64_t i = 0; i < n; ++i) dst[i] = src[i][t];
 }
 
+// the bounds of an entry's impulse: [lo, hi], or +-mu lambda_n of its normal row's
+// current impulse for a friction row (3.4.4)
+inline void Bounds(const Index& I, int64_t e, const vf* r, const vf* lam, vf* lo, vf* hi) {
+  if (I.norm[e] >= 0) {
+    *hi = r[kSc + kMu] * lam[I.norm[e]];
+    *lo = -*hi;
+  } else {
+    *lo = r[kSc + kLo];
+    *hi = r[kSc + kHi];
+  }
+}
+
 struct Tile {
-  VBuf rows, v, vprev, p, pprev, lam, lprev, plam, plprev, minv, iinv, raw;
+  VBuf rows, v, vprev, p, pprev, lam, lprev, plam, plprev, minv, iinv;
 };
 
-// The set-up of solver._colour_setup / _set_up_colours for one tile: entries packed,
-// the warm-start impulses clipped to their bounds and applied.
-PHYSCAP_CLONES void SetUp(const Index& I, int64_t nb, const vf* raw, Tile& t) {
+// The set-up of solver._colour_setup / _set_up_colours for one tile, on the gathered
+// rows: M^-1 J^T and the inverse diagonal, the warm-start impulses clipped to their
+// bounds and applied.
+PHYSCAP_CLONES void SetUp(const Index& I, int64_t nb, Tile& t) {
   const vf zero = vf{};
   for (int64_t e = 0; e < I.ne; ++e) {
-    const vf* j = raw + e * 21;  // jac (12) and scal (9) of the entry's row
     vf* r = t.rows.data() + e * kFields;
-    for (int k = 0; k < 12; ++k) r[kJx + k] = j[k];
     const int32_t bodies[2] = {I.bx[e], I.by[e]};
     vf diag = zero;
     for (int s = 0; s < 2; ++s) {
@@ -161,12 +172,11 @@ PHYSCAP_CLONES void SetUp(const Index& I, int64_t nb, const vf* raw, Tile& t) {
       for (int k = 1; k < 6; ++k) dd += jj[k] * m[k];
       diag = s ? diag + dd : dd;
     }
-    for (int k = 0; k < 8; ++k) r[kSc + k] = j[12 + k];
     diag += r[kSc + kCfm];
     const vf tiny = Splat(1e-12f);
     const vf safe = diag > tiny ? diag : Splat(1.f);
     r[kDinv] = diag > tiny ? Splat(1.f) / safe : zero;
-    const vf l0 = Clip(j[12 + kLam0], r[kSc + kLo], r[kSc + kHi]);
+    const vf l0 = Clip(r[kSc + kLam0], r[kSc + kLo], r[kSc + kHi]);
     t.lam[e] = l0;
     vf* vx = t.v.data() + static_cast<int64_t>(I.bx[e]) * 6;
     vf* vy = t.v.data() + static_cast<int64_t>(I.by[e]) * 6;
@@ -197,13 +207,7 @@ PHYSCAP_CLONES void Sweep(const Index& I, const vf* rows, const vf& om, vf* v, v
     const vf jv = Dot(r, v + bx, v + by);
     const vf dl = (r[kSc + kRhs] - jv - cfm * l) * dinv;
     vf lo, hi;
-    if (I.norm[e] >= 0) {
-      hi = r[kSc + kMu] * lam[I.norm[e]];
-      lo = -hi;
-    } else {
-      lo = r[kSc + kLo];
-      hi = r[kSc + kHi];
-    }
+    Bounds(I, e, r, lam, &lo, &hi);
     const vf ln = Clip(l + om * dl, lo, hi);
     lam[e] = ln;
     Apply(r, v + bx, v + by, ln - l);
@@ -232,13 +236,7 @@ PHYSCAP_CLONES void Residual(const Index& I, const vf* rows, const vf* v, const 
                       v + static_cast<int64_t>(I.by[e]) * 6);
     const vf res = jv + r[kSc + kCfm] * l - r[kSc + kRhs];
     vf lo, hi;
-    if (I.norm[e] >= 0) {
-      hi = r[kSc + kMu] * lam[I.norm[e]];
-      lo = -hi;
-    } else {
-      lo = r[kSc + kLo];
-      hi = r[kSc + kHi];
-    }
+    Bounds(I, e, r, lam, &lo, &hi);
     const auto at_lo = l <= lo + tol;
     const auto at_hi = l >= hi - tol;
     vf viol = at_hi ? Max(res, zero) : res;
@@ -279,15 +277,11 @@ ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jx, ffi::Buffer<ffi::F32> jy,
   const int64_t nv = (nb + 1) * 6;
   Tile t;
   t.rows.resize(I.ne * kFields);
-  t.raw.resize(I.ne * 21);
   for (auto* x : {&t.v, &t.vprev, &t.p, &t.pprev}) x->resize(nv);
   for (auto* x : {&t.lam, &t.lprev, &t.plam, &t.plprev}) x->resize(I.ne);
   t.minv.resize(nb);
   t.iinv.resize(nb * 9);
-  VBuf jxs, jys, scs, lam_rows, om, mo;
-  jxs.resize(I.ne * 6);
-  jys.resize(I.ne * 6);
-  scs.resize(I.ne * kNScal);
+  VBuf lam_rows, om, mo;
   lam_rows.resize(R);
   om.resize(1);
   mo.resize(1);
@@ -295,26 +289,21 @@ ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jx, ffi::Buffer<ffi::F32> jy,
   for (int64_t w0 = 0; w0 < W; w0 += kTile) {
     const int nt = static_cast<int>(W - w0 < kTile ? W - w0 : kTile);
     if (nt < kTile) {  // a partial tile: the unused lanes are zero
-      for (auto* x : {&jxs, &jys, &scs, &t.v, &t.minv, &t.iinv, &om, &mo}) x->zero();
+      for (auto* x : {&t.rows, &t.v, &t.minv, &t.iinv, &om, &mo}) x->zero();
     }
     for (int l = 0; l < nt; ++l) {
       const int64_t w = w0 + l;
-      Gather(jxs.data(), jx.typed_data() + w * R * 6, I.ne, 6, I.row, l);
-      Gather(jys.data(), jy.typed_data() + w * R * 6, I.ne, 6, I.row, l);
-      Gather(scs.data(), scal.typed_data() + w * R * kNScal, I.ne, kNScal, I.row, l);
-      Gather(t.v.data(), v0.typed_data() + w * nb * 6, nb, 6, nullptr, l);
-      Gather(t.minv.data(), minv.typed_data() + w * nb, nb, 1, nullptr, l);
-      Gather(t.iinv.data(), iinv.typed_data() + w * nb * 9, nb, 9, nullptr, l);
+      vf* rows = t.rows.data();
+      Gather(rows + kJx, jx.typed_data() + w * R * 6, I.ne, 6, I.row, l, kFields);
+      Gather(rows + kJy, jy.typed_data() + w * R * 6, I.ne, 6, I.row, l, kFields);
+      Gather(rows + kSc, scal.typed_data() + w * R * kNScal, I.ne, kNScal, I.row, l, kFields);
+      Gather(t.v.data(), v0.typed_data() + w * nb * 6, nb, 6, nullptr, l, 6);
+      Gather(t.minv.data(), minv.typed_data() + w * nb, nb, 1, nullptr, l, 1);
+      Gather(t.iinv.data(), iinv.typed_data() + w * nb * 9, nb, 9, nullptr, l, 9);
       om[0][l] = omega.typed_data()[w];
       mo[0][l] = momentum.typed_data()[w];
     }
-    for (int64_t e = 0; e < I.ne; ++e) {
-      vf* r = t.raw.data() + e * 21;
-      for (int k = 0; k < 6; ++k) r[k] = jxs[e * 6 + k];
-      for (int k = 0; k < 6; ++k) r[6 + k] = jys[e * 6 + k];
-      for (int k = 0; k < kNScal; ++k) r[12 + k] = scs[e * kNScal + k];
-    }
-    SetUp(I, nb, t.raw.data(), t);
+    SetUp(I, nb, t);
     t.p.zero();
     t.plam.zero();
     t.vprev.copy_from(t.v);
