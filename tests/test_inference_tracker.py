@@ -2,7 +2,6 @@
 the coupled likelihood against a direct computation, deterministic runs for a seed,
 the physics motion model's policy switching and physical validity (slow)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -50,19 +49,23 @@ def test_coupled_likelihood_matches_direct_computation(scene):
     rng = np.random.default_rng(0)
     q = jnp.asarray(qs[1] + 0.05 * rng.standard_normal((5, qs.shape[1])), jnp.float32)
     qn = q + 0.02
+    programs = dynamic_pose_log_likelihood.cache_size()
+    # chunks of 2 (the last one padded)
     ll = np.asarray(dynamic_pose_log_likelihood(rast, obs, q, qn, 1, scale=3.0, chunk=2))
-    fk = jax.vmap(rast.kin.forward)
-    e1 = frame_energy(rast(*fk(q), obs.cams), obs.masks[1][None])
-    e2 = frame_energy(rast(*fk(qn), obs.cams), obs.masks[2][None])
+    # the direct computation: forward kinematics and masks of all 10 poses in one call
+    both = rast.masks_from_q(jnp.concatenate([q, qn]), obs.cams)
+    e1 = frame_energy(both[:5], obs.masks[1][None])
+    e2 = frame_energy(both[5:], obs.masks[2][None])
     np.testing.assert_allclose(ll, -3.0 * np.asarray(e1 + e2), rtol=1e-5, atol=1e-5)
-    # last frame: no I_{t+1}, the second factor is left out
+    # last frame: no I_{t+1}, the second factor is left out (one chunk: the plain path)
     ll3 = np.asarray(dynamic_pose_log_likelihood(rast, obs, q, qn, 3, scale=1.0))
-    e3 = frame_energy(rast(*fk(q), obs.cams), obs.masks[3][None])
+    e3 = frame_energy(both[:5], obs.masks[3][None])
     np.testing.assert_allclose(ll3, -np.asarray(e3), rtol=1e-5, atol=1e-5)
-    # the truth pose scores best
-    truth = jnp.asarray(np.stack([qs[1], qs[1] + 0.3]), jnp.float32)
-    llt = np.asarray(dynamic_pose_log_likelihood(rast, obs, truth, truth, 1))
-    assert llt[0] > llt[1]
+    # the truth pose scores best (the same program as the first call: new values only)
+    truth = jnp.asarray(qs[1] + np.array([0.0, 0.3, -0.3, 0.15, -0.15])[:, None], jnp.float32)
+    llt = np.asarray(dynamic_pose_log_likelihood(rast, obs, truth, truth, 1, chunk=2))
+    assert llt[0] > llt[1:].max(), llt
+    assert dynamic_pose_log_likelihood.cache_size() == programs + 2
 
 
 def test_pf_run_is_deterministic(scene):

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from physcap_jax.body.kinematics import ROOT_ORDER
 from physcap_jax.math.rotations import euler_to_mat, mat_to_euler
+from physcap_jax.sim.compile import compile_once
 from physcap_jax.vision.camera import CameraArrays
 from physcap_jax.vision.likelihood import frame_energy
 from physcap_jax.vision.raster import Rasterizer
@@ -86,6 +87,7 @@ def chunked(fn, args, chunk: int):
     return jax.tree_util.tree_map(lambda y: y.reshape((m * chunk,) + y.shape[2:])[:n], out)
 
 
+@compile_once(("rast", "chunk"), options=False)
 def dynamic_pose_log_likelihood(rast: Rasterizer, obs: Observations, q, q_next, t,
                                 scale=1.0, weight_next=1.0, chunk: int = 64):
     """Eq. (4.15) with (4.14) for a particle set: (P,) log-likelihoods (<= 0).
@@ -103,6 +105,9 @@ def dynamic_pose_log_likelihood(rast: Rasterizer, obs: Observations, q, q_next, 
 
     Returns:
         (P,) log-likelihoods; -inf where a pose is not finite.
+
+    Called from plain Python it runs one compiled program per rasterizer, chunk and
+    shapes (`sim.compile.compile_once`); inside a trace it is inlined.
     """
     T = obs.masks.shape[0]
     m_t = jax.lax.dynamic_index_in_dim(obs.masks, t, 0, keepdims=False)

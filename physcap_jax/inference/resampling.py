@@ -25,6 +25,7 @@ __all__ = ["RESAMPLERS", "ess", "log_normalize", "multinomial", "normalized_weig
            "resample", "stratified", "systematic"]
 
 
+@jax.jit
 def log_normalize(logw):
     """Log-weights (P,) shifted so that logsumexp = 0; all -inf -> uniform."""
     logw = jnp.asarray(logw)
@@ -33,11 +34,13 @@ def log_normalize(logw):
     return safe - jax.scipy.special.logsumexp(safe)
 
 
+@jax.jit
 def normalized_weights(logw):
     """Weights w_i = exp(logw_i) / sum_j exp(logw_j) (P,), uniform if all are -inf."""
     return jnp.exp(log_normalize(logw))
 
 
+@jax.jit
 def ess(logw):
     """Effective sample size 1 / sum_i w_i^2 of normalised weights, in [1, P]; 0 when
     every particle is rejected (all log-weights -inf)."""

@@ -207,7 +207,7 @@ class Tracker:
     loglik: object  # jitted (particles, t) -> (P,)
     record: object
     timings: dict = field(default_factory=dict)
-    compiled: tuple = ()  # the (propagate, loglik) programs, shared by equal configurations
+    compiled: tuple = ()  # (propagate, loglik, init, record), shared by equal configurations
 
     def update(self, key, particles, logw, t):
         """One frame: motion model (with resampling), then the likelihood."""
@@ -235,15 +235,20 @@ class Tracker:
 def lift_out_of_ground(check, q0, clearance: float = 0.0):
     """q0 raised so that no collision candidate of the body is below the ground (an
     initial pose fitted to markers may put a toe a few centimetres into it)."""
-    from physcap_jax.sim.collision import collide_bodies
-
     q0 = np.asarray(q0, float).copy()
     pos, mats = check.kin.forward_mats(jnp.asarray(q0, jnp.float32))
-    con = collide_bodies(check.model, pos, mats)
-    low = float(jnp.min(con.dist))
+    low = float(_lowest(check.model, pos, mats))
     if low < clearance:
         q0[2] += clearance - low
     return q0
+
+
+@jax.jit
+def _lowest(model, pos, mats):
+    """The smallest signed distance of the body's collision candidates to the world."""
+    from physcap_jax.sim.collision import collide_bodies
+
+    return jnp.min(collide_bodies(model, pos, mats).dist)
 
 
 def _devices(P: int, devices):
@@ -357,24 +362,18 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
                           velocity_noise=s.velocity_noise, p_active=s.p_active,
                           p_active_impact=s.p_active_impact, impact_speed=s.impact_speed,
                           k=s.k, delta=s.knn_delta)
-        init = functools.partial(initial_physics_particles, pm, q0=q0j, n=P,
-                                 qdot_std=jnp.asarray(qdot_std, jnp.float32),
-                                 spread=s.init_spread)
-        record = physics_record
         if key not in _COMPILED:
             _COMPILED[key] = _physics_functions(pm, rast, s, fps, devs)
     else:
-        km = KinematicModel(s.prior, sigma, check, float(fps), db, s.k, s.knn_delta)
-        pm = km
-        init = _kin_init(km, q0j, P, s.init_spread, fps)
-
-        def record(p):
-            return kinematic_record(p, float(fps))
-
+        pm = KinematicModel(s.prior, sigma, check, float(fps), db, s.k, s.knn_delta)
         if key not in _COMPILED:
-            _COMPILED[key] = _kinematic_functions(km, rast, s, fps, devs)
-    prop_c, ll_c = _COMPILED[key]
+            _COMPILED[key] = _kinematic_functions(pm, rast, s, fps, devs)
+    prop_c, ll_c, init_c, record = _COMPILED[key]
     data = (pm.db, pm.sigma)
+    qdot_std = jnp.asarray(qdot_std, jnp.float32)
+
+    def init(key):
+        return init_c(key, q0j, qdot_std, data)
 
     def propagate(key, parts, logw, t):
         return prop_c(key, parts, logw, t, data, obs)
@@ -383,10 +382,10 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
         return ll_c(parts, t, obs)
 
     return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, pm, init, propagate,
-                   loglik, record, compiled=(prop_c, ll_c))
+                   loglik, record, compiled=(prop_c, ll_c, init_c, record))
 
 
-_COMPILED: dict = {}  # static configuration -> (propagate, loglik) compiled functions
+_COMPILED: dict = {}  # static configuration -> (propagate, loglik, init, record) programs
 
 
 def _body_key(body) -> str:
@@ -424,15 +423,27 @@ def _physics_functions(pm: PhysicsModel, rast, s: TrackSettings, fps: float, dev
 
     prop = _resample_then(physics_propagate, pm, devs, s.resampling)
     ll = _shard(_loglik_fn(rast, s, fps, kinematic=False), devs, keyed=False)
-    return sim_jit(prop), jax.jit(ll)
+
+    def init(key, q0, qdot_std, data):
+        return initial_physics_particles(_with_data(pm, data), key, q0, s.particles, qdot_std,
+                                         spread=s.init_spread)
+
+    return sim_jit(prop), jax.jit(ll), jax.jit(init), jax.jit(physics_record)
 
 
 def _kinematic_functions(km: KinematicModel, rast, s: TrackSettings, fps: float, devs):
     """(propagate, loglik) of the PF / APF baselines (see `_physics_functions`)."""
     ll_fn = _shard(_loglik_fn(rast, s, fps, kinematic=True), devs, keyed=False)
+
+    def init(key, q0, qdot_std, data):
+        del qdot_std
+        return _kin_init(_with_data(km, data), q0, s.particles, s.init_spread, fps)(key)
+
+    init = jax.jit(init)
+    record = jax.jit(functools.partial(kinematic_record, fps=float(fps)))
     if s.method == "pf":
         return (jax.jit(_resample_then(kinematic_propagate, km, devs, s.resampling)),
-                jax.jit(ll_fn))
+                jax.jit(ll_fn), init, record)
 
     # APF: the layers need the likelihood inside the frame update: one compiled function
     # for the annealing (prior, layers), then the last layer's likelihood
@@ -443,7 +454,7 @@ def _kinematic_functions(km: KinematicModel, rast, s: TrackSettings, fps: float,
                               resampling=s.resampling)
         return p, anc
 
-    return jax.jit(prop_apf), jax.jit(ll_fn)
+    return jax.jit(prop_apf), jax.jit(ll_fn), init, record
 
 
 def _kin_init(km: KinematicModel, q0, P: int, spread: float, fps: float):

@@ -103,8 +103,13 @@ def training_pairs(q, qdot):
     if q.ndim != 2 or q.shape != qdot.shape or q.shape[0] < 2:
         raise ValueError(f"training_pairs: q and qdot must be (T >= 2, ndof), got {q.shape} "
                          f"and {qdot.shape}")
+    return tuple(np.asarray(a) for a in _pairs(q, qdot))
+
+
+@jax.jit
+def _pairs(q, qdot):
     pose, vel = dynamic_features(q[:-1], qdot[:-1])
-    return np.asarray(pose), np.asarray(vel), np.asarray(local_successor(q[:-1], q[1:]))
+    return pose, vel, local_successor(q[:-1], q[1:])
 
 
 class ExemplarDB(eqx.Module):
@@ -213,13 +218,19 @@ def build_database(clips, w: float = W_POSE, sigma: float | None = None, reg: fl
     if sigma is None:
         rng = np.random.default_rng(seed)
         idx = rng.choice(db.size, min(500, db.size), replace=False)
-        d = _distances(db, db.zp[idx], db.zv[idx])
-        d = d.at[jnp.arange(len(idx)), jnp.asarray(idx)].set(jnp.inf)
-        sigma = float(jnp.median(jnp.min(d, 1)))
+        sigma = float(_median_nearest_other(db, jnp.asarray(idx)))
         sigma = sigma if sigma > 0 else 1.0
     if not (sigma > 0 and np.isfinite(sigma)):
         raise ValueError(f"build_database: sigma must be positive, got {sigma}")
     return eqx.tree_at(lambda t: t.sigma, db, f(sigma))
+
+
+@jax.jit
+def _median_nearest_other(db: ExemplarDB, idx):
+    """Median over the exemplars `idx` of the distance to the nearest other exemplar."""
+    d = _distances(db, db.zp[idx], db.zv[idx])
+    d = d.at[jnp.arange(idx.shape[0]), idx].set(jnp.inf)
+    return jnp.median(jnp.min(d, 1))
 
 
 def _distances(db: ExemplarDB, zp, zv, lo: int = 0, n: int | None = None):
