@@ -177,12 +177,16 @@ def test_passive_after_parsed_and_round_trips(tmp_path):
         load_scene(_write(tmp_path, "controller: {passive_after: -1}\n", "c.yaml"))
 
 
-def test_bench_sim_json(capsys):
-    rc = main(["bench", "sim", "--batches", "1", "--steps", "5", "--no-peers", "--json"])
+def test_bench_sim_json_and_compiler_variants(capsys):
+    """The SPEC's JSON rows of `bench sim`, for the XLA defaults and the simulator's tuned
+    compiler options (two programs per scene: one run covers both)."""
+    rc = main(["bench", "sim", "--batches", "1", "--steps", "5", "--no-peers", "--json",
+               "--compiler", "default", "--compiler", "tuned"])
     assert rc == 0
     cap = capsys.readouterr()
     rows = json.loads(cap.out)
-    assert {r["name"] for r in rows} == {"vondrak18 passive_fall", "vondrak18 motor_stand"}
+    assert [r["compiler"] for r in rows] == ["default"] * 2 + ["tuned"] * 2
+    assert [r["name"] for r in rows] == ["vondrak18 passive_fall", "vondrak18 motor_stand"] * 2
     for r in rows:
         assert SPEC_BENCH_KEYS <= set(r)
         assert r["batch"] == 1 and r["unit"] == "steps"
@@ -200,16 +204,6 @@ def test_bench_sim_solver_variants(capsys):
     rows = json.loads(capsys.readouterr().out)
     assert [r["solver"] for r in rows] == [{"nsweeps": 4, "momentum": 0.0}] * 2 + [
         {"limit_projection": 0.0}] * 2
-
-
-def test_bench_sim_compiler_variants(capsys):
-    # --steps 5 as in test_bench_sim_json: the tuned programs come from the cache
-    rc = main(["bench", "sim", "--batches", "1", "--steps", "5", "--no-peers", "--json",
-               "--compiler", "default", "--compiler", "tuned"])
-    assert rc == 0
-    rows = json.loads(capsys.readouterr().out)
-    assert [r["compiler"] for r in rows] == ["default"] * 2 + ["tuned"] * 2
-    assert all(r["per_s"] > 0 and r["nonfinite_worlds"] == 0 for r in rows)
 
 
 @pytest.mark.parametrize("bad", ["sweeps=4", "nsweeps=four", "nsweeps", "warmstart=maybe"])
