@@ -205,6 +205,7 @@ def test_window_objective_matches_a_plain_rollout(window_world):
         pen, changes, seen_changes, prev_i = 0.0, 0, 0, 0
         for f in range(len(ends)):
             changed = f > 0 and bool(np.any(grp[f] != grp[f - 1]))
+            assert out["changed"][j, f] == changed, f
             seen_changes += changed
             if idx[f] != prev_i:
                 pen += CONTACT_PENALTY if changes > 1 else 0.0

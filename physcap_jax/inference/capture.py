@@ -379,28 +379,47 @@ def _with_chain(params: dict, m: int) -> dict:
     return p
 
 
-def _grow(params: dict, m: int, target=None) -> dict:
-    """S_M -> S_M+: state m - 1 gets the initial duration 0.25 s of Algorithm 4 (line 4)
-    and state m (a copy of it, or with the joint-angle `target` when given) becomes the
-    end of the chain."""
+def _grow(params: dict, m: int, target=None, duration: float = 0.25) -> dict:
+    """S_M -> S_M+: state m - 1 gets a duration (default the initial 0.25 s of Algorithm
+    4, line 4) and state m (a copy of it, or with the joint-angle `target` when given)
+    becomes the end of the chain."""
     p = _with_chain(params, m + 1)
-    p["duration"][m - 1] = 0.25
+    p["duration"][m - 1] = duration
     if target is not None:
         p["target"][m:] = target
     return p
 
 
+def handover(problem: Problem, current: Candidate, n_obs: int, changed=None) -> float:
+    """The duration the chain's last state gets when a state is added after it: it keeps
+    the frames it was fitted to and hands over where the previous stage's window ended,
+    or, when the current controller's contact state changes more than once in that time
+    (`changed`: per frame, as `run_window` reports it), halfway between the first two of
+    those changes, so that the state holds one (E_contact, eq. 5.28, costs 10 000
+    otherwise); within the duration prior of eq. (5.22)."""
+    m = current.chain
+    begin = float(np.sum(current.params["duration"][:m - 1]))
+    end = max(n_obs - problem.settings.stage_frames, 0) / problem.fps
+    if changed is not None:
+        t = (np.flatnonzero(np.asarray(changed, bool)) + 1) / problem.fps
+        t = t[(t > begin) & (t <= end)]
+        if len(t) > 1:
+            end = 0.5 * (t[0] + t[1])
+    return float(np.clip(end - begin, DURATION_RANGE[0], DURATION_RANGE[1]))
+
+
 def stage_jobs(problem: Problem, structure: Structure, current: Candidate, n_obs: int,
-               seed: int, grow: bool, target=None) -> tuple[list, list]:
-    """The BatchOp jobs of one stage: re-optimise S_M and (grow) try S_M+, each with the
-    last one and the last two states varied, each with `seeds` seeds; returns (jobs,
-    labels)."""
+               seed: int, grow: bool, target=None, duration: float = 0.25
+               ) -> tuple[list, list]:
+    """The BatchOp jobs of one stage: re-optimise S_M and (grow) try S_M+ (the chain's
+    last state getting `duration`, see `handover`), each with the last one and the last
+    two states varied, each with `seeds` seeds; returns (jobs, labels)."""
     s = problem.settings
     jobs, labels = [], []
     variants = [("keep", current.chain, current.params)]
     if grow:
         variants.append(("add", current.chain + 1, _grow(current.params, current.chain,
-                                                          target)))
+                                                          target, duration)))
     for name, m, p in variants:
         for last in (1, 2):
             if last > m:
@@ -445,13 +464,25 @@ def incremental(problem: Problem, structure: Structure, init: dict, n_frames: in
         n_obs = min((i + 1) * ts, n_frames)
         grow = i > 0 and state.current.chain < m_max
         hint = target_hint(n_obs) if (target_hint is not None and grow) else None
-        jobs, labels = stage_jobs(problem, structure, state.current, n_obs,
-                                  s.seed + 7919 * i, grow, hint)
         t0 = time.perf_counter()
-        res = batch_op(problem, jobs, n_obs, batch,
-                       progress=(lambda g, e, i=i: progress(i, g, e)) if progress else None)
-        # the current controller itself re-evaluated on the longer window
+        # the current controller on the longer window (where its contacts change)
         cur = evaluate(problem, structure, [state.current.params], n_obs, batch)
+        split = handover(problem, state.current, n_obs, cur["changed"][0]) if grow else 0.25
+        jobs, labels = stage_jobs(problem, structure, state.current, n_obs,
+                                  s.seed + 7919 * i, grow, hint, split)
+        # every BatchOp returns its start unless it finds something better: S_M+ as it
+        # starts is evaluated too
+        grown = [j[1].params for j in jobs if j[1].chain > state.current.chain][:1]
+        ev_add = evaluate(problem, structure, grown, n_obs, batch) if grown else None
+        scored = []
+        for st_, start, codec, seed in jobs:
+            ev = ev_add if start.chain > state.current.chain else cur
+            pr = prior_penalty(codec, codec.values(start.params), problem.target_box)
+            scored.append((st_, dataclasses.replace(
+                start, energy=float(ev["energy"][0] + s.lambdas[2] * pr),
+                terms=_terms(ev, 0, pr, s.lambdas)), codec, seed))
+        res = batch_op(problem, scored, n_obs, batch,
+                       progress=(lambda g, e, i=i: progress(i, g, e)) if progress else None)
         keep = Candidate(structure, state.current.params, float(cur["energy"][0]),
                          _terms(cur, 0, 0.0, s.lambdas), state.current.chain)
         best = min(res + [keep], key=lambda c: c.energy)
@@ -459,6 +490,7 @@ def incremental(problem: Problem, structure: Structure, init: dict, n_frames: in
         state = CaptureState(i + 1, best, state.history + [{
             "stage": i + 1, "frames": n_obs, "seconds": time.perf_counter() - t0,
             "candidates": ncand, "batch": max(batch, ncand),
+            "handover_s": split if grow else None,
             "tried": [{**lab, "energy": c.energy} for lab, c in zip(labels, res)],
             "chosen_states": best.chain, "energy": best.energy, "terms": best.terms}])
         if on_stage:

@@ -169,11 +169,11 @@ def _chunk_fn(structure, frames: int, steps: int, rast=None):
                 prev_contact=jnp.where(live, sup.T, acc.prev_contact.T).T,
                 prev_index=jnp.where(live, ps.index, acc.prev_index),
                 failed=acc.failed | (bad & live), seen=acc.seen | live)
-            return (states, ps, info, acc), None
+            return (states, ps, info, acc), changed
 
-        (states, ps, info, acc), _ = jax.lax.scan(frame, (states, ps, info, acc),
-                                                  (ref, w_obs, w_stab))
-        return states, ps, info, acc
+        (states, ps, info, acc), changed = jax.lax.scan(frame, (states, ps, info, acc),
+                                                        (ref, w_obs, w_stab))
+        return states, ps, info, acc, changed
 
     # the rasterizer runs faster without the simulator's XLA options (docs/design.md),
     # but one program holds both here; the simulator's options are kept
@@ -226,7 +226,9 @@ def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, ste
 
     Returns:
         dict of (B,) numpy arrays: like, stability, contact, torque (eq. 5.29), failed,
-        and energy (the weighted sum of those terms; FAILED where failed).
+        and energy (the weighted sum of those terms; FAILED where failed); and changed,
+        (B, n_obs + n_tail) bool: whether the contact state (`contact_groups`) changed
+        at each frame (frame f: after f + 1 frames of simulation).
     """
     ref = jnp.asarray(ref, jnp.float32)
     total = n_obs + n_tail
@@ -239,11 +241,13 @@ def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, ste
     stab_ref = ref[n_obs - 1]
     fn = _chunk_fn(structure, int(chunk), int(steps), rast)
     states, ps, inf, acc = _initial(structure, model, info, params)
+    changed = []
     for c in range(nchunks):
         sl = slice(c * chunk, (c + 1) * chunk)
-        states, ps, inf, acc = fn(model, states, ps, inf, acc, params, refs[sl],
-                                  jnp.asarray(w_obs[sl]), jnp.asarray(w_stab[sl]), stab_ref,
-                                  cams)
+        states, ps, inf, acc, ch = fn(model, states, ps, inf, acc, params, refs[sl],
+                                      jnp.asarray(w_obs[sl]), jnp.asarray(w_stab[sl]),
+                                      stab_ref, cams)
+        changed.append(np.asarray(ch))
     w = weights or Weights(*(jnp.ones(()),) * 4)
     like = np.asarray(acc.like, np.float64)
     stab = np.asarray(acc.stability, np.float64)
@@ -254,4 +258,5 @@ def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, ste
               + float(w.torque) * torque)
     energy = np.where(failed, FAILED, energy)
     return {"like": like, "stability": stab, "contact": cont, "torque": torque,
-            "failed": failed, "energy": energy}
+            "failed": failed, "energy": energy,
+            "changed": np.concatenate(changed, 0).T[:, :total]}
