@@ -348,6 +348,10 @@ def test_capture_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     cam = Camera.look_at([0, -6, 1.0], [0, 0, 0.9], 16, 12, fov_x_deg=40.0)
     d = tmp_path / "cap"
     write_capture(d, [cam], np.zeros((1, 3, 12, 16), np.uint8), 30.0, np.zeros((15, 3)))
+    assert main(["capture", str(d), "--out", str(out), "--new-state-target", "reference"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--new-state-target reference: silhouettes" in err[0], err
+    assert not out.exists()
     (d / "init.json").unlink()
     assert main(["capture", str(d), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

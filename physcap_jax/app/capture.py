@@ -173,6 +173,9 @@ def capture_images(capture_dir, out_dir, frames: str | None = None, settings=Non
     ground is z = 0. Masks wider than `image_width` are area-averaged down to it.
     """
     s, out, ckpt = _open_output(out_dir, settings, resume)
+    if s.new_state_target == "reference":
+        raise ValueError("--new-state-target reference: silhouettes have no reference "
+                         "poses (mocap input only); give previous or auto")
     space = load_prior(prior, progress)
     from physcap_jax.app.track import parse_views, prepare_masks, truth_for
     from physcap_jax.io.capture import load_capture
@@ -339,7 +342,7 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
 
     t0 = time.perf_counter()
     hint = None
-    if sub.q_ref is not None and s.new_state_target == "reference":
+    if sub.q_ref is not None and s.new_state_target in ("auto", "reference"):
         def hint(n):  # a new state aims at the reference pose where its window ends
             return encode(sub.q_ref[min(n, len(sub.q_ref) - 1)])
     state = incremental(problem, structure, hp, n_frames, state, on_stage,

@@ -67,11 +67,11 @@ def register(sub, fmt) -> None:
                    help="PCA pose prior of the state targets (thesis 5.4.1.2): none (joint "
                         "angles, default), a pose-space file (scripts/fit_priors.py), or "
                         "training clips to fit one from (disjoint from the input)")
-    c.add_argument("--new-state-target", choices=("previous", "reference"),
-                   default="previous",
-                   help="a state added at a stage starts as a copy of the last state, or "
-                        "(mocap) at the clip's pose where the stage ends (default: "
-                        "%(default)s)")
+    c.add_argument("--new-state-target", choices=("auto", "previous", "reference"),
+                   default="auto",
+                   help="a state added at a stage starts as a copy of the last state "
+                        "(previous), or at the clip's pose where the stage ends (reference, "
+                        "mocap only); auto (default): reference for mocap, else previous")
     c.add_argument("--no-refine", action="store_true",
                    help="skip the structure refinement (Algorithm 6)")
     c.add_argument("--quick", action="store_true",

@@ -67,8 +67,9 @@ class CaptureSettings:
             transition on that contact (thesis: 0.2 s).
         chunk: frames per compiled simulation call.
         new_state_target: where a state added at a stage starts: "previous" (a copy of
-            the chain's last state) or "reference" (the input's pose at the end of the
-            stage's window, when the input has poses: mocap).
+            the chain's last state), "reference" (the input's pose at the end of the
+            stage's window, when the input has poses: mocap) or "auto" (reference when
+            the input has poses, else previous).
         seed: random seed (CMA-ES seeds derive from it).
     """
 
@@ -84,7 +85,7 @@ class CaptureSettings:
     delta: float = 0.15
     contact_window_s: float = 0.2
     chunk: int = 10
-    new_state_target: str = "previous"
+    new_state_target: str = "auto"
     seed: int = 0
 
     def check(self) -> None:
@@ -101,8 +102,8 @@ class CaptureSettings:
             raise ValueError(f"sigma: must be > 0, got {self.sigma}")
         if not self.tail_s >= 0:
             raise ValueError(f"tail_s: must be >= 0, got {self.tail_s}")
-        if self.new_state_target not in ("previous", "reference"):
-            raise ValueError("--new-state-target: previous or reference, got "
+        if self.new_state_target not in ("auto", "previous", "reference"):
+            raise ValueError("--new-state-target: auto, previous or reference, got "
                              f"{self.new_state_target!r}")
         if len(self.lambdas) != 5 or any(not (v >= 0) for v in self.lambdas):
             raise ValueError("lambdas: five weights >= 0 (like, stability, prior, contact, "
