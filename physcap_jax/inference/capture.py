@@ -395,9 +395,10 @@ def handover(problem: Problem, current: Candidate, n_obs: int, changed=None) -> 
     """The duration the chain's last state gets when a state is added after it: it keeps
     the frames it was fitted to and hands over where the previous stage's window ended,
     or, when the current controller's contact state changes more than once in that time
-    (`changed`: per frame, as `run_window` reports it), halfway between the first two of
+    (`changed`: per frame, as `run_window` reports it), half a frame before the second of
     those changes, so that the state holds one (E_contact, eq. 5.28, costs 10 000
-    otherwise); within the duration prior of eq. (5.22)."""
+    otherwise) and as many of its frames as it can; within the duration prior of eq.
+    (5.22)."""
     m = current.chain
     begin = float(np.sum(current.params["duration"][:m - 1]))
     end = max(n_obs - problem.settings.stage_frames, 0) / problem.fps
@@ -405,7 +406,7 @@ def handover(problem: Problem, current: Candidate, n_obs: int, changed=None) -> 
         t = (np.flatnonzero(np.asarray(changed, bool)) + 1) / problem.fps
         t = t[(t > begin) & (t <= end)]
         if len(t) > 1:
-            end = 0.5 * (t[0] + t[1])
+            end = t[1] - 0.5 / problem.fps
     return float(np.clip(end - begin, DURATION_RANGE[0], DURATION_RANGE[1]))
 
 
