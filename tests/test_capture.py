@@ -357,3 +357,56 @@ def test_capture_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "init.json: file not found" in err[0] and "render" in err[0]
     assert not out.exists()
+
+
+SPLIT_SCRIPT = """
+from physcap_jax.sim.parallel import use_cpu_cores
+assert use_cpu_cores(2) == 2
+import jax
+import numpy as np
+from physcap_jax.app.controller import WorldSpec, controller_file, controller_world
+from physcap_jax.body.models import get_body_model
+from physcap_jax.control.params import default_params, make_structure
+from physcap_jax.control.presets import stance_pose
+from physcap_jax.inference.capture import host_params, stack_params
+from physcap_jax.inference.capture_objective import part_markers_np, run_window
+assert jax.local_device_count() == 2
+body = get_body_model("vondrak18")
+st = make_structure(body, ("time", "time"), stance="auto")
+q0 = np.asarray(stance_pose(body), float)
+q0[2] += 0.03
+params = default_params(st, q0, alpha=0.1, softness=1e-4, duration=0.05)
+model, info = controller_world(controller_file(st, params, WorldSpec()))
+hp = host_params(params)
+rng = np.random.default_rng(0)
+cands = []
+for _ in range(4):
+    p = {k: np.array(v) for k, v in hp.items()}
+    p["target"] = p["target"] + 0.1 * rng.standard_normal(p["target"].shape)
+    cands.append(p)
+n = st.layout.nchar
+ref = rng.normal(0, 0.02, (6, 3 * n, 3)) + part_markers_np(
+    np.zeros((1, n, 3)) + np.array([0, 0, 1.0]), np.tile([1.0, 0, 0, 0], (1, n, 1)), n)
+a = run_window(st, model, info, stack_params(cands), ref, 6, 2, 2, 4, split=True)
+b = run_window(st, model, info, stack_params(cands), ref, 6, 2, 2, 4, split=False)
+for k in ("contact", "failed", "changed"):
+    assert np.array_equal(a[k], b[k]), (k, a[k], b[k])
+for k in ("like", "stability", "torque", "energy"):  # batches of 2 and 4: round-off
+    np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=k)
+assert len(set(np.round(a["like"], 3))) == 4  # four different candidates
+print("OK")
+"""
+
+
+def test_window_objective_split_over_two_cpu_devices_is_the_same():
+    """`run_window` with the batch split over two CPU devices (the `physcap` command's
+    default on a 2-core machine) gives the same terms as one device, to float32
+    round-off (XLA compiles a batch of 2 per device, of 4 on one). In a subprocess:
+    the device count is fixed when JAX starts."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", SPLIT_SCRIPT], capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("OK")

@@ -121,9 +121,11 @@ def part_markers_np(body_pos, body_quat, nchar: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _chunk_fn(structure, frames: int, steps: int, rast=None):
+def _chunk_fn(structure, frames: int, steps: int, rast=None, devices: tuple = ()):
     """The compiled chunk: `frames` frames of `steps` simulator steps for a batch; with
-    a rasterizer `rast` the references are silhouettes (image likelihood)."""
+    a rasterizer `rast` the references are silhouettes (image likelihood); with several
+    `devices` the batch is split evenly over them (shard_map: no communication, the
+    worlds are independent)."""
     from physcap_jax.sim.compile import jit
     from physcap_jax.vision.likelihood import frame_energy
 
@@ -175,6 +177,14 @@ def _chunk_fn(structure, frames: int, steps: int, rast=None):
                                                         (ref, w_obs, w_stab))
         return states, ps, info, acc, changed
 
+    if len(devices) > 1:
+        from jax.sharding import Mesh
+        from jax.sharding import PartitionSpec as Ps
+
+        b, r = Ps("w"), Ps()
+        chunk = jax.shard_map(chunk, mesh=Mesh(np.asarray(devices), ("w",)),
+                              in_specs=(r, b, b, b, b, b, r, r, r, r, r),
+                              out_specs=(b, b, b, b, Ps(None, "w")), check_vma=False)
     # the rasterizer runs faster without the simulator's XLA options (docs/design.md),
     # but one program holds both here; the simulator's options are kept
     return jit(chunk)
@@ -209,7 +219,8 @@ def _initial_impl(structure, model, params, info):
 
 
 def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, steps: int,
-               chunk: int, weights: Weights | None = None, rast=None, cams=None):
+               chunk: int, weights: Weights | None = None, rast=None, cams=None,
+               split: bool = True):
     """The window's objective terms for a batch of candidates.
 
     Args:
@@ -223,6 +234,9 @@ def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, ste
         weights: lambda_l, lambda_s, lambda_c, lambda_t (default all 1).
         rast, cams: the body's `vision.raster.Rasterizer` and the V views
             (`CameraArrays`) for silhouette references; None for markers.
+        split: split the batch over the local devices when there are several and B
+            divides evenly (the `physcap` command makes one CPU device per core:
+            `sim.parallel.use_cpu_cores`).
 
     Returns:
         dict of (B,) numpy arrays: like, stability, contact, torque (eq. 5.29), failed,
@@ -239,7 +253,10 @@ def run_window(structure, model, info, params, ref, n_obs: int, n_tail: int, ste
     w_stab = ((np.arange(nfr) >= n_obs) & (np.arange(nfr) < total)).astype(np.float32)
     refs = ref[jnp.asarray(idx)]
     stab_ref = ref[n_obs - 1]
-    fn = _chunk_fn(structure, int(chunk), int(steps), rast)
+    nb = jax.tree_util.tree_leaves(params)[0].shape[0]
+    devs = jax.local_devices()
+    devs = tuple(devs) if (split and len(devs) > 1 and nb % len(devs) == 0) else ()
+    fn = _chunk_fn(structure, int(chunk), int(steps), rast, devs)
     states, ps, inf, acc = _initial(structure, model, info, params)
     changed = []
     for c in range(nchunks):
