@@ -469,7 +469,7 @@ def incremental(problem: Problem, structure: Structure, init: dict, n_frames: in
         t0 = time.perf_counter()
         # the current controller on the longer window (where its contacts change)
         cur = evaluate(problem, structure, [state.current.params], n_obs, batch)
-        split = handover(problem, state.current, n_obs, cur["changed"][0]) if grow else 0.25
+        split = handover(problem, state.current, n_obs, cur["changed"][0])
         jobs, labels = stage_jobs(problem, structure, state.current, n_obs,
                                   s.seed + 7919 * i, grow, hint, split)
         # every BatchOp returns its start unless it finds something better: S_M+ as it

@@ -417,8 +417,8 @@ def _resample_then(propagate, model, devs, resampling: str):
 
 
 def _physics_functions(pm: PhysicsModel, rast, s: TrackSettings, fps: float, devs):
-    """(propagate, loglik) of the physics tracker; `pm`'s database and noise are replaced
-    by the arguments at each call."""
+    """(propagate, loglik, init, record) of the physics tracker; `pm`'s database and
+    noise are replaced by the arguments at each call."""
     from physcap_jax.sim.compile import jit as sim_jit
 
     prop = _resample_then(physics_propagate, pm, devs, s.resampling)
@@ -432,7 +432,8 @@ def _physics_functions(pm: PhysicsModel, rast, s: TrackSettings, fps: float, dev
 
 
 def _kinematic_functions(km: KinematicModel, rast, s: TrackSettings, fps: float, devs):
-    """(propagate, loglik) of the PF / APF baselines (see `_physics_functions`)."""
+    """(propagate, loglik, init, record) of the PF / APF baselines (see
+    `_physics_functions`)."""
     ll_fn = _shard(_loglik_fn(rast, s, fps, kinematic=True), devs, keyed=False)
 
     def init(key, q0, qdot_std, data):

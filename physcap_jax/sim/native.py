@@ -135,5 +135,4 @@ def solve(nsweeps, index, jx, jy, scal, v, minv, iinv, omega, momentum):
     outs = _kernel(int(nsweeps), index)(
         first(jx, 2), first(jy, 2), first(scal, 2), first(v, 2), first(minv, 1),
         first(iinv, 3).reshape(w, nb, 9), per_world(omega), per_world(momentum))
-    v1, p, lam, rmax, rrms = (last(o) for o in outs)
-    return v1, p, lam, rmax.reshape(bs), rrms.reshape(bs)
+    return tuple(last(o) for o in outs)
