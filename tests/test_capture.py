@@ -111,6 +111,50 @@ def test_batch_op_minimises_a_known_function(monkeypatch):
         np.testing.assert_allclose(b.params["target"][1], goal, atol=0.02)
 
 
+def test_robust_choice_prefers_what_holds_under_perturbation(monkeypatch):
+    """A candidate whose E is low only at its exact initial velocity (a stumble that
+    happened not to happen) loses to one whose E holds when the velocity is perturbed;
+    without the check (robust=0) the lowest E as evaluated wins. Every distinct
+    candidate gets the same perturbations, in batches of the given size."""
+    st = _structure(2)
+    p = _params(st)
+    sharp = dict(p, target=p["target"] + 0.1)  # E 0 at qdot0 exactly, else 50
+    smooth = dict(p, target=p["target"] - 0.1)  # E 1 + |dqdot0|
+    calls, seen = [], []
+
+    def fake(problem, structure, plist, n_obs, batch=None):
+        calls.append((len(plist), batch))
+        e = []
+        for q in plist:
+            dq = np.asarray(q["qdot0"]) - p["qdot0"]
+            seen.append(dq)
+            if q["target"][0, 0] > p["target"][0, 0]:
+                e.append(0.0 if not np.any(dq) else 50.0)
+            else:
+                e.append(1.0 + float(np.linalg.norm(dq)))
+        e = np.asarray(e)
+        z = np.zeros(len(e))
+        return {"like": e, "stability": z, "contact": z, "torque": z,
+                "failed": np.zeros(len(e), bool), "energy": e}
+
+    monkeypatch.setattr(cap, "evaluate", fake)
+    s = CaptureSettings(robust=5, robust_noise=1e-3)
+    problem = cap.Problem(None, None, None, 1, 120.0, s)
+    a = Candidate(st, sharp, 0.0, {"prior": 0.0}, 2)
+    b = Candidate(st, smooth, 1.0, {"prior": 0.0}, 2)
+    best, log = cap.robust_choice(problem, [a, b, a], 10, 4, seed=3)
+    assert best.params is smooth and best.robust is not None
+    assert [c[1] for c in calls] == [4, 4, 4] and sum(c[0] for c in calls) == 10
+    assert len(log) == 2 and log[0]["perturbed_mean"] == 50.0
+    assert 1.0 < log[1]["perturbed_mean"] < 1.0 + 1e-2
+    np.testing.assert_array_equal(np.stack(seen[:5]), np.stack(seen[5:]))  # same noise
+    assert 1e-4 < float(np.std(np.stack(seen))) < 1e-2
+    best0, log0 = cap.robust_choice(problem.__class__(None, None, None, 1, 120.0,
+                                                      CaptureSettings(robust=0)),
+                                    [a, b], 10, 4, seed=3)
+    assert best0.params is sharp and log0 == []
+
+
 def test_contact_transitions_and_loop():
     st = _structure(4)
     p = _params(st)
@@ -256,7 +300,10 @@ def test_capture_end_to_end(tmp_path):
     assert "pca" in ctrl["encoding"]
     assert len(ctrl["states"][0]["target"]) == rep["prior"]["components"]
     assert rep["errors"]["mean_joint_error_mm"] < 150.0
+    # the replay gives what the optimiser saw: E_like recomputed from motion.npz
+    assert rep["errors"]["replay_like"] == pytest.approx(rep["objective"]["like"], rel=0.05)
     assert len(rep["stages"]) == 2
+    assert all(st["robust_energy"] is not None for st in rep["stages"])
     with np.load(out / "motion.npz") as z:
         joints = z["joints"]
     assert main(["replay", str(out / "controller.json"), "--out", str(tmp_path / "r"),

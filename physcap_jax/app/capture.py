@@ -367,6 +367,8 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
         if final.structure.nstates > final.chain else (final.structure, final.params)
     motion = _replay(st_f, p_f, world, sub, offsets, out, seconds, fps, preview)
     err = _errors(motion, sub)
+    if sub.kind == "mocap":  # what the optimiser saw vs what the replay gives
+        err["replay_like"] = _replay_like(motion, sub, structure.layout.nchar)
     summary = {
         "input": str(sub.source), "kind": sub.kind, "frames": list(sub.frames), "fps": fps,
         "sim_steps_per_frame": steps, "ground_height": sub.ground, **sub.info,
@@ -375,7 +377,8 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
         "structure": {"states": st_f.nstates, "transitions": list(st_f.kinds),
                       "loop": st_f.loop},
         "chain_structure": {"states": st_chain.nstates, "transitions": list(st_chain.kinds)},
-        "objective": final.terms, "stages": state.history, "refinement": refine_log,
+        "objective": final.terms, "robust_energy": final.robust, "stages": state.history,
+        "refinement": refine_log,
         "errors": err, "chain_errors": chain_err,
         "settings": {k: (list(v) if isinstance(v, tuple) else v)
                      for k, v in dataclasses.asdict(s).items()},
@@ -451,6 +454,16 @@ def _errors(motion: dict, sub) -> dict:
         ret = np.linalg.norm(j[:n] - sub.retargeted[:n], axis=-1)
         out["mean_joint_error_vs_retargeted_mm"] = 1000.0 * float(ret.mean())
     return out
+
+
+def _replay_like(motion: dict, sub, nchar: int) -> float:
+    """E_like (eq. 5.18, `capture_objective`) of the replayed motion against the mocap
+    reference: the sum over the observed frames of the squared part-marker distances."""
+    from physcap_jax.inference.capture_objective import part_markers_np
+
+    mk = part_markers_np(motion["body_pos"], motion["body_quat"], nchar)
+    n = min(len(mk) - 1, len(sub.ref))
+    return float(np.sum((mk[1:n + 1] - np.asarray(sub.ref[:n], float)) ** 2))
 
 
 def _foot_contact(motion: dict, layout) -> np.ndarray:

@@ -72,6 +72,10 @@ def register(sub, fmt) -> None:
                    help="a state added at a stage starts as a copy of the last state "
                         "(previous), or at the clip's pose where the stage ends (reference, "
                         "mocap only); auto (default): reference for mocap, else previous")
+    c.add_argument("--robust", type=int, default=8, metavar="N",
+                   help="each stage keeps the controller whose objective, averaged over N "
+                        "copies with the initial velocity perturbed by 1e-3, is lowest (0: "
+                        "the lowest objective as evaluated; default: %(default)s)")
     c.add_argument("--no-refine", action="store_true",
                    help="skip the structure refinement (Algorithm 6)")
     c.add_argument("--quick", action="store_true",
@@ -96,6 +100,8 @@ def _check(args) -> None:
         raise ValueError(f"{args.capture}: not a capture directory")
     if args.population is not None and args.population < 4:
         raise ValueError(f"--population: must be >= 4, got {args.population}")
+    if args.robust < 0:
+        raise ValueError(f"--robust: must be >= 0, got {args.robust}")
 
 
 def _settings(args):
@@ -104,7 +110,7 @@ def _settings(args):
     s = CaptureSettings(stage_frames=args.stage_frames, seeds=args.seeds,
                         population=args.population, generations=args.generations,
                         refine=not args.no_refine, seed=args.seed,
-                        new_state_target=args.new_state_target)
+                        new_state_target=args.new_state_target, robust=args.robust)
     if args.quick:
         import dataclasses
 

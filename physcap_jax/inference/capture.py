@@ -38,7 +38,8 @@ from physcap_jax.control.params import ControllerParams, Structure, make_structu
 from physcap_jax.inference.capture_objective import Weights, run_window
 
 __all__ = ["CaptureSettings", "CaptureState", "Codec", "Candidate", "batch_op",
-           "evaluate", "incremental", "prior_penalty", "refine", "stack_params"]
+           "evaluate", "incremental", "prior_penalty", "refine", "robust_choice",
+           "stack_params"]
 
 _INF_DURATION = 1e4  # s: a duration no window reaches (the end of the chain)
 ALPHA_RANGE = (0.001, 0.2)  # eq. (5.20)
@@ -70,6 +71,11 @@ class CaptureSettings:
             the chain's last state), "reference" (the input's pose at the end of the
             stage's window, when the input has poses: mocap) or "auto" (reference when
             the input has poses, else previous).
+        robust: worlds per candidate of the perturbation check (`robust_choice`) that
+            picks each stage's and each refinement's result (0: the lowest E as
+            evaluated, no check).
+        robust_noise: standard deviation of the initial-velocity perturbations of that
+            check (rad/s, m/s).
         seed: random seed (CMA-ES seeds derive from it).
     """
 
@@ -86,6 +92,8 @@ class CaptureSettings:
     contact_window_s: float = 0.2
     chunk: int = 10
     new_state_target: str = "auto"
+    robust: int = 8
+    robust_noise: float = 1e-3
     seed: int = 0
 
     def check(self) -> None:
@@ -105,6 +113,10 @@ class CaptureSettings:
         if self.new_state_target not in ("auto", "previous", "reference"):
             raise ValueError("--new-state-target: auto, previous or reference, got "
                              f"{self.new_state_target!r}")
+        if self.robust < 0:
+            raise ValueError(f"--robust: must be >= 0, got {self.robust}")
+        if not (self.robust_noise >= 0 and math.isfinite(self.robust_noise)):
+            raise ValueError(f"robust_noise: must be >= 0, got {self.robust_noise}")
         if len(self.lambdas) != 5 or any(not (v >= 0) for v in self.lambdas):
             raise ValueError("lambdas: five weights >= 0 (like, stability, prior, contact, "
                              "torque)")
@@ -288,6 +300,7 @@ class Candidate:
     energy: float
     terms: dict = field(default_factory=dict)
     chain: int = 1  # states in use (the chain length M)
+    robust: float | None = None  # the mean E of its perturbation check (`robust_choice`)
 
 
 def _terms(out: dict, j: int, prior: float, lam) -> dict:
@@ -345,6 +358,44 @@ def batch_op(problem: Problem, jobs: list[tuple], n_obs: int, batch: int | None 
         if progress:
             progress(gen + 1, min(c.energy for c in best))
     return best
+
+
+def robust_choice(problem: Problem, cands: list[Candidate], n_obs: int,
+                  batch: int | None, seed: int) -> tuple[Candidate, list]:
+    """The candidate of `cands` (sharing one structure) whose E, averaged over
+    `settings.robust` copies with the initial velocity perturbed (N(0, robust_noise^2)
+    per DOF, the same perturbations for every candidate), is lowest; returns it with its
+    `robust` value set, and a log (per distinct candidate: E as evaluated, the mean and
+    the largest perturbed E).
+
+    Beyond the thesis: the simulated motion of a controller that balances on the edge
+    of a stumble depends on perturbations as small as rounding, and the rounding of a
+    world's floating-point operations depends on the batch it is simulated in (XLA's
+    reductions and vector loops are arranged by shape), so the E that CMA-ES saw in a
+    batch of candidates is not what a replay of that controller alone gives. Choosing by
+    the perturbed mean picks the controller whose E holds in any batch. Every perturbed
+    world is simulated in batches of `batch` (the stage's compiled batch size)."""
+    s = problem.settings
+    uniq = []
+    for c in cands:
+        if not any(c.params is u.params for u in uniq):
+            uniq.append(c)
+    if s.robust <= 0:
+        return min(uniq, key=lambda c: c.energy), []
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal((s.robust, len(uniq[0].params["qdot0"]))) * s.robust_noise
+    plist = [dict(c.params, qdot0=np.asarray(c.params["qdot0"], float) + n)
+             for c in uniq for n in noise]
+    step = batch or len(plist)
+    e = np.concatenate([evaluate(problem, uniq[0].structure, plist[o:o + step], n_obs,
+                                 batch)["energy"] for o in range(0, len(plist), step)])
+    e = e.reshape(len(uniq), s.robust)
+    prior = np.array([s.lambdas[2] * c.terms.get("prior", 0.0) for c in uniq])
+    mean = e.mean(1) + prior
+    log = [{"energy": c.energy, "perturbed_mean": float(m), "perturbed_max": float(x + pr)}
+           for c, m, x, pr in zip(uniq, mean, e.max(1), prior)]
+    j = int(np.argmin(mean))
+    return dataclasses.replace(uniq[j], robust=float(mean[j])), log
 
 
 def _popsize(codec: Codec, s: CaptureSettings) -> int:
@@ -487,14 +538,15 @@ def incremental(problem: Problem, structure: Structure, init: dict, n_frames: in
                        progress=(lambda g, e, i=i: progress(i, g, e)) if progress else None)
         keep = Candidate(structure, state.current.params, float(cur["energy"][0]),
                          _terms(cur, 0, 0.0, s.lambdas), state.current.chain)
-        best = min(res + [keep], key=lambda c: c.energy)
+        best, rlog = robust_choice(problem, res + [keep], n_obs, batch, s.seed + 104729 * i)
         ncand = sum(_popsize(j[2], s) for j in jobs)
         state = CaptureState(i + 1, best, state.history + [{
             "stage": i + 1, "frames": n_obs, "seconds": time.perf_counter() - t0,
             "candidates": ncand, "batch": max(batch, ncand),
             "handover_s": split if grow else None,
             "tried": [{**lab, "energy": c.energy} for lab, c in zip(labels, res)],
-            "chosen_states": best.chain, "energy": best.energy, "terms": best.terms}])
+            "robust": rlog, "chosen_states": best.chain, "energy": best.energy,
+            "robust_energy": best.robust, "terms": best.terms}])
         if on_stage:
             on_stage(state)
     return state
@@ -585,7 +637,7 @@ def refine(problem: Problem, current: Candidate, n_frames: int, foot_contact: np
     s = problem.settings
     log = []
     st0, p0 = trim(current.structure, current.params, current.chain)
-    cur = Candidate(st0, p0, current.energy, current.terms, current.chain)
+    cur = Candidate(st0, p0, current.energy, current.terms, current.chain, current.robust)
     events = contact_events(foot_contact, problem.fps)
     st1, changed = contact_structure(st0, p0, cur.chain, events, s.contact_window_s)
     tries = []
@@ -593,18 +645,20 @@ def refine(problem: Problem, current: Candidate, n_frames: int, foot_contact: np
         tries.append(("contact", st1, p0, {"states": changed}))
     for name, st, p, extra in tries:
         res = _reoptimise(problem, st, p, cur.chain, n_frames, progress)
-        ok = res.energy < cur.energy * (1 + s.delta)
+        ok = _score(res) < _score(cur) * (1 + s.delta)
         log.append({"transform": name, **extra, "energy": res.energy,
-                    "before": cur.energy, "accepted": bool(ok)})
+                    "before": cur.energy, "robust": res.robust, "robust_before": cur.robust,
+                    "accepted": bool(ok)})
         if ok:
             cur = res
     lp = loop_structure(cur.structure, cur.params, cur.chain)
     if lp is not None:
         st, p, k = lp
         res = _reoptimise(problem, st, p, st.nstates, n_frames, progress)
-        ok = res.energy < cur.energy * (1 + s.delta)
+        ok = _score(res) < _score(cur) * (1 + s.delta)
         log.append({"transform": "loop", "to": k, "states": st.nstates,
-                    "energy": res.energy, "before": cur.energy, "accepted": bool(ok)})
+                    "energy": res.energy, "before": cur.energy, "robust": res.robust,
+                    "robust_before": cur.robust, "accepted": bool(ok)})
         if ok:
             cur = res
     else:
@@ -619,9 +673,15 @@ def _reoptimise(problem: Problem, structure: Structure, params: dict, chain: int
     codec = _codec(problem, structure, states)
     start = Candidate(structure, params, math.inf, {}, chain)
     jobs = [(structure, start, codec, s.seed + 31 * k) for k in range(s.seeds)]
-    res = batch_op(problem, jobs, n_frames, None, progress)
-    cur = evaluate(problem, structure, [params], n_frames)
+    batch = s.seeds * _popsize(codec, s)  # batch_op's: one compiled program
+    res = batch_op(problem, jobs, n_frames, batch, progress)
+    cur = evaluate(problem, structure, [params], n_frames, batch)
     keep = Candidate(structure, params, float(cur["energy"][0]),
                      _terms(cur, 0, 0.0, s.lambdas), chain)
-    return min(res + [keep], key=lambda c: c.energy)
+    return robust_choice(problem, res + [keep], n_frames, batch, s.seed + 31 * chain)[0]
+
+
+def _score(c: Candidate) -> float:
+    """What refinement compares: the perturbed mean E when the check ran, else E."""
+    return c.robust if c.robust is not None else c.energy
 
