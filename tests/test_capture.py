@@ -379,7 +379,7 @@ def test_capture_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
             (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
               "--resume"], "no checkpoint to resume from"),
             (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
-              "--prior", "auto"], "--prior auto: not available yet"),
+              "--prior", "swim"], "--prior swim: not a bundled pose space"),
             (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
               "--prior", str(tmp_path / "walk.npz")], "--prior: file not found"),
             (["capture", "--mocap", "../shared/data/mocap/cmu/02_01.bvh", "--out", str(out),
@@ -457,3 +457,41 @@ def test_window_objective_split_over_two_cpu_devices_is_the_same():
                          text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("OK")
+
+
+def test_prior_auto_keeps_the_lowest_objective_and_resumes(tmp_path, monkeypatch):
+    """`--prior auto` (app.capture._run): one capture per space into DIR/prior_auto/<name>/,
+    the lowest objective (the perturbed mean where it ran) copied into DIR; on --resume a
+    finished one is not run again. The captures themselves are replaced by a stand-in."""
+    from physcap_jax.app import capture as app
+
+    scores = {"none": (5.0, 6.0), "walk": (4.0, 9.0), "jump": (7.0, 5.5)}  # (E, robust)
+    runs = []
+
+    def fake(sub, s, out, ckpt, resume, progress, preview, space):
+        name = out.name
+        runs.append((name, resume, space is None))
+        out.mkdir(parents=True, exist_ok=True)
+        ckpt.write_bytes(b"x")
+        for f in app._WINNER_FILES:
+            (out / f).write_text(name)
+        e, r = scores[name]
+        rep = {"objective": {"energy": e}, "robust_energy": r, "structure": {"states": 1},
+               "errors": {}, "outputs": ["controller.json", "motion.npz", "capture.json"]}
+        (out / "capture.json").write_text(json.dumps(rep))
+        return rep
+
+    monkeypatch.setattr(app, "_capture", fake)
+    spaces = [("none", None), ("walk", object()), ("jump", object())]
+    out = tmp_path / "cap"
+    rep = app._run(None, None, out, out / "capture.ckpt", False, False, False, spaces)
+    assert [r[0] for r in runs] == ["none", "walk", "jump"]
+    assert rep["prior_auto"]["chosen"] == "jump"  # lowest perturbed mean, not lowest E
+    assert (out / "controller.json").read_text() == "jump"
+    assert json.loads((out / "capture.json").read_text())["prior_auto"]["chosen"] == "jump"
+    assert not (out / "prior_auto" / "walk" / "capture.ckpt").exists()  # finished
+    # resume: walk was interrupted (its checkpoint is there), the others finished
+    (out / "prior_auto" / "walk" / "capture.ckpt").write_bytes(b"x")
+    runs.clear()
+    app._run(None, None, out, out / "capture.ckpt", True, False, False, spaces)
+    assert runs == [("walk", True, False)]

@@ -28,6 +28,7 @@ as_user = pytest.mark.skipif(ROOT, reason="root may write into a read-only direc
 DIR_COMMANDS = {
     "simulate": ["simulate", "{d}/scene.yaml", "--out", "{out}"],
     "demo": ["demo", "--out", "{out}", "--quick"],
+    "demo --scene": ["demo", "--scene", "--out", "{out}", "--quick"],
     "retarget": ["retarget", "{d}/clip.bvh", "--out", "{out}"],
     "silhouettes": ["silhouettes", "{d}/video.mp4", "--out", "{out}"],
     "render": ["render", "{d}/motion.npz", "--camera", "{d}/camera.json", "--out", "{out}"],

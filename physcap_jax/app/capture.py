@@ -1,5 +1,6 @@
-"""`physcap capture --mocap CLIP --out DIR`: controller capture from a motion-capture clip
-(thesis ch. 5; `inference.capture`).
+"""`physcap capture --mocap CLIP --out DIR` and `physcap capture CAPTURE --out DIR`:
+controller capture from a motion-capture clip or from the silhouettes of a capture
+directory (thesis ch. 5; `inference.capture`).
 
 1. The clip (BVH, or AMC with its ASF) is retargeted onto the body model
    (`mocap.retarget.retarget_clip`: per-part scale, calibrated markers, the floor height).
@@ -16,10 +17,12 @@
    DIR/controller.json --seconds S --fps F` writes the same motion), DIR/capture.json
    (structure found, objective terms per stage, timings, errors), DIR/objective.png and
    DIR/plot.png (joint angles, contacts and ground reaction force over time, as
-   `physcap plot`).
+   `physcap plot`), DIR/overlay.mp4 (the input against the replayed motion: silhouettes
+   with the simulated outline per view, or the clip's markers and the simulated ones
+   from the side).
 
-Only motion-capture input is built: capture from silhouettes (a capture directory) is
-not available yet, and PCA pose priors are not used (targets are joint angles).
+A capture directory gives the body and the initial pose from init.json; `prior` makes
+the state targets PCA coefficients of a pose space (`load_prior`).
 """
 
 from __future__ import annotations
@@ -104,13 +107,14 @@ class _Subject:
     info: dict = field(default_factory=dict)
     rast: object = None
     cams: object = None
+    cam_list: tuple = ()  # the Camera of each view at the capture's image size
 
     @property
     def n_frames(self) -> int:
         return int(self.ref.shape[0]) + 1
 
 
-def _open_output(out_dir, settings, resume: bool):
+def _open_output(out_dir, settings, resume: bool, prior: str | None = None):
     from physcap_jax.inference.capture import CaptureSettings
 
     s = settings or CaptureSettings()
@@ -119,7 +123,10 @@ def _open_output(out_dir, settings, resume: bool):
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: --out exists and is not a directory")
     ckpt = out / CHECKPOINT
-    if resume and not ckpt.exists():
+    if prior == "auto":
+        if resume and not (out / AUTO_DIR).is_dir():
+            raise ValueError(f"{out / AUTO_DIR}: --resume: no --prior auto run to resume")
+    elif resume and not ckpt.exists():
         raise ValueError(f"{ckpt}: --resume: no checkpoint to resume from")
     return s, out, ckpt
 
@@ -133,7 +140,7 @@ def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
     Raises:
         ValueError: bad input (one line naming the file or option), before any output.
     """
-    s, out, ckpt = _open_output(out_dir, settings, resume)
+    s, out, ckpt = _open_output(out_dir, settings, resume, prior)
     space = load_prior(prior, progress)
     from physcap_jax.mocap.load import load_clip
 
@@ -158,7 +165,7 @@ def capture_mocap(clip_path, out_dir, frames: str | None = None, settings=None,
         np.asarray(res.q, float), np.asarray(res.joints), _digest(res.target),
         time.perf_counter() - t_start,
         {"retarget_marker_error_mm": 1000.0 * float(res.marker_error.mean())})
-    return _capture(sub, s, out, ckpt, resume, progress, preview, space)
+    return _run(sub, s, out, ckpt, resume, progress, preview, space)
 
 
 def capture_images(capture_dir, out_dir, frames: str | None = None, settings=None,
@@ -172,7 +179,7 @@ def capture_images(capture_dir, out_dir, frames: str | None = None, settings=Non
     subject_from_init`); the initial velocity starts at 0 (Algorithm 4, line 3); the
     ground is z = 0. Masks wider than `image_width` are area-averaged down to it.
     """
-    s, out, ckpt = _open_output(out_dir, settings, resume)
+    s, out, ckpt = _open_output(out_dir, settings, resume, prior)
     if s.new_state_target == "reference":
         raise ValueError("--new-state-target reference: silhouettes have no reference "
                          "poses (mocap input only); give previous or auto")
@@ -212,8 +219,8 @@ def capture_images(capture_dir, out_dir, frames: str | None = None, settings=Non
         time.perf_counter() - t_start,
         {"init_fit_error_mm": 1000.0 * float(fit), "views": vsel,
          "image_size": [int(masks.shape[-1]), int(masks.shape[-2])]},
-        Rasterizer(body), stack_cameras(list(cams)))
-    return _capture(sub, s, out, ckpt, resume, progress, preview, space)
+        Rasterizer(body), stack_cameras(list(cams)), tuple(cams))
+    return _run(sub, s, out, ckpt, resume, progress, preview, space)
 
 
 def _world(sub: _Subject, steps: int):
@@ -230,17 +237,22 @@ def _world(sub: _Subject, steps: int):
 
 
 def load_prior(prior: str | None, progress: bool = False):
-    """The PCA pose space of `prior`: None / "none" (joint-angle targets), a space file
-    written by `mocap.pca.save_space` (.npz; e.g. scripts/fit_priors.py), or
-    comma-separated training clips (.bvh / .amc), retargeted onto vondrak18 and fitted
-    here (`mocap.pca.fit_pca` of the joint angles q[6:], 95 % of the variance, box
-    +-4 sigma)."""
+    """The PCA pose space of `prior`: None / "none" (joint-angle targets), the name of a
+    bundled space (`physcap_jax.priors`: walk, jump), a space file written by
+    `mocap.pca.save_space` (.npz; e.g. scripts/fit_priors.py), or comma-separated
+    training clips (.bvh / .amc), retargeted onto vondrak18 and fitted here
+    (`mocap.pca.fit_pca` of the joint angles q[6:], 95 % of the variance, box +-4 sigma).
+    "auto" gives the list of (name, space) to try: none and every bundled space."""
+    from physcap_jax.priors import bundled_names, bundled_path
+
     if prior is None or prior == "none":
         return None
     if prior == "auto":
-        raise ValueError("--prior auto: not available yet (give none, a pose-space .npz or "
-                         "training clips)")
+        return [("none", None)] + [(n, load_prior(n)) for n in bundled_names()]
     from physcap_jax.mocap import pca
+
+    if prior in bundled_names():
+        return pca.load_space(bundled_path(prior))
 
     if prior.endswith(".npz"):
         if not Path(prior).is_file():
@@ -249,6 +261,10 @@ def load_prior(prior: str | None, progress: bool = False):
     clips = [c.strip() for c in prior.split(",") if c.strip()]
     for c in clips:
         if not Path(c).is_file():
+            if len(clips) == 1 and not Path(c).suffix:
+                raise ValueError(f"--prior {c}: not a bundled pose space (bundled: "
+                                 f"{', '.join(bundled_names()) or 'none'}), a .npz file or "
+                                 "training clips")
             raise ValueError(f"{c}: --prior: training clip not found")
     from physcap_jax.mocap.load import load_clip
     from physcap_jax.mocap.retarget import retarget_clip
@@ -261,6 +277,62 @@ def load_prior(prior: str | None, progress: bool = False):
         angles.append(np.asarray(pca.pose_angles(res.q, "none")))
     return pca.fit_pca(np.concatenate(angles), name=",".join(Path(c).stem for c in clips),
                        root="none")
+
+
+AUTO_DIR = "prior_auto"  # DIR/prior_auto/<name>/: the captures of --prior auto
+_WINNER_FILES = ("controller.json", "motion.npz", "objective.png", "plot.png")
+
+
+def _run(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bool,
+         preview: bool, space) -> dict:
+    """One capture, or for `space` a list (--prior auto) one capture per pose space into
+    DIR/prior_auto/<name>/ (each checkpointed; a finished one is not run again on
+    --resume), the one with the lowest objective (its perturbed mean where the check
+    ran) copied into DIR with the comparison in capture.json's `prior_auto`."""
+    if not isinstance(space, list):
+        return _capture(sub, s, out, ckpt, resume, progress, preview, space)
+    import shutil
+
+    tried = []
+    for name, sp in space:
+        d = out / AUTO_DIR / name
+        if resume and (d / "capture.json").is_file() and not (d / CHECKPOINT).is_file():
+            r = json.loads((d / "capture.json").read_text())
+        else:
+            if progress:
+                print(f"capture: --prior auto: {name}", file=sys.stderr, flush=True)
+            r = _capture(sub, s, d, d / CHECKPOINT, resume and (d / CHECKPOINT).is_file(),
+                         progress, False, sp)
+            (d / CHECKPOINT).unlink(missing_ok=True)  # finished: capture.json says so
+        e = r.get("robust_energy")
+        tried.append({"prior": name, "energy": r["objective"]["energy"],
+                      "robust_energy": e, "score": e if e is not None else
+                      r["objective"]["energy"], "structure": r["structure"],
+                      "errors": r["errors"], "dir": str(d)})
+    best = min(tried, key=lambda t: t["score"])
+    src = Path(best["dir"])
+    out.mkdir(parents=True, exist_ok=True)
+    for f in _WINNER_FILES:
+        shutil.copyfile(src / f, out / f)
+    summary = json.loads((src / "capture.json").read_text())
+    summary["prior_auto"] = {"chosen": best["prior"], "tried": tried}
+    if preview:
+        from physcap_jax.app.replay import replay
+        from physcap_jax.io.atomic import atomic_path
+
+        seconds = (sub.n_frames - 1) / sub.fps
+        replay(out / "controller.json", out, seconds=seconds, fps=sub.fps, preview=True,
+               progress=False)
+        with np.load(out / "motion.npz", allow_pickle=False) as z:
+            motion = {k: z[k] for k in z.files}
+        with atomic_path(out / "overlay.mp4") as tmp:
+            _overlay(tmp, sub, motion)
+        summary["outputs"] = summary["outputs"][:3] + ["preview.mp4", "overlay.mp4"] \
+            + summary["outputs"][3:]
+    from physcap_jax.io.atomic import atomic_write_text
+
+    atomic_write_text(out / "capture.json", json.dumps(_plain(summary), indent=1) + "\n")
+    return summary
 
 
 def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bool,
@@ -367,6 +439,11 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
         if final.structure.nstates > final.chain else (final.structure, final.params)
     motion = _replay(st_f, p_f, world, sub, offsets, out, seconds, fps, preview)
     err = _errors(motion, sub)
+    if preview:
+        from physcap_jax.io.atomic import atomic_path
+
+        with atomic_path(out / "overlay.mp4") as tmp:
+            _overlay(tmp, sub, motion)
     if sub.kind == "mocap":  # what the optimiser saw vs what the replay gives
         err["replay_like"] = _replay_like(motion, sub, structure.layout.nchar)
     summary = {
@@ -387,7 +464,7 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
                     "evaluations": problem.evaluations,
                     "total_s": sub.prep_s + incr_s + refine_s},
         "outputs": ["controller.json", "motion.npz", "capture.json"]
-        + (["preview.mp4"] if preview else []) + ["objective.png", "plot.png"],
+        + (["preview.mp4", "overlay.mp4"] if preview else []) + ["objective.png", "plot.png"],
     }
     from physcap_jax.io.atomic import atomic_write_text
 
@@ -454,6 +531,61 @@ def _errors(motion: dict, sub) -> dict:
         ret = np.linalg.norm(j[:n] - sub.retargeted[:n], axis=-1)
         out["mean_joint_error_vs_retargeted_mm"] = 1000.0 * float(ret.mean())
     return out
+
+
+def _overlay(path: Path, sub, motion: dict) -> None:
+    """overlay.mp4 of the input against the replayed motion: for silhouettes, per view
+    the observed mask (grey) with the simulated body's outline (red) and markers (green),
+    frames 1 .. T - 1 (`app.track`'s overlay); for mocap, the clip's 15 markers (green)
+    and the simulated ones (red) seen from the side of the walking direction."""
+    if sub.kind == "images":
+        from physcap_jax.app.track import _overlay as mask_overlay
+
+        mask_overlay(path, sub.body, np.asarray(motion["q"])[1:],
+                     np.moveaxis(np.asarray(sub.ref), 0, 1), list(sub.cam_list), sub.fps,
+                     np.asarray(motion["joints"], float)[1:])
+        return
+    _marker_overlay(path, np.asarray(sub.truth, float), np.asarray(motion["joints"], float),
+                    sub.fps, sub.ground)
+
+
+def _marker_overlay(path: Path, truth: np.ndarray, sim: np.ndarray, fps: float,
+                    ground: float, size: tuple = (640, 360)) -> None:
+    """A side view (orthographic, the horizontal axis along the pelvis path's principal
+    direction) of two marker sets (T, 15, 3): truth green, simulated red, the floor grey."""
+    import cv2
+
+    n = min(len(truth), len(sim))
+    pel = truth[:n, 0, :2]
+    d = pel - pel.mean(0)
+    u = np.linalg.svd(d, full_matrices=False)[2][0] if n > 1 and np.any(d) else \
+        np.array([1.0, 0.0])
+    h = lambda x: x[..., :2] @ u  # noqa: E731 - horizontal coordinate
+    allh = np.concatenate([h(truth[:n]).ravel(), h(sim[:n]).ravel()])
+    allz = np.concatenate([truth[:n, :, 2].ravel(), sim[:n, :, 2].ravel(), [ground]])
+    W, H = size
+    lo_h, hi_h = float(allh.min()) - 0.3, float(allh.max()) + 0.3
+    lo_z, hi_z = float(allz.min()) - 0.2, float(allz.max()) + 0.3
+    sc = min(W / (hi_h - lo_h), H / (hi_z - lo_z))
+    px = lambda x: np.stack([(h(x) - lo_h) * sc, H - (x[..., 2] - lo_z) * sc], -1)  # noqa: E731
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(min(fps, 60.0)),
+                         (W, H))
+    if not wr.isOpened():
+        raise RuntimeError(f"{path}: cannot open an mp4 writer")
+    gy = int(H - (ground - lo_z) * sc)
+    try:
+        for t in range(n):
+            img = np.full((H, W, 3), 255, np.uint8)
+            cv2.line(img, (0, gy), (W - 1, gy), (160, 160, 160), 1)
+            for pts, col in ((truth[t], (0, 160, 0)), (sim[t], (0, 0, 220))):
+                for x, y in px(pts):
+                    cv2.circle(img, (int(x), int(y)), 3, col, -1)
+            err = 1000.0 * float(np.linalg.norm(truth[t] - sim[t], axis=-1).mean())
+            cv2.putText(img, f"t={t / fps:.2f}s  green: input  red: simulated  {err:.0f} mm",
+                        (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+            wr.write(img)
+    finally:
+        wr.release()
 
 
 def _replay_like(motion: dict, sub, nchar: int) -> float:

@@ -63,10 +63,12 @@ def register(sub, fmt) -> None:
                    help="candidates per CMA-ES run, >= 4 (default: 4 + 3 ln(dimension))")
     c.add_argument("--generations", type=_positive_int, default=20, metavar="N",
                    help="CMA-ES generations per stage (default: %(default)s)")
-    c.add_argument("--prior", default="none", metavar="none|SPACE.npz|CLIP,...",
+    c.add_argument("--prior", default="none", metavar="none|walk|jump|auto|SPACE.npz|CLIP,...",
                    help="PCA pose prior of the state targets (thesis 5.4.1.2): none (joint "
-                        "angles, default), a pose-space file (scripts/fit_priors.py), or "
-                        "training clips to fit one from (disjoint from the input)")
+                        "angles, default), a bundled pose space (walk, jump), auto (a "
+                        "capture with each of none, walk, jump into DIR/prior_auto/, the "
+                        "lowest objective kept), a pose-space file (scripts/fit_priors.py), "
+                        "or training clips to fit one from (disjoint from the input)")
     c.add_argument("--new-state-target", choices=("auto", "previous", "reference"),
                    default="auto",
                    help="a state added at a stage starts as a copy of the last state "

@@ -50,17 +50,28 @@ def register(sub, fmt) -> None:
     s.set_defaults(handler=_simulate, check=_check_simulate)
 
     d = sub.add_parser(
-        "demo", formatter_class=fmt, help="the bundled demo: push, passive fall onto stairs",
+        "demo", formatter_class=fmt,
+        help="the main job end to end: silhouettes -> controller -> changed world",
         description=_paragraphs(
-            "Simulate the bundled scene configs/demo.yaml: the 18-part body stands with hold "
-            "motors, is pushed at the thorax from the side, its motors switch off and it falls "
-            "passively onto stairs beside it. Writes DIR/motion.npz, DIR/preview.mp4, "
-            "DIR/plot.png and DIR/scene.yaml (the scene used)."))
+            "Render the silhouettes of a walk from motion capture (CMU 02_01 in the shared "
+            "data folder, $PHYSCAP_SHARED or ../shared) seen by one side camera, capture a "
+            "state-machine controller from them (physcap capture), and replay it in a "
+            "changed world: half the friction and a side push (physcap replay). Writes "
+            "DIR/camera.json, DIR/capture/, DIR/controller/ (controller.json, motion.npz, "
+            "capture.json, overlay.mp4, preview.mp4, plots), DIR/changed_world.yaml, "
+            "DIR/replay/ and DIR/demo.json.",
+            "--scene runs the simulation demo instead: the bundled scene configs/demo.yaml, "
+            "where the 18-part body stands with hold motors, is pushed at the thorax from "
+            "the side, its motors switch off and it falls passively onto stairs beside it "
+            "(DIR/motion.npz, DIR/preview.mp4, DIR/plot.png, DIR/scene.yaml)."))
     d.add_argument("--out", metavar="DIR", default="runs/demo",
                    help="output directory (default: %(default)s)")
     d.add_argument("--quick", action="store_true",
-                   help="only the push and the fall, without the settling (default: the "
-                        "whole 3 s scene)")
+                   help="a small run: 10 frames captured with 1 seed, 8 candidates, 4 "
+                        "generations, no refinement (with --scene: only the push and the "
+                        "fall)")
+    d.add_argument("--scene", action="store_true",
+                   help="the simulation demo (push and passive fall onto stairs)")
     d.add_argument("--camera", choices=("follow", "fixed"), default="follow",
                    help="preview camera: follows the centre of mass, or one fixed view of "
                         "the whole motion (default: %(default)s)")
@@ -90,7 +101,20 @@ def _check_simulate(args) -> None:
 
 
 def _check_demo(args) -> None:
-    output_dir(args.out, files=_OUTPUTS + ("scene.yaml",))
+    if args.scene:
+        output_dir(args.out, files=_OUTPUTS + ("scene.yaml",))
+    else:
+        from physcap_jax.app.demo import DEMO_CLIP, shared_dir
+
+        output_dir(args.out, files=("camera.json", "changed_world.yaml", "demo.json"))
+        for sub_dir in ("capture", "controller", "replay"):
+            if (Path(args.out) / sub_dir).is_file():
+                raise ValueError(f"--out {args.out}: {Path(args.out) / sub_dir} is a file, "
+                                 "not a directory")
+        clip = shared_dir() / "data" / DEMO_CLIP
+        if not clip.is_file():
+            raise FileNotFoundError(f"{clip}: demo clip not found (set PHYSCAP_SHARED to the "
+                                    "shared folder that holds data/mocap/)")
 
 
 def _simulate(args) -> str:
@@ -110,6 +134,8 @@ def _simulate(args) -> str:
 
 
 def _demo(args) -> str:
+    if not args.scene:
+        return _capture_demo(args)
     from physcap_jax.app.simulate import run_demo
 
     r = run_demo(args.out, quick=args.quick, progress=not args.no_progress,
@@ -118,3 +144,19 @@ def _demo(args) -> str:
         write_plot(r["motion"], Path(r["out_dir"]) / "plot.png")
         r["plot"] = True
     return _summary(r, "demo")
+
+
+def _capture_demo(args) -> str:
+    from physcap_jax.app.demo import run_capture_demo
+
+    r = run_capture_demo(args.out, quick=args.quick, progress=not args.no_progress)
+    e, w = r["errors"], r["changed_world"]
+    kinds = ", ".join(r["structure"]["transitions"])
+    return (f"demo: {r['captured_frames'][1]} frames of {Path(r['clip']).name} silhouettes "
+            f"-> controller of {r['structure']['states']} state(s) ({kinds}), mean joint "
+            f"error {e['mean_joint_error_mm']:.1f} mm (pelvis-relative "
+            f"{e['mean_joint_error_pelvis_relative_mm']:.1f} mm); replayed {w['seconds']:.2f} s "
+            f"with friction {w['friction']:g} and a {w['push']['force_n']:g} N "
+            f"{w['push']['direction']} push: "
+            f"{'stayed up' if w['stayed_up'] else 'fell'} -> {args.out}/demo.json "
+            f"({r['seconds']:.0f} s)")
