@@ -435,6 +435,18 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
     else:
         refine_s = 0.0
         final = best
+    grad_log, grad_s = None, 0.0
+    if s.grad_steps > 0:
+        from physcap_jax.inference.grad_refine import grad_refine
+
+        t2 = time.perf_counter()
+        if progress:
+            print(f"capture: gradient refinement ({s.grad_steps} iterations)",
+                  file=sys.stderr, flush=True)
+        batch = state.history[-1]["batch"] if final.structure == structure else None
+        final, grad_log = grad_refine(problem, final, n_frames, steps=s.grad_steps,
+                                      batch=batch, seed=s.seed, robust=s.robust > 0)
+        grad_s = time.perf_counter() - t2
     st_f, p_f = trim(final.structure, final.params, final.chain) \
         if final.structure.nstates > final.chain else (final.structure, final.params)
     motion = _replay(st_f, p_f, world, sub, offsets, out, seconds, fps, preview)
@@ -455,14 +467,15 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
                       "loop": st_f.loop},
         "chain_structure": {"states": st_chain.nstates, "transitions": list(st_chain.kinds)},
         "objective": final.terms, "robust_energy": final.robust, "stages": state.history,
-        "refinement": refine_log,
+        "refinement": refine_log, "grad_refine": grad_log,
         "errors": err, "chain_errors": chain_err,
         "settings": {k: (list(v) if isinstance(v, tuple) else v)
                      for k, v in dataclasses.asdict(s).items()},
         "timings": {"prepare_s": sub.prep_s, "incremental_s": incr_s, "refine_s": refine_s,
+                    "grad_refine_s": grad_s,
                     "simulation_s": problem.sim_s, "cma_s": problem.cma_s,
                     "evaluations": problem.evaluations,
-                    "total_s": sub.prep_s + incr_s + refine_s},
+                    "total_s": sub.prep_s + incr_s + refine_s + grad_s},
         "outputs": ["controller.json", "motion.npz", "capture.json"]
         + (["preview.mp4", "overlay.mp4"] if preview else []) + ["objective.png", "plot.png"],
     }

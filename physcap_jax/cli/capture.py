@@ -78,6 +78,12 @@ def register(sub, fmt) -> None:
                    help="each stage keeps the controller whose objective, averaged over N "
                         "copies with the initial velocity perturbed by 1e-3, is lowest (0: "
                         "the lowest objective as evaluated; default: %(default)s)")
+    c.add_argument("--grad-refine", action="store_true",
+                   help="after the refinement, optimise the continuous parameters by Adam "
+                        "on the objective's gradient through the simulator, kept only if "
+                        "it lowers the objective (beyond the thesis)")
+    c.add_argument("--grad-steps", type=_positive_int, default=30, metavar="N",
+                   help="iterations of --grad-refine (default: %(default)s)")
     c.add_argument("--no-refine", action="store_true",
                    help="skip the structure refinement (Algorithm 6)")
     c.add_argument("--quick", action="store_true",
@@ -112,7 +118,8 @@ def _settings(args):
     s = CaptureSettings(stage_frames=args.stage_frames, seeds=args.seeds,
                         population=args.population, generations=args.generations,
                         refine=not args.no_refine, seed=args.seed,
-                        new_state_target=args.new_state_target, robust=args.robust)
+                        new_state_target=args.new_state_target, robust=args.robust,
+                        grad_steps=args.grad_steps if args.grad_refine else 0)
     if args.quick:
         import dataclasses
 

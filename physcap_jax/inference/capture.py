@@ -76,6 +76,8 @@ class CaptureSettings:
             evaluated, no check).
         robust_noise: standard deviation of the initial-velocity perturbations of that
             check (rad/s, m/s).
+        grad_steps: Adam iterations of the gradient refinement after Algorithm 6
+            (`inference.grad_refine`; 0: none).
         seed: random seed (CMA-ES seeds derive from it).
     """
 
@@ -94,6 +96,7 @@ class CaptureSettings:
     new_state_target: str = "auto"
     robust: int = 8
     robust_noise: float = 1e-3
+    grad_steps: int = 0
     seed: int = 0
 
     def check(self) -> None:
@@ -113,6 +116,8 @@ class CaptureSettings:
         if self.new_state_target not in ("auto", "previous", "reference"):
             raise ValueError("--new-state-target: auto, previous or reference, got "
                              f"{self.new_state_target!r}")
+        if self.grad_steps < 0:
+            raise ValueError(f"--grad-steps: must be >= 0, got {self.grad_steps}")
         if self.robust < 0:
             raise ValueError(f"--robust: must be >= 0, got {self.robust}")
         if not (self.robust_noise >= 0 and math.isfinite(self.robust_noise)):
