@@ -1,7 +1,7 @@
-"""Fit the pose spaces bundled with the package (physcap_jax/priors/<activity>.npz): the
+"""Fit the pose spaces bundled with the package (physcap_jax/mocap/priors/<activity>.npz): the
 PCA priors of controller capture (thesis 5.4.1.2, `physcap capture --prior walk|jump|auto`).
 
-    .venv/bin/python scripts/bundle_pose_spaces.py [--out physcap_jax/priors]
+    .venv/bin/python scripts/bundle_pose_spaces.py [--out physcap_jax/mocap/priors]
 
 Each space is `app.capture.load_prior` of its training clips (retargeted onto vondrak18;
 PCA of the (sin, cos) features of the joint angles q[6:], 95 % of the variance, box
@@ -23,8 +23,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from physcap_jax.app.capture import load_prior  # noqa: E402
 from physcap_jax.app.demo import shared_dir  # noqa: E402
+from physcap_jax.mocap.bundled import BUNDLED  # noqa: E402
 from physcap_jax.mocap.pca import save_space  # noqa: E402
-from physcap_jax.priors import BUNDLED  # noqa: E402
 
 __all__ = ["main"]
 
@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "physcap_jax"
-                                         / "priors"))
+                                         / "mocap" / "priors"))
     args = ap.parse_args(argv)
     data = shared_dir() / "data" / "mocap"
     for name, clips in BUNDLED.items():

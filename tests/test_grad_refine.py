@@ -6,8 +6,9 @@ perturbed away from the one that made the reference.
 
 The fast simulation tests share one compiled gradient program (18 frames of 120 Hz,
 vondrak18, a 2-state controller, the default warm starts detached): the truncation is
-traced, the pose and the controller are arguments. The slow test compiles the exact
-derivative (`exact=True`) as well."""
+traced, the pose and the controller are arguments; they are marked slow (that program
+compiles for about 80 s from a cold cache; `make test-all` runs them). The exact
+derivative (`exact=True`) is a second program."""
 
 import math
 
@@ -172,6 +173,7 @@ def _air_directions(drop_world, exact):
         problem.ref = ref0
 
 
+@pytest.mark.slow  # the gradient program: about 80 s cold
 def test_loss_gradient_matches_central_differences(drop_world):
     """The gradient of the loss (default: the solver's warm starts detached from AD, as
     the simulator does) in the air against central differences (step 1e-2 in scaled
@@ -197,6 +199,7 @@ def test_exact_loss_gradient_matches_central_differences(drop_world):
         assert abs(gd - fd) <= 0.03 * abs(fd) + 1e-3, (name, gd, fd)
 
 
+@pytest.mark.slow  # the gradient program: about 80 s cold
 def test_grad_refine_lowers_energy_of_perturbed_targets(drop_world):
     """Targets 0.05 rad (per DOF, N(0, 0.05^2)) away from the controller that made the
     reference: 15 Adam steps (truncated windows of 10 frames) lower the true E several
@@ -228,6 +231,7 @@ def test_grad_refine_lowers_energy_of_perturbed_targets(drop_world):
     assert e == pytest.approx(log["energy_after"], rel=1e-4)
 
 
+@pytest.mark.slow  # the gradient program: about 80 s cold
 def test_grad_refine_never_returns_a_higher_energy(drop_world):
     """A step size far too large makes every iterate worse: the input comes back, not
     accepted, with E before = E after."""

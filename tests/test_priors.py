@@ -1,4 +1,4 @@
-"""The pose spaces bundled with the package (physcap_jax/priors, thesis 5.4.1.2): they
+"""The pose spaces bundled with the package (physcap_jax/mocap/priors, thesis 5.4.1.2): they
 load, model the body's joint angles, and the walk space reconstructs a walk it was not
 fitted on (CMU 02_01) better than the jump space does; `--prior` resolves their names."""
 
@@ -9,7 +9,7 @@ import pytest
 
 from physcap_jax.app.capture import load_prior
 from physcap_jax.body.models import get_body_model
-from physcap_jax.priors import BUNDLED, bundled_names
+from physcap_jax.mocap.bundled import BUNDLED, bundled_names
 
 CMU = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "cmu" / "02_01.bvh"
 

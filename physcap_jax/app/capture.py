@@ -238,12 +238,12 @@ def _world(sub: _Subject, steps: int):
 
 def load_prior(prior: str | None, progress: bool = False):
     """The PCA pose space of `prior`: None / "none" (joint-angle targets), the name of a
-    bundled space (`physcap_jax.priors`: walk, jump), a space file written by
+    bundled space (`mocap.bundled`: walk, jump), a space file written by
     `mocap.pca.save_space` (.npz; e.g. scripts/fit_priors.py), or comma-separated
     training clips (.bvh / .amc), retargeted onto vondrak18 and fitted here
     (`mocap.pca.fit_pca` of the joint angles q[6:], 95 % of the variance, box +-4 sigma).
     "auto" gives the list of (name, space) to try: none and every bundled space."""
-    from physcap_jax.priors import bundled_names, bundled_path
+    from physcap_jax.mocap.bundled import bundled_names, bundled_path
 
     if prior is None or prior == "none":
         return None
@@ -424,7 +424,9 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
     refine_log = []
     seconds = n_frames / fps
     st_chain, p_chain = trim(best.structure, best.params, best.chain)
-    motion = _replay(st_chain, p_chain, world, sub, offsets, out, seconds, fps, False)
+    more = (s.refine and best.chain >= 1) or s.grad_steps > 0  # what may change it
+    motion = _replay(st_chain, p_chain, world, sub, offsets, out, seconds, fps,
+                     preview and not more)
     chain_err = _errors(motion, sub)
     if s.refine and best.chain >= 1:
         t1 = time.perf_counter()
@@ -449,7 +451,8 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
         grad_s = time.perf_counter() - t2
     st_f, p_f = trim(final.structure, final.params, final.chain) \
         if final.structure.nstates > final.chain else (final.structure, final.params)
-    motion = _replay(st_f, p_f, world, sub, offsets, out, seconds, fps, preview)
+    if final is not best or (more and preview):  # else DIR holds its replay already
+        motion = _replay(st_f, p_f, world, sub, offsets, out, seconds, fps, preview)
     err = _errors(motion, sub)
     if preview:
         from physcap_jax.io.atomic import atomic_path
@@ -552,7 +555,7 @@ def _overlay(path: Path, sub, motion: dict) -> None:
     frames 1 .. T - 1 (`app.track`'s overlay); for mocap, the clip's 15 markers (green)
     and the simulated ones (red) seen from the side of the walking direction."""
     if sub.kind == "images":
-        from physcap_jax.app.track import _overlay as mask_overlay
+        from physcap_jax.app.track import mask_overlay
 
         mask_overlay(path, sub.body, np.asarray(motion["q"])[1:],
                      np.moveaxis(np.asarray(sub.ref), 0, 1), list(sub.cam_list), sub.fps,

@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["parse_frames", "parse_views", "prepare_masks", "track_capture", "truth_for"]
+__all__ = ["mask_overlay", "parse_frames", "parse_views", "prepare_masks", "track_capture",
+           "truth_for"]
 
 
 def parse_views(text: str | None, n_views: int) -> list[int]:
@@ -92,7 +93,7 @@ def truth_for(cap, lo: int, hi: int):
     return cap.truth_joints[idx]
 
 
-def _overlay(path: Path, body, q, masks, cameras, fps: float, joints) -> None:
+def mask_overlay(path: Path, body, q, masks, cameras, fps: float, joints) -> None:
     """overlay.mp4: observed silhouettes with the estimate's outline and markers."""
     import cv2
     import jax.numpy as jnp
@@ -294,7 +295,7 @@ def track_capture(capture, out, *, method: str = "physics", prior: str = "mocap"
     out.mkdir(parents=True, exist_ok=True)
     if video:
         with atomic_path(out / "overlay.mp4") as tmp:
-            _overlay(tmp, body, est["q"], np.moveaxis(obs, 0, 1), cams, cap.fps,
+            mask_overlay(tmp, body, est["q"], np.moveaxis(obs, 0, 1), cams, cap.fps,
                      est["joints"])
     if plot:
         names = [p.name for p in body.parts]

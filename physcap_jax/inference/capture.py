@@ -5,7 +5,7 @@
 The controller being estimated is a chain of "time" states. To keep one compiled
 program for the whole incremental phase, the chain is held in a structure of
 `max_states` states whose states past the current chain length M are never reached: the
-M-th state's duration is set beyond the window (`_INF_DURATION`), so it is the end of
+M-th state's duration is set beyond the window (`INF_DURATION`), so it is the end of
 the chain (the thesis' S_M). Adding a state (S_M+) is giving the M-th state a finite
 duration. Refinement changes the transition kinds (a new structure, one more compile).
 
@@ -37,11 +37,11 @@ import numpy as np
 from physcap_jax.control.params import ControllerParams, Structure, make_structure
 from physcap_jax.inference.capture_objective import Weights, run_window
 
-__all__ = ["CaptureSettings", "CaptureState", "Codec", "Candidate", "batch_op",
-           "evaluate", "incremental", "prior_penalty", "refine", "robust_choice",
-           "stack_params"]
+__all__ = ["INF_DURATION", "CaptureSettings", "CaptureState", "Codec", "Candidate",
+           "batch_op", "evaluate", "incremental", "prior_penalty", "refine", "robust_choice",
+           "stack_params", "terms_of"]
 
-_INF_DURATION = 1e4  # s: a duration no window reaches (the end of the chain)
+INF_DURATION = 1e4  # s: a duration no window reaches (the end of the chain)
 ALPHA_RANGE = (0.001, 0.2)  # eq. (5.20)
 SOFTNESS_RANGE = (1e-5, 0.05)  # eq. (5.21)
 DURATION_RANGE = (0.05, 1.0)  # eq. (5.22)
@@ -180,7 +180,7 @@ class Codec:
             d = p["duration"][i]
             out += [p["target"][i], p["root_target"][i], p["alpha"][i],
                     np.log10(np.maximum(p["softness"][i], 1e-12)), p["balance"][i],
-                    [0.25 if d >= _INF_DURATION else d]]  # an end-of-chain state's is unused
+                    [0.25 if d >= INF_DURATION else d]]  # an end-of-chain state's is unused
         if self.initial:
             out += [p["q0"], p["qdot0"]]
         return np.concatenate([np.asarray(v, float).ravel() for v in out])
@@ -205,7 +205,7 @@ class Codec:
                 b = np.array([np.clip(b[0], -2, 2), np.clip(b[1], -2, 2), np.clip(b[2], 0, 1)])
                 d = max(float(d), 0.02)
             p["alpha"][i], p["softness"][i], p["balance"][i] = a, s, b
-            if p["duration"][i] < _INF_DURATION:
+            if p["duration"][i] < INF_DURATION:
                 p["duration"][i] = d
         if self.initial:
             p["q0"] = v[o:o + self.ndof]
@@ -308,7 +308,8 @@ class Candidate:
     robust: float | None = None  # the mean E of its perturbation check (`robust_choice`)
 
 
-def _terms(out: dict, j: int, prior: float, lam) -> dict:
+def terms_of(out: dict, j: int, prior: float, lam) -> dict:
+    """The objective terms of candidate j of an `evaluate` result with its E_prior."""
     return {"like": float(out["like"][j]), "stability": float(out["stability"][j]),
             "prior": float(prior), "contact": float(out["contact"][j]),
             "torque": float(out["torque"][j]), "failed": bool(out["failed"][j]),
@@ -357,7 +358,7 @@ def batch_op(problem: Problem, jobs: list[tuple], n_obs: int, batch: int | None 
             j = int(np.argmin(ek))
             if ek[j] < best[k].energy:
                 best[k] = Candidate(structure, plist[o + j], float(ek[j]),
-                                    _terms(out, o + j, priors[o + j], lam), best[k].chain)
+                                    terms_of(out, o + j, priors[o + j], lam), best[k].chain)
             o += len(xs)
         problem.cma_s += time.perf_counter() - t0
         if progress:
@@ -432,7 +433,7 @@ def _with_chain(params: dict, m: int) -> dict:
     last = m - 1
     for k in ("target", "root_target", "alpha", "softness", "balance"):
         p[k][m:] = p[k][last]
-    p["duration"][last:] = _INF_DURATION
+    p["duration"][last:] = INF_DURATION
     return p
 
 
@@ -538,11 +539,11 @@ def incremental(problem: Problem, structure: Structure, init: dict, n_frames: in
             pr = prior_penalty(codec, codec.values(start.params), problem.target_box)
             scored.append((st_, dataclasses.replace(
                 start, energy=float(ev["energy"][0] + s.lambdas[2] * pr),
-                terms=_terms(ev, 0, pr, s.lambdas)), codec, seed))
+                terms=terms_of(ev, 0, pr, s.lambdas)), codec, seed))
         res = batch_op(problem, scored, n_obs, batch,
                        progress=(lambda g, e, i=i: progress(i, g, e)) if progress else None)
         keep = Candidate(structure, state.current.params, float(cur["energy"][0]),
-                         _terms(cur, 0, 0.0, s.lambdas), state.current.chain)
+                         terms_of(cur, 0, 0.0, s.lambdas), state.current.chain)
         best, rlog = robust_choice(problem, res + [keep], n_obs, batch, s.seed + 104729 * i)
         ncand = sum(_popsize(j[2], s) for j in jobs)
         state = CaptureState(i + 1, best, state.history + [{
@@ -682,7 +683,7 @@ def _reoptimise(problem: Problem, structure: Structure, params: dict, chain: int
     res = batch_op(problem, jobs, n_frames, batch, progress)
     cur = evaluate(problem, structure, [params], n_frames, batch)
     keep = Candidate(structure, params, float(cur["energy"][0]),
-                     _terms(cur, 0, 0.0, s.lambdas), chain)
+                     terms_of(cur, 0, 0.0, s.lambdas), chain)
     return robust_choice(problem, res + [keep], n_frames, batch, s.seed + 31 * chain)[0]
 
 

@@ -50,7 +50,7 @@ from physcap_jax.sim.step import rollout_batch, zero_info
 
 __all__ = ["CONTACT_PENALTY", "FAILED", "MARKER_ARM", "Accumulators", "Weights",
            "contact_groups", "grouped_contact", "part_markers", "part_markers_np",
-           "run_window"]
+           "initial_batch", "run_window"]
 
 MARKER_ARM = 0.1  # m: the second and third marker of a part, along its local x and y
 CONTACT_PENALTY = 10_000.0  # eq. (5.28)
@@ -198,12 +198,14 @@ def _initial(structure, model, info, params):
     once per structure and world)."""
     key = (structure, id(info))
     if key not in _INITIAL:
-        _INITIAL[key] = (info, jax.jit(functools.partial(_initial_impl, structure,
+        _INITIAL[key] = (info, jax.jit(functools.partial(initial_batch, structure,
                                                          info=info)))
     return _INITIAL[key][1](model, params)
 
 
-def _initial_impl(structure, model, params, info):
+def initial_batch(structure, model, params, info):
+    """Batched initial states, policy states, step infos and accumulators of a batch of
+    controllers `params` (leading axis B) in world (model, info); traceable."""
     states = initial_world_states(model, info, params)
     ps = initial_policy_states(structure, model, states)
     nb = states.xpos.shape[0]

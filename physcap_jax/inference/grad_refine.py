@@ -72,17 +72,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.inference.capture import (
-    _INF_DURATION,
     ALPHA_RANGE,
     BALANCE_RANGE,
     DURATION_RANGE,
+    INF_DURATION,
     SOFTNESS_RANGE,
     Candidate,
     Codec,
-    _terms,
     evaluate,
     prior_penalty,
     stack_params,
+    terms_of,
 )
 
 __all__ = ["continuous_mask", "decode", "grad_refine", "prior_penalty_jnp",
@@ -120,7 +120,7 @@ def decode(codec: Codec, base, v, clip: bool = True):
         alpha = alpha.at[i].set(a)
         soft = soft.at[i].set(s.astype(dtype))
         bal = bal.at[i].set(b)
-        dur = dur.at[i].set(jnp.where(dur[i] < _INF_DURATION, d, dur[i]))
+        dur = dur.at[i].set(jnp.where(dur[i] < INF_DURATION, d, dur[i]))
     kw = {"target": target, "root_target": root, "alpha": alpha, "softness": soft,
           "balance": bal, "duration": dur}
     if codec.initial:
@@ -197,7 +197,7 @@ def _loss_fn(structure, codec: Codec, info, steps: int, nbatch: int, rast=None,
     if key in _LOSS:
         return _LOSS[key][1]
     from physcap_jax.control.policy import controller_policy
-    from physcap_jax.inference.capture_objective import _initial_impl, part_markers
+    from physcap_jax.inference.capture_objective import initial_batch, part_markers
     from physcap_jax.sim.compile import jit
     from physcap_jax.sim.step import rollout_batch
 
@@ -220,7 +220,7 @@ def _loss_fn(structure, codec: Codec, info, steps: int, nbatch: int, rast=None,
 
         vs = v0[None] + scale[None] * (x[None] + noise)  # (B, size)
         params = jax.vmap(lambda v: decode(codec, base, v))(vs)
-        states, ps, inf, _ = _initial_impl(structure, model, params, info)
+        states, ps, inf, _ = initial_batch(structure, model, params, info)
         m0 = model.topo.motor_row_start
         dt = model.dt
         zero = jnp.zeros((nbatch,), v0.dtype)
@@ -332,7 +332,7 @@ def _true_energy(problem, structure, codec, plist, vlist, n_frames, batch):
         out = evaluate(problem, structure, plist[o:o + step], n_frames, batch)
         for j in range(len(plist[o:o + step])):
             pr = prior_penalty(codec, vlist[o + j], problem.target_box)
-            t = _terms(out, j, pr, s.lambdas)
+            t = terms_of(out, j, pr, s.lambdas)
             es.append(t["energy"])
             terms.append(t)
     return np.asarray(es), terms

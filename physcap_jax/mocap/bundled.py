@@ -1,7 +1,8 @@
-"""Pose spaces bundled with the package: PCA priors of controller capture per activity
-(thesis 5.4.1.2), fitted by scripts/bundle_pose_spaces.py from motion capture of the
-shared data folder (SFU, SNU and MASS clips; licences and attribution in README.md),
-disjoint from the clips the docs evaluate captures on (CMU 02_01, CMU 131_03).
+"""Pose spaces bundled with the package (physcap_jax/mocap/priors/<activity>.npz): PCA
+priors of controller capture per activity (thesis 5.4.1.2), fitted by
+scripts/bundle_pose_spaces.py from motion capture of the shared data folder (SFU, SNU
+and MASS clips; licences and attribution in README.md), disjoint from the clips the docs
+evaluate captures on (CMU 02_01, CMU 131_03).
 
 `physcap capture --prior walk` uses one; `--prior auto` runs the capture with each and
 with the joint-angle targets (no space) and keeps the lowest objective.
@@ -27,5 +28,5 @@ def bundled_names() -> tuple[str, ...]:
 
 
 def bundled_path(name: str) -> Path:
-    """The space file of activity `name` (physcap_jax/priors/<name>.npz)."""
-    return Path(str(resources.files("physcap_jax") / "priors" / f"{name}.npz"))
+    """The space file of activity `name` (physcap_jax/mocap/priors/<name>.npz)."""
+    return Path(str(resources.files("physcap_jax") / "mocap" / "priors" / f"{name}.npz"))
