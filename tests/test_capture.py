@@ -477,6 +477,7 @@ def test_prior_auto_keeps_the_lowest_objective_and_resumes(tmp_path, monkeypatch
             (out / f).write_text(name)
         e, r = scores[name]
         rep = {"objective": {"energy": e}, "robust_energy": r, "structure": {"states": 1},
+               "timings": {"total_s": 10.0},
                "errors": {}, "outputs": ["controller.json", "motion.npz", "capture.json"]}
         (out / "capture.json").write_text(json.dumps(rep))
         return rep
@@ -487,6 +488,7 @@ def test_prior_auto_keeps_the_lowest_objective_and_resumes(tmp_path, monkeypatch
     rep = app._run(None, None, out, out / "capture.ckpt", False, False, False, spaces)
     assert [r[0] for r in runs] == ["none", "walk", "jump"]
     assert rep["prior_auto"]["chosen"] == "jump"  # lowest perturbed mean, not lowest E
+    assert rep["timings"]["total_s"] == 30.0 and rep["timings"]["chosen_total_s"] == 10.0
     assert (out / "controller.json").read_text() == "jump"
     assert json.loads((out / "capture.json").read_text())["prior_auto"]["chosen"] == "jump"
     assert not (out / "prior_auto" / "walk" / "capture.ckpt").exists()  # finished

@@ -293,7 +293,7 @@ def _run(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bool,
         return _capture(sub, s, out, ckpt, resume, progress, preview, space)
     import shutil
 
-    tried = []
+    tried, seconds = [], []
     for name, sp in space:
         d = out / AUTO_DIR / name
         if resume and (d / "capture.json").is_file() and not (d / CHECKPOINT).is_file():
@@ -305,6 +305,7 @@ def _run(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bool,
                          progress, False, sp)
             (d / CHECKPOINT).unlink(missing_ok=True)  # finished: capture.json says so
         e = r.get("robust_energy")
+        seconds.append(float(r.get("timings", {}).get("total_s", 0.0)))
         tried.append({"prior": name, "energy": r["objective"]["energy"],
                       "robust_energy": e, "score": e if e is not None else
                       r["objective"]["energy"], "structure": r["structure"],
@@ -316,6 +317,9 @@ def _run(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bool,
         shutil.copyfile(src / f, out / f)
     summary = json.loads((src / "capture.json").read_text())
     summary["prior_auto"] = {"chosen": best["prior"], "tried": tried}
+    timings = summary.setdefault("timings", {})
+    timings["chosen_total_s"] = timings.get("total_s")
+    timings["total_s"] = float(sum(seconds))  # every capture of the comparison
     if preview:
         from physcap_jax.app.replay import replay
         from physcap_jax.io.atomic import atomic_path
