@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from physcap_jax.app.capture import load_prior  # noqa: E402
-from physcap_jax.app.demo import shared_dir  # noqa: E402
+from physcap_jax.io.shared import shared_dir  # noqa: E402
 from physcap_jax.mocap.bundled import BUNDLED  # noqa: E402
 from physcap_jax.mocap.pca import save_space  # noqa: E402
 

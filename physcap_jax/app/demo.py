@@ -27,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DEMO_CLIP", "DEMO_FPS", "demo_camera", "run_capture_demo", "shared_dir"]
+from physcap_jax.io.shared import shared_dir
+
+__all__ = ["DEMO_CLIP", "DEMO_FPS", "demo_camera", "demo_clip", "run_capture_demo"]
 
 DEMO_CLIP = "mocap/cmu/02_01.bvh"  # under the shared data folder
 DEMO_FPS = 30.0
@@ -38,11 +40,17 @@ FRICTION_SCALE = 0.5
 UPRIGHT = 0.6  # still up: the head never below this share of its initial height (push-test)
 
 
-def shared_dir() -> Path:
-    """The shared folder holding data/ (``$PHYSCAP_SHARED``, else ../shared beside the
-    repository)."""
-    shared = os.environ.get("PHYSCAP_SHARED")
-    return Path(shared) if shared else Path(__file__).resolve().parents[2].parent / "shared"
+def demo_clip() -> Path:
+    """The demo's clip in the shared data folder (`io.shared.shared_dir`).
+
+    Raises:
+        FileNotFoundError: it is missing (set ``PHYSCAP_SHARED``).
+    """
+    path = shared_dir() / "data" / DEMO_CLIP
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: demo clip not found (set PHYSCAP_SHARED to the "
+                                "shared folder that holds data/mocap/)")
+    return path
 
 
 def demo_camera(joints: np.ndarray, size: tuple = DEMO_SIZE):
@@ -86,10 +94,9 @@ def run_capture_demo(out_dir, quick: bool = False, progress: bool = True,
     from physcap_jax.mocap.load import load_clip
     from physcap_jax.mocap.markers import clip_markers
 
-    path = Path(clip) if clip else shared_dir() / "data" / DEMO_CLIP
+    path = Path(clip) if clip else demo_clip()
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: demo clip not found (set PHYSCAP_SHARED to the "
-                                "shared folder that holds data/mocap/)")
+        raise FileNotFoundError(f"{path}: demo clip not found")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

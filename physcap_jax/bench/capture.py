@@ -29,13 +29,6 @@ __all__ = ["DEFAULT_CLIP", "bench_capture"]
 DEFAULT_CLIP = "mocap/cmu/02_01.bvh"
 
 
-def _shared() -> Path:
-    import os
-
-    shared = os.environ.get("PHYSCAP_SHARED")
-    return Path(shared) if shared else Path(__file__).resolve().parents[2].parent / "shared"
-
-
 def bench_capture(clip: str | None = None, frames: int = 81, stage_frames: int = 40,
                   population: int | None = None, generations: int = 5, seeds: int = 3,
                   progress=None) -> list[dict]:
@@ -48,7 +41,9 @@ def bench_capture(clip: str | None = None, frames: int = 81, stage_frames: int =
     if frames < 2 * stage_frames + 1:
         raise ValueError(f"--frames: at least two stages are needed, 2 x {stage_frames} + 1 "
                          f"= {2 * stage_frames + 1} frames, got {frames}")
-    path = Path(clip) if clip else _shared() / "data" / DEFAULT_CLIP
+    from physcap_jax.io.shared import shared_dir
+
+    path = Path(clip) if clip else shared_dir() / "data" / DEFAULT_CLIP
     if not path.is_file():
         raise FileNotFoundError(f"{path}: clip not found (--clip; or set PHYSCAP_SHARED to "
                                 "the shared folder that holds data/mocap/)")

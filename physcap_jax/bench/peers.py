@@ -43,10 +43,9 @@ def reference_model_path(name: str = "humanoid_floorall.xml") -> Path:
     Raises:
         FileNotFoundError: If the file does not exist there.
     """
-    shared = os.environ.get("PHYSCAP_SHARED")
-    repo_root = Path(__file__).resolve().parents[2]
-    root = Path(shared) if shared else repo_root.parent / "shared"
-    path = root / "data" / "reference_models" / name
+    from physcap_jax.io.shared import shared_dir
+
+    path = shared_dir() / "data" / "reference_models" / name
     if not path.is_file():
         raise FileNotFoundError(
             f"reference model {name!r} not found at {path}; set PHYSCAP_SHARED to the shared "

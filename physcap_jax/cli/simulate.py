@@ -104,17 +104,14 @@ def _check_demo(args) -> None:
     if args.scene:
         output_dir(args.out, files=_OUTPUTS + ("scene.yaml",))
     else:
-        from physcap_jax.app.demo import DEMO_CLIP, shared_dir
+        from physcap_jax.app.demo import demo_clip
 
         output_dir(args.out, files=("camera.json", "changed_world.yaml", "demo.json"))
         for sub_dir in ("capture", "controller", "replay"):
             if (Path(args.out) / sub_dir).is_file():
                 raise ValueError(f"--out {args.out}: {Path(args.out) / sub_dir} is a file, "
                                  "not a directory")
-        clip = shared_dir() / "data" / DEMO_CLIP
-        if not clip.is_file():
-            raise FileNotFoundError(f"{clip}: demo clip not found (set PHYSCAP_SHARED to the "
-                                    "shared folder that holds data/mocap/)")
+        demo_clip()
 
 
 def _simulate(args) -> str:
