@@ -1,6 +1,8 @@
 """bench.machine: CPU model and widest vector extension from /proc/cpuinfo text."""
 
-from physcap_jax.bench.machine import cpu_flags, cpu_model, machine_fields, widest_isa
+import os
+
+from physcap_jax.bench.machine import cpu_flags, cpu_model, isa_cap, machine_fields, widest_isa
 
 X86 = """processor\t: 0
 vendor_id\t: AuthenticAMD
@@ -21,5 +23,14 @@ def test_parse():
 
 def test_this_machine():
     f = machine_fields()
-    assert set(f) == {"cpu", "isa"}
+    extra = {"isa_cap"} if isa_cap() else set()
+    if os.environ.get("PHYSCAP_NATIVE_LIB"):
+        extra.add("native_lib")
+    assert set(f) == {"cpu", "isa"} | extra
     assert f["cpu"] and f["isa"]
+
+
+def test_isa_cap():
+    assert isa_cap("") is None
+    assert isa_cap("--xla_force_host_platform_device_count=2") is None
+    assert isa_cap("--xla_force_host_platform_device_count=2 --xla_cpu_max_isa=AVX2") == "avx2"

@@ -147,3 +147,40 @@ def test_the_kernel_is_in_cpu_programs_only(worlds):
     assert native._TARGET in f.lower(s).as_text()
     cuda = export.export(f, platforms=["cuda"])(s).mlir_module()
     assert native._TARGET not in cuda and "stablehlo.while" in cuda
+
+
+def test_a_build_for_one_vector_width_gives_the_same_bits(solve_args, tmp_path,
+                                                          monkeypatch):
+    """The kernel compiled for AVX2 only (scripts/bench_isa_cap.py's build, loaded as
+    `PHYSCAP_NATIVE_LIB` would) solves the same rows to the same bits as the installed
+    build, which picks its widest clone at load time: no fused multiply-add, the same
+    operations in the same order at either width."""
+    import ctypes
+    import importlib.util
+    import platform
+    import shutil
+
+    from physcap_jax.bench.machine import cpu_flags
+    from physcap_jax.sim import solver
+
+    if platform.machine() != "x86_64" or "avx2" not in cpu_flags():
+        pytest.skip("needs an x86-64 CPU with AVX2")
+    if shutil.which("g++") is None:
+        pytest.skip("needs g++")
+    spec = importlib.util.spec_from_file_location(
+        "bench_isa_cap", os.path.join(os.path.dirname(__file__), "..", "scripts",
+                                      "bench_isa_cap.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    lib = ctypes.cdll.LoadLibrary(str(mod.build_avx2_kernel(tmp_path)))
+    topo, args = solve_args
+    ref = jit(lambda a: solver._solve_native(topo, *a))(args)
+    target = "physcap_pgs_solve_avx2_test"
+    jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(lib.PhyscapPgsSolve),
+                                platform="cpu")
+    monkeypatch.setattr(native, "_TARGET", target)
+    program = jax.jit(lambda a: solver._solve_native(topo, *a))
+    assert target in program.lower(args).as_text()
+    got = program(args)
+    for name, a, b in zip(("v", "p", "lam", "rmax", "rrms"), ref, got):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a), err_msg=name)

@@ -8,10 +8,11 @@ ratio is only comparable between rows of the same machine.
 from __future__ import annotations
 
 import functools
+import os
 import platform
 from pathlib import Path
 
-__all__ = ["ISA_ORDER", "cpu_flags", "cpu_model", "machine_fields", "widest_isa"]
+__all__ = ["ISA_ORDER", "cpu_flags", "cpu_model", "isa_cap", "machine_fields", "widest_isa"]
 
 # widest first; x86 AVX-512 foundation, AVX2, AVX, SSE4.2; ARM SVE, NEON (asimd)
 ISA_ORDER = ("avx512f", "avx2", "avx", "sse4_2", "sve", "asimd")
@@ -53,7 +54,28 @@ def widest_isa(flags: set[str]) -> str:
     return "unknown"
 
 
+def isa_cap(xla_flags: str | None = None) -> str | None:
+    """The ISA XLA's CPU code generation is limited to by ``--xla_cpu_max_isa=NAME`` in
+    `xla_flags` (default ``$XLA_FLAGS``), lower case; None without that flag."""
+    text = os.environ.get("XLA_FLAGS", "") if xla_flags is None else xla_flags
+    cap = None
+    for word in text.split():
+        key, _, value = word.partition("=")
+        if key.lstrip("-") == "xla_cpu_max_isa" and value:
+            cap = value.lower()
+    return cap
+
+
 @functools.lru_cache(maxsize=1)
 def machine_fields() -> dict:
-    """{"cpu": model, "isa": widest vector extension} of this machine."""
-    return {"cpu": cpu_model(), "isa": widest_isa(cpu_flags())}
+    """{"cpu": model, "isa": widest vector extension} of this machine, plus "isa_cap"
+    (XLA limited to an ISA, `isa_cap`) and "native_lib" (the solve kernel loaded from
+    ``$PHYSCAP_NATIVE_LIB``) when the process runs that way (scripts/bench_isa_cap.py)."""
+    out = {"cpu": cpu_model(), "isa": widest_isa(cpu_flags())}
+    cap = isa_cap()
+    if cap:
+        out["isa_cap"] = cap
+    lib = os.environ.get("PHYSCAP_NATIVE_LIB", "").strip()
+    if lib:
+        out["native_lib"] = Path(lib).name
+    return out

@@ -17,7 +17,9 @@ kernel's batch of worlds (`jax.custom_batching.custom_vmap`), so a vmapped singl
 step is one kernel call too.
 
 `available()` says whether the kernel was built and loads; ``PHYSCAP_NATIVE=0`` in the
-environment turns it off for the process (the pure-JAX solve everywhere).
+environment turns it off for the process (the pure-JAX solve everywhere), and
+``PHYSCAP_NATIVE_LIB=PATH`` loads another build of the same source instead of the
+installed one (scripts/bench_isa_cap.py: the kernel compiled for AVX2 only).
 """
 
 from __future__ import annotations
@@ -32,15 +34,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["ENV", "available", "library_path", "solve"]
+__all__ = ["ENV", "LIB_ENV", "available", "library_path", "solve"]
 
 ENV = "PHYSCAP_NATIVE"  # "0", "off", "no" or "false": never use the kernel
+LIB_ENV = "PHYSCAP_NATIVE_LIB"  # a kernel library to load instead of the installed one
 _TARGET = "physcap_pgs_solve"
 _HERE = Path(__file__).resolve().parent / "_native"
 
 
 def library_path() -> Path | None:
-    """The built kernel library (`physcap_jax/sim/_native/_pgs*.so`), or None."""
+    """The kernel library to load: ``$PHYSCAP_NATIVE_LIB`` when set (it must exist), else
+    the built one (`physcap_jax/sim/_native/_pgs*.so`), or None."""
+    override = os.environ.get(LIB_ENV, "").strip()
+    if override:
+        p = Path(override)
+        if not p.is_file():
+            raise FileNotFoundError(f"{LIB_ENV}: no such kernel library: {override}")
+        return p
     for suffix in importlib.machinery.EXTENSION_SUFFIXES:
         p = _HERE / f"_pgs{suffix}"
         if p.is_file():

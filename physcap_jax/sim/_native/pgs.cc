@@ -35,8 +35,9 @@
 
 namespace ffi = xla::ffi;
 
-// the arithmetic compiled per vector width, chosen at load time by the CPU
-#if defined(__x86_64__) && defined(__has_attribute)
+// the arithmetic compiled per vector width, chosen at load time by the CPU (a build may
+// define PHYSCAP_CLONES itself: empty for one width, as scripts/bench_isa_cap.py does)
+#if !defined(PHYSCAP_CLONES) && defined(__x86_64__) && defined(__has_attribute)
 #if __has_attribute(target_clones)
 #define PHYSCAP_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
 #endif
