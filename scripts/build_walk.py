@@ -18,6 +18,10 @@ and right sides mirrored (y angles equal, x and z angles negated).
     python scripts/build_walk.py                  # writes configs/controllers/walk.json
     python scripts/build_walk.py --check 10       # also simulates 10 s and prints a summary
     python scripts/build_walk.py --search 12      # CMA-ES rounds around THETA (needs `cma`)
+    python scripts/build_walk.py --search 40 --popsize 16 --seconds 13 --pushes 120 \
+        --worlds slope_up5,slope_down5,carry13kg,friction03,step_down10
+                                                  # ... scored pushed and in changed worlds
+    python scripts/build_walk.py --theta best.json  # write walk.json from a found vector
 
 The default mode is deterministic: it writes the file from `THETA` alone. The search
 mode simulates every CMA-ES population as ONE `rollout_batch` call (parameters with a
@@ -186,28 +190,34 @@ def _stack(trees):
 
 
 @functools.lru_cache(maxsize=4)
-def _runner(structure, nchunk: int):
+def _runner(structure, nchunk: int, pushed: bool = False):
     from physcap_jax.control.policy import controller_policy
     from physcap_jax.sim.compile import jit
-    from physcap_jax.sim.step import rollout_batch
+    from physcap_jax.sim.step import batch_axes, rollout_batch
 
     policy = controller_policy(structure)
 
     @jit
     def run(m, s, ps, inf, params, t0):
-        return rollout_batch(m, s, None, nchunk, policy=policy, params=params,
-                             policy_state=ps, info=inf, params_axes=0, t0=t0)
+        axes = batch_axes(m, ("push_force",)) if pushed else None
+        return rollout_batch(m, s, None, nchunk, model_axes=axes, policy=policy,
+                             params=params, policy_state=ps, info=inf, params_axes=0,
+                             t0=t0)
 
     return run
 
 
-def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5):
+def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
+                   push_forces=None):
     """Simulate a batch of parameter vectors (each a dict) for `seconds` in the world of
     the walk (or of the ControllerFile `cf_world`): ONE rollout_batch program, run in
-    chunks of `chunk_s` seconds. Returns a dict of (B,) arrays: t_fall (s, inf if it
-    never fell: pelvis or head below 60 % of their initial height, or non-finite),
-    com (B, 3) final centre of mass, com_path (B, K, 3) the COM at the chunk ends,
-    steps (B,) FSM transitions into a stance state (steps taken)."""
+    chunks of `chunk_s` seconds. With `push_forces` (B, P, 3), the world's last P pushes
+    get these force vectors (N) per simulated world (the model's push forces batched).
+    Returns a dict of (B,) arrays: t_fall (s, inf if it never fell: pelvis or head below
+    60 % of their initial height, or non-finite), com (B, 3) final centre of mass,
+    com_path (B, K, 3) the COM at the chunk ends, steps (B,) FSM transitions into a
+    stance state (steps taken)."""
+    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
@@ -219,6 +229,13 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5):
     structure = built[0][0]
     cf = built[0][2] if cf_world is None else cf_world
     model, info = controller_world(cf)
+    if push_forces is not None:
+        pf = np.asarray(model.push_force)
+        per_world = np.repeat(pf[None], len(thetas), 0)
+        npush = np.asarray(push_forces).shape[1]
+        per_world[:, pf.shape[0] - npush:] = push_forces
+        model = eqx.tree_at(lambda m: m.push_force, model,
+                            jnp.asarray(per_world, model.dt.dtype))
     params = _stack([b[1] for b in built])
     params = jax.tree_util.tree_map(jnp.asarray, params)
     nb = len(thetas)
@@ -227,7 +244,7 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5):
     infos = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape),
                                    zero_info(model))
     nchunk = max(1, int(round(chunk_s / DT)))
-    run = _runner(structure, nchunk)
+    run = _runner(structure, nchunk, push_forces is not None)
     names = info.body.part_names
     head = names.index("head")
     nchar = info.body.nbody
@@ -286,11 +303,66 @@ def world_file(name: str):
     return apply_env_file(cf, env)
 
 
+PUSH_TIMES = (3.0, 6.6, 10.2)  # s: the pushes of a --pushes search world (0.4 s each)
+PUSH_PHASES = (0.0, 0.15, 0.3, 0.45)  # s added to PUSH_TIMES: one world per offset
+
+
+def push_scores(thetas, seconds: float, force: float, worlds=()):
+    """Scores (lower is better) of candidates `thetas` under pushes: every candidate runs
+    unpushed, and pushed at the torso from the front, rear, left and right with `force`
+    newtons for 0.4 s at `PUSH_TIMES` (those ending at least 0.6 s before `seconds`)
+    shifted by each offset of `PUSH_PHASES` (the push lands in another phase of the gait
+    in each world), all of it ONE batch of (1 + 4 x len(PUSH_PHASES)) x len(thetas)
+    worlds, plus one batch per world name of `worlds` (unpushed). Per candidate: the
+    mean of its world scores (`score`) plus half the worst."""
+    import dataclasses
+
+    from physcap_jax.app.controller import (
+        controller_body,
+        facing_direction,
+        push_directions,
+        torso_push,
+    )
+
+    cf = controller()[2]
+    body = controller_body(cf)
+    facing = facing_direction(body, np.asarray(cf.q0))
+    times = [t for t in PUSH_TIMES if t + 1.0 < seconds]
+    slots = [(j, t + o) for j, o in enumerate(PUSH_PHASES) for t in times]
+    unit = [torso_push(body, "front", 1.0, t, 0.4, facing) for _, t in slots]
+    cf_p = dataclasses.replace(cf, pushes=tuple(cf.pushes) + tuple(unit))
+    vec = push_directions(facing)
+    kinds = [("none", None)] + [(d, j) for d in ("front", "rear", "left", "right")
+                                for j in range(len(PUSH_PHASES))]
+    nc, nw = len(thetas), len(kinds)
+    forces = np.zeros((nc * nw, len(slots), 3))
+    for w, (d, j) in enumerate(kinds):
+        if d != "none":
+            mine = [k for k, (jj, _) in enumerate(slots) if jj == j]
+            forces[w * nc:(w + 1) * nc, mine] = np.asarray(vec[d]) * force
+    res = simulate_batch(list(thetas) * nw, seconds, cf_p, chunk_s=0.25,
+                         push_forces=forces)
+    scores = score(res, seconds).reshape(nw, nc)
+    first = {k: v[:nc] for k, v in res.items()}
+    for w in worlds:
+        rw = simulate_batch(thetas, seconds, world_file(w), chunk_s=0.25)
+        scores = np.concatenate([scores, score(rw, seconds)[None]])
+    alive = np.isinf(res["t_fall"]).reshape(nw, nc)
+    per_dir = {}
+    for (d, _), a in zip(kinds, alive):
+        per_dir[d] = per_dir.get(d, 0) + int(a.sum())
+    print("  pushed worlds survived per direction: "
+          + ", ".join(f"{d} {n}" for d, n in per_dir.items()), flush=True)
+    return scores.mean(0) + 0.5 * scores.max(0), first
+
+
 def search(rounds: int, popsize: int, seconds: float, sigma: float, seed: int,
-           start: dict | None = None, worlds=()):
+           start: dict | None = None, worlds=(), pushes: float = 0.0):
     """CMA-ES around `start` (default `THETA`) in scaled units; returns (score, theta).
     With `worlds` (names for `world_file`), every candidate runs in each world (one
-    batch per world) and scores the mean plus half the worst of its world scores."""
+    batch per world) and scores the mean plus half the worst of its world scores. With
+    `pushes` (N), `push_scores` instead: the candidates are also pushed from four sides
+    (the worlds, if any, are added unpushed)."""
     import cma
 
     base = dict(THETA if start is None else start)
@@ -314,7 +386,9 @@ def search(rounds: int, popsize: int, seconds: float, sigma: float, seed: int,
                 t[k] = float(np.clip(t[k], -5.0, 1.0))
             t["vx0"] = float(np.clip(t["vx0"], 0.0, 1.5))
         t0 = time.perf_counter()
-        if worlds:
+        if pushes:
+            sc, res = push_scores(thetas, seconds, pushes, worlds)
+        elif worlds:
             scores = []
             for w in worlds:
                 rw = simulate_batch(thetas, seconds, world_file(w), chunk_s=0.25)
@@ -358,6 +432,10 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--worlds", default="", help="comma-separated worlds for the search "
                     "(flat and configs/envs names); default flat only")
+    ap.add_argument("--pushes", type=float, default=0.0, help="search under torso pushes "
+                    "of this force (N) from four sides (`push_scores`)")
+    ap.add_argument("--theta", help="JSON file of a parameter vector to write instead of "
+                    "THETA")
     ap.add_argument("--start", help="JSON file of a parameter vector to start the search at")
     a = ap.parse_args(argv)
     from physcap_jax.sim.compile import enable_cache
@@ -366,18 +444,20 @@ def main(argv=None):
     if a.search:
         start = json.loads(Path(a.start).read_text()) if a.start else None
         worlds = tuple(w for w in a.worlds.split(",") if w)
-        best = search(a.search, a.popsize, a.seconds, a.sigma, a.seed, start, worlds)
+        best = search(a.search, a.popsize, a.seconds, a.sigma, a.seed, start, worlds,
+                      a.pushes)
         print("best", json.dumps(best[1]))
         return 0
     from physcap_jax.io.controller import save_controller
 
-    _, _, cf = controller()
+    theta = json.loads(Path(a.theta).read_text()) if a.theta else None
+    _, _, cf = controller(theta)
     cf = dataclasses.replace(cf, source=a.out)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     save_controller(a.out, cf)
     print(f"wrote {a.out}")
     if a.check:
-        print(json.dumps(summary(seconds=a.check)))
+        print(json.dumps(summary(theta, seconds=a.check)))
     return 0
 
 

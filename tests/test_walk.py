@@ -101,3 +101,21 @@ def test_walks_40_s_in_changed_worlds(world):
     row = rob.run_world(WALK, env, 40.0)
     assert row["up"], row
     assert row["distance_m"] > 10.0, row  # still walking, not standing
+
+
+@pytest.mark.slow
+def test_push_test_progress_is_the_distance_covered(walk, tmp_path):
+    """`app.pushtest.survives` measures a walk's progress as the ground distance its
+    centre of mass covers in the last period, in any direction (a walk a push turned
+    still walks): unpushed, it equals the horizontal COM displacement of the replay
+    over the same second (other batch, other rounding: within 5 cm)."""
+    from physcap_jax.app.pushtest import survives
+
+    r = survives(walk, np.zeros((2, 3)), seconds=2.0, period=1.0, duration=0.4)
+    replay(WALK, tmp_path, seconds=2.0, preview=False, progress=False)
+    with np.load(tmp_path / "motion.npz") as z:
+        com, t = z["com"], z["time"]
+    i = int(np.argmin(np.abs(t - 1.0)))
+    moved = np.linalg.norm(com[-1, :2] - com[i, :2])
+    assert moved > 0.5  # it walks
+    np.testing.assert_allclose(r["progress"], moved, atol=0.05)

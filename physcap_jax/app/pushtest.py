@@ -87,15 +87,16 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
         log: optional callable(str) for progress.
 
     Returns:
-        dict of (B,) arrays: fallen (bool), min_head, min_pelvis (m), progress (m of the
-        centre of mass along the facing direction in the last period), plus "head0".
+        dict of (B,) arrays: fallen (bool), min_head, min_pelvis (m), progress (m the
+        centre of mass covered on the ground, in any direction, over the last period),
+        plus "head0".
     """
     from physcap_jax.sim.step import zero_info
 
     forces = np.asarray(forces, float)
     nb = len(forces)
     n_push = max(0, int(math.floor((seconds - 1e-9) / period)))
-    model, info, structure, params, s0, ps0, facing, n_own = _world(cf, n_push, period,
+    model, info, structure, params, s0, ps0, _facing, n_own = _world(cf, n_push, period,
                                                                      duration)
     from physcap_jax.control.policy import controller_policy
 
@@ -146,7 +147,12 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
         if log is not None and done % (nchunk * 8) < nchunk:
             log(f"{t:.1f}/{seconds:g} s simulated ({nb} worlds, "
                 f"{done * nb / (time.perf_counter() - t_start):.0f} world-steps/s)")
-    progress = (com_at["end"] - com_at.get("start", com_at["end"])) @ facing
+    # the distance covered on the ground (perpendicular to gravity, any direction: a walk
+    # that a push turned still walks)
+    moved = com_at["end"] - com_at.get("start", com_at["end"])
+    g = np.asarray(model.gravity, float)
+    up = -g / max(float(np.linalg.norm(g)), 1e-9)
+    progress = np.linalg.norm(moved - np.outer(moved @ up, up), axis=1)
     fallen = (bad | (min_head < FALL_FRACTION * z0[head, 2])
               | (min_pelvis < FALL_FRACTION * z0[pelvis, 2]))
     return {"fallen": fallen, "min_head": min_head, "min_pelvis": min_pelvis,
