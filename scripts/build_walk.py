@@ -46,40 +46,41 @@ DT = 1.0 / 120.0
 NAMES = ("right_stance_early", "right_stance_late", "left_stance_early", "left_stance_late")
 
 # The tuned parameter vector, found by --search (flat ground first, then --worlds with all
-# six worlds of scripts/walk_robustness.py). Angles in rad, vondrak18 conventions: hip_y < 0
+# six worlds of scripts/walk_robustness.py, then --pushes 80, 120 and 180 N with those
+# worlds: the command in the module docstring). Angles in rad, vondrak18 conventions: hip_y < 0
 # flexes the thigh forward, knee > 0 bends, ankle_y > 0 points the toes down.
 THETA = {
-    "phi_early": 0.181,  # s in each early state
-    "swh0": -0.9374,  # early swing hip, knee, ankle
-    "swk0": 1.0627,
-    "swa0": -0.5604,
-    "swh1": -0.3921,  # late swing
-    "swk1": 0.1935,
-    "swa1": 0.131,
-    "sth0": -0.0243,  # early stance hip, knee, ankle
-    "stk0": 0.0481,
-    "sta0": 0.0206,
-    "sth1": 0.0293,  # late stance
-    "stk1": -0.2087,
-    "sta1": -0.0423,
-    "hipx": 0.0806,  # hip abduction (mirrored; > 0 moves the legs outwards)
-    "pitch": 0.2069,  # root pitch target (> 0 leans forward), every state
-    "spine": 0.0929,  # spine_y
-    "arm": 0.1278,  # shoulder swing (the swing side's arm goes back)
-    "elbow": -0.5606,  # elbow flexion
-    "b1_0": 0.1475,  # early balance vartheta (COM-COP, velocity, slerp weight)
-    "b2_0": 0.417,
-    "b3_0": 0.3397,
-    "b1_1": 0.091,  # late balance vartheta
-    "b2_1": 0.2709,
-    "b3_1": 0.4092,
-    "a_root": 0.148,  # alphas of the root rows and leg groups
-    "a_hip": 0.1261,
-    "a_knee": 0.2201,
-    "a_ankle": 0.1324,
-    "s_hip": -1.6179,  # log10 softness of the hip group
-    "s_root": -2.3146,  # log10 softness of the root rows
-    "vx0": 0.9354,  # initial forward velocity (m/s)
+    "phi_early": 0.1566,  # s in each early state
+    "swh0": -0.98,  # early swing hip, knee, ankle
+    "swk0": 1.1484,
+    "swa0": -0.5044,
+    "swh1": -0.4301,  # late swing
+    "swk1": 0.2521,
+    "swa1": 0.3857,
+    "sth0": -0.0796,  # early stance hip, knee, ankle
+    "stk0": 0.1492,
+    "sta0": -0.0491,
+    "sth1": -0.1117,  # late stance
+    "stk1": -0.2781,
+    "sta1": -0.179,
+    "hipx": 0.095,  # hip abduction (mirrored; > 0 moves the legs outwards)
+    "pitch": 0.2876,  # root pitch target (> 0 leans forward), every state
+    "spine": 0.2613,  # spine_y
+    "arm": 0.1758,  # shoulder swing (the swing side's arm goes back)
+    "elbow": -0.584,  # elbow flexion
+    "b1_0": 0.0741,  # early balance vartheta (COM-COP, velocity, slerp weight)
+    "b2_0": 0.5562,
+    "b3_0": 0.2742,
+    "b1_1": -0.024,  # late balance vartheta
+    "b2_1": 0.4762,
+    "b3_1": 0.3992,
+    "a_root": 0.1124,  # alphas of the root rows and leg groups
+    "a_hip": 0.1403,
+    "a_knee": 0.1877,
+    "a_ankle": 0.1186,
+    "s_hip": -1.4027,  # log10 softness of the hip group
+    "s_root": -2.5936,  # log10 softness of the root rows
+    "vx0": 0.8903,  # initial forward velocity (m/s)
 }
 KEYS = tuple(THETA)
 

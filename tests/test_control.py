@@ -288,6 +288,21 @@ def test_balance_quantities_match_numpy(world):
                                      jnp.float32(0.0)))
     goal = np.array([hip[0], hip[1], 0.0]) + d_ref * [1, 1, 0]
     np.testing.assert_allclose(ax, (goal - hip) / np.linalg.norm(goal - hip), atol=1e-6)
+    # on a slope "below" is along gravity: with d_perp = 0 the leg points straight down
+    # (not along the tilted normal), at the slope's point under the hip
+    tilt = np.array([np.sin(0.2), 0.0, np.cos(0.2)])
+    up = jnp.asarray([0.0, 0.0, 1.0])
+    ax0 = np.asarray(balance.leg_axis(jnp.zeros(3), jnp.asarray(hip), jnp.asarray(tilt),
+                                      jnp.float32(0.0), up))
+    np.testing.assert_allclose(ax0, [0.0, 0.0, -1.0], atol=1e-6)
+    step = np.array([0.1, 0.05, 0.0])
+    step = step - (step @ tilt) * tilt  # a displacement in the slope's plane
+    ax1 = np.asarray(balance.leg_axis(jnp.asarray(step), jnp.asarray(hip),
+                                      jnp.asarray(tilt), jnp.float32(0.0), up))
+    below = hip - (hip @ tilt) / tilt[2] * np.array([0.0, 0.0, 1.0])  # on the slope
+    assert abs(below @ tilt) < 1e-6
+    goal = below + step
+    np.testing.assert_allclose(ax1, (goal - hip) / np.linalg.norm(goal - hip), atol=1e-6)
 
 
 def test_slerp_of_unit_vectors():

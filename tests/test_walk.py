@@ -86,7 +86,7 @@ def test_short_replay_walks_forward_without_falling(short_walk):
     assert np.isfinite(com).all()
     assert head[:, 2].min() > 0.6 * head[0, 2]  # the push test's fall criterion
     # >= 3.5 m of horizontal travel in 5 s from the start (0.7 m/s including the first
-    # step; standing or falling cannot pass; measured: 4.06 m, 3.92 m of it forward)
+    # step; standing or falling cannot pass; measured: 6.46 m, 6.34 m of it forward)
     assert np.linalg.norm(com[-1, :2] - com[0, :2]) >= 3.5
     assert com[-1, 0] - com[0, 0] >= 3.0  # mostly forward (+x, the way it faces)
     # it steps: the FSM goes through all four states, both feet take turns
@@ -103,19 +103,17 @@ def test_walks_40_s_in_changed_worlds(world):
     assert row["distance_m"] > 10.0, row  # still walking, not standing
 
 
-@pytest.mark.slow
-def test_push_test_progress_is_the_distance_covered(walk, tmp_path):
-    """`app.pushtest.survives` measures a walk's progress as the ground distance its
-    centre of mass covers in the last period, in any direction (a walk a push turned
-    still walks): unpushed, it equals the horizontal COM displacement of the replay
-    over the same second (other batch, other rounding: within 5 cm)."""
-    from physcap_jax.app.pushtest import survives
 
-    r = survives(walk, np.zeros((2, 3)), seconds=2.0, period=1.0, duration=0.4)
-    replay(WALK, tmp_path, seconds=2.0, preview=False, progress=False)
-    with np.load(tmp_path / "motion.npz") as z:
-        com, t = z["com"], z["time"]
-    i = int(np.argmin(np.abs(t - 1.0)))
-    moved = np.linalg.norm(com[-1, :2] - com[i, :2])
-    assert moved > 0.5  # it walks
-    np.testing.assert_allclose(r["progress"], moved, atol=0.05)
+def test_push_test_progress_counts_any_direction_on_the_ground():
+    """The push test's walk progress (`app.pushtest.ground_distance`) is the distance
+    covered on the ground whatever the direction: sideways or backwards counts as much
+    as forwards, height does not count, and gravity decides what "the ground" is."""
+    from physcap_jax.app.pushtest import ground_distance
+
+    g = np.array([0.0, 0.0, -9.81])
+    moved = np.array([[3.0, 0.0, 0.0], [0.0, 3.0, 0.0], [-3.0, 0.0, 0.5], [0.0, 0.0, 2.0],
+                      [3.0, 4.0, -1.0]])
+    np.testing.assert_allclose(ground_distance(moved, g), [3.0, 3.0, 3.0, 0.0, 5.0])
+    # gravity along -x: motion along x is vertical
+    np.testing.assert_allclose(ground_distance(moved, [-9.81, 0.0, 0.0]),
+                               [0.0, 3.0, 0.5, 2.0, np.hypot(4.0, 1.0)])

@@ -39,7 +39,7 @@ import numpy as np
 from physcap_jax.app.progress import Compiling
 
 __all__ = ["CHUNK_S", "FALL_FRACTION", "KEEP_PROGRESS", "PROTOCOL", "WALK_PROGRESS",
-           "plot_push_test", "push_test", "survives"]
+           "ground_distance", "plot_push_test", "push_test", "survives"]
 
 PROTOCOL = {"seconds": 40.0, "period": 4.0, "duration": 0.4, "point": "torso_com"}
 FALL_FRACTION = 0.6  # head or pelvis below this fraction of its initial height: fallen
@@ -147,16 +147,22 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
         if log is not None and done % (nchunk * 8) < nchunk:
             log(f"{t:.1f}/{seconds:g} s simulated ({nb} worlds, "
                 f"{done * nb / (time.perf_counter() - t_start):.0f} world-steps/s)")
-    # the distance covered on the ground (perpendicular to gravity, any direction: a walk
-    # that a push turned still walks)
     moved = com_at["end"] - com_at.get("start", com_at["end"])
-    g = np.asarray(model.gravity, float)
-    up = -g / max(float(np.linalg.norm(g)), 1e-9)
-    progress = np.linalg.norm(moved - np.outer(moved @ up, up), axis=1)
+    progress = ground_distance(moved, np.asarray(model.gravity))
     fallen = (bad | (min_head < FALL_FRACTION * z0[head, 2])
               | (min_pelvis < FALL_FRACTION * z0[pelvis, 2]))
     return {"fallen": fallen, "min_head": min_head, "min_pelvis": min_pelvis,
             "progress": progress, "head0": float(z0[head, 2])}
+
+
+def ground_distance(moved, gravity):
+    """(B,) lengths of the displacements `moved` (B, 3) perpendicular to `gravity` (3,):
+    the distance covered on the ground in any direction (a walk that a push turned still
+    walks), the progress of `survives`."""
+    moved = np.asarray(moved, float)
+    g = np.asarray(gravity, float)
+    up = -g / max(float(np.linalg.norm(g)), 1e-9)
+    return np.linalg.norm(moved - np.outer(moved @ up, up), axis=1)
 
 
 @functools.lru_cache(maxsize=8)

@@ -17,10 +17,13 @@ Definitions chosen here (the thesis leaves them open):
 - d_perp: d minus its component along the ground normal (the first half-space of the
   environment, +z without one).
 - orientation(d_perp): the upper leg's long axis (hip -> knee, straight down in the rest
-  pose) pointing from the hip joint to the ground point below the hip displaced by
-  d_perp: axis = normalise(d_perp - h n), h the hip's height above the ground (at least
-  5 cm). With d = 0 the leg points straight down; a COM ahead of the COP swings it
-  forward (it steps towards where the body falls).
+  pose) pointing from the hip joint to the ground point below the hip (along gravity)
+  displaced by d_perp: axis = normalise(d_perp - h u), u the direction against gravity
+  and h the hip's height above the ground along it (at least 5 cm). On flat ground u is
+  the ground normal; on a slope the leg's neutral direction stays vertical, as the body's
+  balance is about gravity, not about the slope. With d = 0 the leg points straight
+  down; a COM ahead of the COP swings it forward (it steps towards where the body
+  falls).
 - slerp: the spherical interpolation of the two long-axis directions (unit vectors); the
   saddle hip has two DOFs, so a leg orientation is its axis (no twist). The state's own
   target g(t_i)^SUL is turned into a world axis with the current pelvis orientation, and
@@ -93,11 +96,16 @@ def balance_offset(vartheta, com, com_vel, cop, cop_vel, normal):
     return d, d - jnp.dot(d, normal) * normal
 
 
-def leg_axis(d_perp, hip, normal, offset):
+def leg_axis(d_perp, hip, normal, offset, up=None):
     """orientation(d_perp) of eq. (5.10) as a unit world axis (3,): from the hip joint
-    `hip` (3,) to the ground point below it displaced by d_perp (module docstring)."""
-    h = jnp.maximum(jnp.dot(hip, normal) - offset, MIN_HIP_HEIGHT)
-    return safe_normalize(d_perp - h * normal, -normal)
+    `hip` (3,) to the ground point below it displaced by d_perp (module docstring).
+    "Below" is along -`up` (the direction against gravity; default the ground normal):
+    the point of the ground plane straight under the hip in the sense of gravity, so a
+    tilted ground does not tilt the leg's neutral direction."""
+    up = normal if up is None else up
+    cos = jnp.maximum(jnp.dot(up, normal), 0.1)  # grounds steeper than 84 deg: clipped
+    h = jnp.maximum((jnp.dot(hip, normal) - offset) / cos, MIN_HIP_HEIGHT)
+    return safe_normalize(d_perp - h * up, -up)
 
 
 def slerp_unit(a, b, t):
@@ -130,7 +138,8 @@ def saddle_angles(axis):
     return jnp.stack([a, b], -1)
 
 
-def swing_hip_target(hip_target, pelvis_mat, d_perp, hip, normal, offset, weight):
+def swing_hip_target(hip_target, pelvis_mat, d_perp, hip, normal, offset, weight,
+                     up=None):
     """The swing hip's saddle targets (2,) of eq. (5.10).
 
     Args:
@@ -140,8 +149,9 @@ def swing_hip_target(hip_target, pelvis_mat, d_perp, hip, normal, offset, weight
         hip: (3,) world position of the swing hip joint.
         normal, offset: the ground plane (`ground_plane`).
         weight: () vartheta_3, the slerp weight of the feedback orientation.
+        up: (3,) the direction against gravity (`leg_axis`; default the ground normal).
     """
     own = pelvis_mat @ saddle_axis(hip_target)
-    fb = leg_axis(d_perp, hip, normal, offset)
+    fb = leg_axis(d_perp, hip, normal, offset, up)
     axis = slerp_unit(own, fb, weight)  # thesis eq. (5.10)
     return saddle_angles(pelvis_mat.T @ axis)

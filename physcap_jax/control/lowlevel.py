@@ -231,8 +231,9 @@ def control_terms(structure: Structure, params: ControllerParams, pstate: Policy
     hip_joint = np.asarray(lay.hip_joint, int)
     hip_pos = state.xpos[0][None] + model.jnt_anchor_p[hip_joint] @ mats[0].T  # (2, 3)
     hips = targets[hip_dofs]  # (2, 2)
+    up = safe_normalize(-model.gravity, normal)  # against gravity (balance.leg_axis)
     new_hip = swing_hip_target(hips[swing], mats[0], d_perp, hip_pos[swing], normal,
-                               offset, vartheta[2])
+                               offset, vartheta[2], up)
     sw = swing == jnp.arange(2)  # (2,) is this side the swing side
     hips = jnp.where(sw[:, None], new_hip[None], hips)
     targets = targets.at[hip_dofs.reshape(-1)].set(hips.reshape(-1))
