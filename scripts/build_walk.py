@@ -250,8 +250,10 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
     head = names.index("head")
     nchar = info.body.nbody
     mass = np.asarray(model.body_mass)[:nchar]
+    from physcap_jax.app.pushtest import FALL_FRACTION, ground_height
+
     x0 = np.asarray(states.xpos)
-    z_head0, z_pel0 = x0[:, head, 2], x0[:, 0, 2]
+    z_head0, z_pel0 = ground_height(model, x0[:, head]), ground_height(model, x0[:, 0])
     t_fall = np.full(nb, np.inf)
     path = []
     nsteps = int(round(seconds / DT))
@@ -267,7 +269,8 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
         steps += (idx != prev_index) & (idx % 2 == 0)
         prev_index = idx
         bad = (np.asarray(nonfinite).any(0) | ~np.isfinite(x).all((1, 2))
-               | (x[:, head, 2] < 0.6 * z_head0) | (x[:, 0, 2] < 0.6 * z_pel0))
+               | (ground_height(model, x[:, head]) < FALL_FRACTION * z_head0)
+               | (ground_height(model, x[:, 0]) < FALL_FRACTION * z_pel0))
         t_fall = np.where(bad & ~np.isfinite(t_fall), done * DT, t_fall)
         path.append(np.einsum("b,nbi->ni", mass, np.nan_to_num(x[:, :nchar])) / mass.sum())
     path = np.stack(path, 1)

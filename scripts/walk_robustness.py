@@ -8,10 +8,11 @@ Worlds: the controller's own (flat ground), and each environment file of configs
 (slope_up5, slope_down5, friction03, step_down10, carry13kg), each simulated for
 `--seconds` (40) with `physcap_jax.app.replay.replay_scene` (the world `physcap replay
 --env` builds) as one controlled rollout. Per world: whether it stayed up (head and
-pelvis above 60 % of their initial heights, as in the push test), the time of the fall,
-the distance walked (centre of mass along the initial facing direction), the mean speed
-over the run after the first second, lateral drift, steps taken (FSM transitions into a
-stance state), step length (distance / steps) and cadence (steps per minute).
+pelvis above 60 % of their initial heights above the ground plane, as in the push test),
+the time of the fall, the distance walked (centre of mass along the initial facing
+direction), the mean speed over the run after the first second, lateral drift, steps
+taken (FSM transitions into a stance state), step length (distance / steps) and cadence
+(steps per minute).
 
 Then the thesis' push test (`physcap push-test`: a 0.4 s torso push every 4 s for 40 s,
 largest surviving force per direction by bisection to 5 N), against the thesis' numbers
@@ -32,8 +33,6 @@ ROOT = Path(__file__).resolve().parents[1]
 WALK = ROOT / "configs" / "controllers" / "walk.json"
 ENVS = ("slope_up5", "slope_down5", "friction03", "step_down10", "carry13kg")
 THESIS_PUSH = {"front": 210.0, "rear": 294.0, "right": 273.0, "left": 294.0}
-FALL_FRACTION = 0.6
-STEP_DROP = {"step_down10": 0.1}  # m the ground drops in that world
 
 
 def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5) -> dict:
@@ -47,6 +46,7 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
         controller_world,
         facing_direction,
     )
+    from physcap_jax.app.pushtest import FALL_FRACTION, ground_height
     from physcap_jax.app.replay import replay_scene
     from physcap_jax.control.policy import (
         controller_policy,
@@ -80,12 +80,11 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
     nchar = info.body.nbody
     mass = np.asarray(model.body_mass)[:nchar]
     x0 = np.asarray(s.xpos)
-    h_head0, h_pel0 = x0[head, 2], x0[0, 2]
+    h_head0, h_pel0 = ground_height(model, x0[head]), ground_height(model, x0[0])
     com = lambda x: mass @ x[:nchar] / mass.sum()
     c0 = com(x0)
-    # the fall thresholds count from the ground the walk ends on (the step-down world's
-    # lower ground is 0.1 m below the start)
-    drop = STEP_DROP.get(Path(env).stem, 0.0) if env is not None else 0.0
+    # heights count from the ground plane (`app.pushtest.ground_height`: a slope's from
+    # the slope, the step-down world's from its lower ground, 0.1 m below the start)
     done = 0
     t_fall = None
     c1 = None
@@ -100,8 +99,8 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
         if abs(done * dt - 1.0) < 0.5 * n * dt:
             c1 = c
         fell = (not np.isfinite(x).all()
-                or x[head, 2] < FALL_FRACTION * h_head0 - drop
-                or x[0, 2] < FALL_FRACTION * h_pel0 - drop)
+                or ground_height(model, x[head]) < FALL_FRACTION * h_head0
+                or ground_height(model, x[0]) < FALL_FRACTION * h_pel0)
         if fell:
             t_fall = done * dt
             break

@@ -6,8 +6,9 @@ comes from the front (pointing backwards, against the facing direction of the in
 pose), the rear, the left or the right. The controller survives a force if, over the
 whole run,
 
-- the head never drops below `FALL_FRACTION` of its initial height, the pelvis neither,
-  and the state stays finite (it did not fall), and
+- the head never drops below `FALL_FRACTION` of its initial height above the ground
+  (`ground_height`: from the ground plane, so walking down a slope is not falling), the
+  pelvis neither, and the state stays finite (it did not fall), and
 - for a controller that walks (a loop, and an unpushed run that moves its centre of mass
   more than `WALK_PROGRESS` m in the last period), the pushed run still moves at least
   `KEEP_PROGRESS` of the unpushed run's distance in the last period (it still walks).
@@ -39,7 +40,7 @@ import numpy as np
 from physcap_jax.app.progress import Compiling
 
 __all__ = ["CHUNK_S", "FALL_FRACTION", "KEEP_PROGRESS", "PROTOCOL", "WALK_PROGRESS",
-           "ground_distance", "plot_push_test", "push_test", "survives"]
+           "ground_distance", "ground_height", "plot_push_test", "push_test", "survives"]
 
 PROTOCOL = {"seconds": 40.0, "period": 4.0, "duration": 0.4, "point": "torso_com"}
 FALL_FRACTION = 0.6  # head or pelvis below this fraction of its initial height: fallen
@@ -87,7 +88,8 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
         log: optional callable(str) for progress.
 
     Returns:
-        dict of (B,) arrays: fallen (bool), min_head, min_pelvis (m), progress (m the
+        dict of (B,) arrays: fallen (bool), min_head, min_pelvis (m above the ground,
+        `ground_height`), progress (m the
         centre of mass covered on the ground, in any direction, over the last period),
         plus "head0".
     """
@@ -119,7 +121,7 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
     head, pelvis = names.index("head"), 0
     nchar = info.body.nbody
     mass = np.asarray(model.body_mass)[:nchar]
-    z0 = np.asarray(s0.xpos)
+    z0 = ground_height(model, np.asarray(s0.xpos))  # (nb,) heights above the ground
     min_head = np.full(nb, np.inf)
     min_pelvis = np.full(nb, np.inf)
     bad = np.zeros(nb, bool)
@@ -135,10 +137,10 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
         done += nchunk
         x = np.asarray(states.xpos)
         bad |= np.asarray(nonfinite).any(0) | ~np.isfinite(x).all((1, 2))  # (steps, B)
-        min_head = np.minimum(min_head, np.where(np.isfinite(x[:, head, 2]), x[:, head, 2],
-                                                 -np.inf))
-        min_pelvis = np.minimum(min_pelvis, np.where(np.isfinite(x[:, pelvis, 2]),
-                                                     x[:, pelvis, 2], -np.inf))
+        h = ground_height(model, x[:, [head, pelvis]])  # (B, 2)
+        h = np.where(np.isfinite(h), h, -np.inf)
+        min_head = np.minimum(min_head, h[:, 0])
+        min_pelvis = np.minimum(min_pelvis, h[:, 1])
         t = done * dt
         com = np.einsum("b,nbi->ni", mass, x[:, :nchar]) / mass.sum()
         if "start" not in com_at and t >= last_period_start - 1e-9:
@@ -149,10 +151,21 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
                 f"{done * nb / (time.perf_counter() - t_start):.0f} world-steps/s)")
     moved = com_at["end"] - com_at.get("start", com_at["end"])
     progress = ground_distance(moved, np.asarray(model.gravity))
-    fallen = (bad | (min_head < FALL_FRACTION * z0[head, 2])
-              | (min_pelvis < FALL_FRACTION * z0[pelvis, 2]))
+    fallen = (bad | (min_head < FALL_FRACTION * z0[head])
+              | (min_pelvis < FALL_FRACTION * z0[pelvis]))
     return {"fallen": fallen, "min_head": min_head, "min_pelvis": min_pelvis,
-            "progress": progress, "head0": float(z0[head, 2])}
+            "progress": progress, "head0": float(z0[head])}
+
+
+def ground_height(model, points):
+    """Heights (...) of world points (..., 3) above the ground: their distance from the
+    environment's first half-space (the ground plane: a slope's height counts from the
+    slope), z without one. The fall criterion measures the head and pelvis with it."""
+    p = np.asarray(points, float)
+    if model.topo.nplane:
+        n = np.asarray(model.plane_normal, float)[0]
+        return p @ n - float(np.asarray(model.plane_offset)[0])
+    return p[..., 2]
 
 
 def ground_distance(moved, gravity):
