@@ -117,3 +117,25 @@ def test_push_test_progress_counts_any_direction_on_the_ground():
     # gravity along -x: motion along x is vertical
     np.testing.assert_allclose(ground_distance(moved, [-9.81, 0.0, 0.0]),
                                [0.0, 3.0, 0.5, 2.0, np.hypot(4.0, 1.0)])
+
+
+def test_fall_heights_count_from_the_ground_plane():
+    """`app.pushtest.ground_height`: a point's height above a sloped ground is its
+    distance from that plane (a walk down a slope loses world z, not height), z without
+    a plane."""
+    from types import SimpleNamespace
+
+    from physcap_jax.app.pushtest import ground_height
+
+    a = np.deg2rad(5.0)
+    slope = SimpleNamespace(topo=SimpleNamespace(nplane=1),
+                            plane_normal=np.array([[np.sin(a), 0.0, np.cos(a)]]),
+                            plane_offset=np.array([0.0]))
+    # 1.5 m above the slope's surface, 10 m down the slope
+    x = 10.0
+    surface = np.array([x, 0.0, -x * np.tan(a)])
+    p = surface + 1.5 * slope.plane_normal[0]
+    np.testing.assert_allclose(ground_height(slope, p[None]), [1.5], atol=1e-12)
+    assert p[2] < 0.6 * 1.5  # by world z it would count as fallen
+    flat = SimpleNamespace(topo=SimpleNamespace(nplane=0))
+    np.testing.assert_allclose(ground_height(flat, p[None]), [p[2]])
