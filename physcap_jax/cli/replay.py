@@ -63,8 +63,10 @@ def register(sub, fmt) -> None:
         description=_paragraphs(
             "The robustness test of the thesis (5.6.1): a push at the torso's centre of mass "
             "for DURATION s every PERIOD s for SECONDS s; the controller survives a force if "
-            "the head and pelvis stay above 60 % of their initial heights and, for a walk, "
-            "it still covers half of its unpushed distance in the last period. The largest "
+            "the head and pelvis stay above 60 % of their initial heights above the ground "
+            "plane and, for a walk, "
+            "it still covers half of its unpushed distance (in any direction) in the last "
+            "period. The largest "
             "surviving force per direction is searched on [0, --max-force] to --tol "
             "newtons, all candidates of a round simulated as one batch."),
         epilog=_paragraphs("push.json: {front, rear, left, right: N, protocol: {seconds, "
