@@ -47,40 +47,41 @@ NAMES = ("right_stance_early", "right_stance_late", "left_stance_early", "left_s
 
 # The tuned parameter vector, found by --search (flat ground first, then --worlds with all
 # six worlds of scripts/walk_robustness.py, then --pushes 80, 120 and 180 N with those
-# worlds: the command in the module docstring). Angles in rad, vondrak18 conventions: hip_y < 0
+# worlds, then 150 N with heights counted from the ground plane: the command in the
+# module docstring). Angles in rad, vondrak18 conventions: hip_y < 0
 # flexes the thigh forward, knee > 0 bends, ankle_y > 0 points the toes down.
 THETA = {
-    "phi_early": 0.1566,  # s in each early state
-    "swh0": -0.98,  # early swing hip, knee, ankle
-    "swk0": 1.1484,
-    "swa0": -0.5044,
-    "swh1": -0.4301,  # late swing
-    "swk1": 0.2521,
-    "swa1": 0.3857,
-    "sth0": -0.0796,  # early stance hip, knee, ankle
-    "stk0": 0.1492,
-    "sta0": -0.0491,
-    "sth1": -0.1117,  # late stance
-    "stk1": -0.2781,
-    "sta1": -0.179,
-    "hipx": 0.095,  # hip abduction (mirrored; > 0 moves the legs outwards)
-    "pitch": 0.2876,  # root pitch target (> 0 leans forward), every state
-    "spine": 0.2613,  # spine_y
-    "arm": 0.1758,  # shoulder swing (the swing side's arm goes back)
-    "elbow": -0.584,  # elbow flexion
-    "b1_0": 0.0741,  # early balance vartheta (COM-COP, velocity, slerp weight)
-    "b2_0": 0.5562,
-    "b3_0": 0.2742,
-    "b1_1": -0.024,  # late balance vartheta
-    "b2_1": 0.4762,
-    "b3_1": 0.3992,
-    "a_root": 0.1124,  # alphas of the root rows and leg groups
-    "a_hip": 0.1403,
-    "a_knee": 0.1877,
-    "a_ankle": 0.1186,
-    "s_hip": -1.4027,  # log10 softness of the hip group
-    "s_root": -2.5936,  # log10 softness of the root rows
-    "vx0": 0.8903,  # initial forward velocity (m/s)
+    "phi_early": 0.1364,  # s in each early state
+    "swh0": -0.9915,  # early swing hip, knee, ankle
+    "swk0": 1.1911,
+    "swa0": -0.5483,
+    "swh1": -0.4273,  # late swing
+    "swk1": 0.2041,
+    "swa1": 0.4395,
+    "sth0": -0.124,  # early stance hip, knee, ankle
+    "stk0": 0.1533,
+    "sta0": -0.0766,
+    "sth1": -0.1207,  # late stance
+    "stk1": -0.2298,
+    "sta1": -0.175,
+    "hipx": 0.0741,  # hip abduction (mirrored; > 0 moves the legs outwards)
+    "pitch": 0.3803,  # root pitch target (> 0 leans forward), every state
+    "spine": 0.1908,  # spine_y
+    "arm": 0.1655,  # shoulder swing (the swing side's arm goes back)
+    "elbow": -0.6431,  # elbow flexion
+    "b1_0": 0.1471,  # early balance vartheta (COM-COP, velocity, slerp weight)
+    "b2_0": 0.5381,
+    "b3_0": 0.2762,
+    "b1_1": -0.0203,  # late balance vartheta
+    "b2_1": 0.467,
+    "b3_1": 0.4384,
+    "a_root": 0.1222,  # alphas of the root rows and leg groups
+    "a_hip": 0.127,
+    "a_knee": 0.2011,
+    "a_ankle": 0.0908,
+    "s_hip": -1.6353,  # log10 softness of the hip group
+    "s_root": -2.3036,  # log10 softness of the root rows
+    "vx0": 0.9996,  # initial forward velocity (m/s)
 }
 KEYS = tuple(THETA)
 

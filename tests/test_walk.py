@@ -86,7 +86,7 @@ def test_short_replay_walks_forward_without_falling(short_walk):
     assert np.isfinite(com).all()
     assert head[:, 2].min() > 0.6 * head[0, 2]  # the push test's fall criterion
     # >= 3.5 m of horizontal travel in 5 s from the start (0.7 m/s including the first
-    # step; standing or falling cannot pass; measured: 6.46 m, 6.34 m of it forward)
+    # step; standing or falling cannot pass; measured: 7.17 m, 7.07 m of it forward)
     assert np.linalg.norm(com[-1, :2] - com[0, :2]) >= 3.5
     assert com[-1, 0] - com[0, 0] >= 3.0  # mostly forward (+x, the way it faces)
     # it steps: the FSM goes through all four states, both feet take turns
