@@ -219,7 +219,6 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
     60 % of their initial height, or non-finite), com (B, 3) final centre of mass,
     com_path (B, K, 3) the COM at the chunk ends, steps (B,) FSM transitions into a
     stance state (steps taken)."""
-    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
@@ -232,12 +231,9 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
     cf = built[0][2] if cf_world is None else cf_world
     model, info = controller_world(cf)
     if push_forces is not None:
-        pf = np.asarray(model.push_force)
-        per_world = np.repeat(pf[None], len(thetas), 0)
-        npush = np.asarray(push_forces).shape[1]
-        per_world[:, pf.shape[0] - npush:] = push_forces
-        model = eqx.tree_at(lambda m: m.push_force, model,
-                            jnp.asarray(per_world, model.dt.dtype))
+        from physcap_jax.app.pushtest import with_push_forces
+
+        model = with_push_forces(model, push_forces)
     params = _stack([b[1] for b in built])
     params = jax.tree_util.tree_map(jnp.asarray, params)
     nb = len(thetas)
@@ -295,6 +291,7 @@ def score(res, seconds: float, target_speed: float = 1.0) -> np.ndarray:
     return s + np.where(alive, 2.0 * np.abs(speed - target_speed), 0.0)
 
 
+@functools.lru_cache(maxsize=16)
 def world_file(name: str):
     """The walk's ControllerFile in world `name`: "flat" (its own) or an environment file
     configs/envs/NAME.yaml."""

@@ -40,7 +40,8 @@ import numpy as np
 from physcap_jax.app.progress import Compiling
 
 __all__ = ["CHUNK_S", "FALL_FRACTION", "KEEP_PROGRESS", "PROTOCOL", "WALK_PROGRESS",
-           "ground_distance", "ground_height", "plot_push_test", "push_test", "survives"]
+           "ground_distance", "ground_height", "plot_push_test", "push_test", "survives",
+           "with_push_forces"]
 
 PROTOCOL = {"seconds": 40.0, "period": 4.0, "duration": 0.4, "point": "torso_com"}
 FALL_FRACTION = 0.6  # head or pelvis below this fraction of its initial height: fallen
@@ -103,10 +104,8 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
     from physcap_jax.control.policy import controller_policy
 
     policy = controller_policy(structure)
-    pf = np.asarray(model.push_force)
-    per_world = np.repeat(pf[None], nb, 0)
-    per_world[:, n_own:] = forces[:, None, :]
-    model_b = _set(model, "push_force", jnp.asarray(per_world, model.dt.dtype))
+    n_test = np.asarray(model.push_force).shape[0] - n_own
+    model_b = with_push_forces(model, np.repeat(forces[:, None, :], n_test, 1))
     stack = lambda x: jnp.stack([x] * nb)
     states = jax.tree_util.tree_map(stack, s0)
     pstates = jax.tree_util.tree_map(stack, ps0)
@@ -194,6 +193,17 @@ def _runner(policy, nchunk: int):
                              t0=t0)
 
     return run
+
+
+def with_push_forces(model, forces):
+    """`model` with its push forces batched over worlds: world b's last P pushes get the
+    force vectors `forces[b]` (B, P, 3) (N), its other pushes keep theirs (the batch axis
+    of `push_force` to map with `sim.step.batch_axes(model, ("push_force",))`)."""
+    forces = np.asarray(forces, float)
+    per_world = np.repeat(np.asarray(model.push_force)[None], len(forces), 0)
+    if forces.shape[1]:
+        per_world[:, -forces.shape[1]:] = forces
+    return _set(model, "push_force", jnp.asarray(per_world, model.dt.dtype))
 
 
 def _set(model, name, value):

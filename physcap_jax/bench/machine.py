@@ -75,7 +75,9 @@ def machine_fields() -> dict:
     cap = isa_cap()
     if cap:
         out["isa_cap"] = cap
-    lib = os.environ.get("PHYSCAP_NATIVE_LIB", "").strip()
+    from physcap_jax.sim.native import LIB_ENV
+
+    lib = os.environ.get(LIB_ENV, "").strip()
     if lib:
         out["native_lib"] = Path(lib).name
     return out
