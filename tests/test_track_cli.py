@@ -138,3 +138,22 @@ def test_pf_end_to_end(capture, tmp_path, capsys):
     assert rep["mpjpe_mm"] == pytest.approx(a, rel=1e-6)
     assert rep["mpjpe_rel_mm"] == pytest.approx(r, rel=1e-6)
     assert (out / "overlay.mp4").stat().st_size > 0 and (out / "track.png").is_file()
+
+
+def test_command_line_defaults_are_the_track_settings_defaults():
+    # one home for each default: the parser reads them from TrackSettings
+    import argparse
+
+    from physcap_jax.cli import track as cli_track
+    from physcap_jax.inference.settings import TrackSettings
+
+    ap = argparse.ArgumentParser()
+    cli_track.register(ap.add_subparsers(), argparse.HelpFormatter)
+    args = ap.parse_args(["track", "CAP", "--out", "OUT"])
+    d = TrackSettings()
+    for name in ("method", "prior", "noise", "particles", "seed", "rho", "p_active",
+                 "noise_scale", "likelihood_scale", "knn_delta", "knn_w"):
+        assert getattr(args, name) == getattr(d, name), name
+    assert args.magic_root == d.root_magic
+    off = ap.parse_args(["track", "CAP", "--out", "OUT", "--no-knn-delta", "--knn-w", "0.5"])
+    assert off.knn_delta is False and off.knn_w == 0.5

@@ -179,17 +179,14 @@ def _plot(path: Path, est: dict, feet: list[int], P: int) -> None:
     atomic_write_bytes(path, buf.tobytes())
 
 
-def track_capture(capture, out, *, method: str = "physics", prior: str = "mocap",
-                  noise: str = "hybrid", particles: int = 1000, views: str | None = None,
-                  frames: str | None = None, prior_data=(), seed: int = 0,
-                  image_width: int | None = 160, video: bool = True, plot: bool = True,
-                  progress: bool = True, devices=None, **settings) -> dict:
+def track_capture(capture, out, *, views: str | None = None, frames: str | None = None,
+                  prior_data=(), image_width: int | None = 160, video: bool = True,
+                  plot: bool = True, progress: bool = True, devices=None, **settings) -> dict:
     """Tracks a capture directory (module docstring).
 
     Args:
         capture: the capture directory (docs/formats.md).
         out: output directory (created if needed).
-        method, prior, noise, particles, seed: `inference.tracker.TrackSettings`.
         views: "all" or "0,2"; frames: "A:B".
         prior_data: training clips (motion.npz of the same body model, or .bvh/.amc).
         image_width: track at this image width (masks area-resized; None: as captured).
@@ -198,15 +195,15 @@ def track_capture(capture, out, *, method: str = "physics", prior: str = "mocap"
         devices: None (one device, the default) or "auto": split the particles over the
             local devices (shard_map); "auto" hangs in the motion model on a 2-device
             CPU (a deadlock not yet understood), so it is off.
-        **settings: further `TrackSettings` fields (rho, p_active, likelihood_scale, ...).
+        **settings: `inference.settings.TrackSettings` fields (method, prior, noise,
+            particles, seed, rho, likelihood_scale, ...; their defaults where left out).
 
     Returns:
         The summary (also in track.json).
     """
-    from physcap_jax.inference.tracker import TrackSettings
+    from physcap_jax.inference.settings import TrackSettings
 
-    s = TrackSettings(method=method, prior=prior, noise=noise, particles=int(particles),
-                      seed=int(seed), **settings)
+    s = TrackSettings(**settings)
     s.check()
     if s.uses_database and not prior_data:
         raise ValueError(f"--prior-data: the {s.method} method"

@@ -3,6 +3,8 @@ baseline on a capture directory -> motion.npz, track.json, overlay.mp4, track.pn
 
 from __future__ import annotations
 
+import argparse
+
 from physcap_jax.cli.args import output_dir
 from physcap_jax.cli.args import paragraphs as _paragraphs
 from physcap_jax.cli.args import positive_float as _positive_float
@@ -15,7 +17,10 @@ _OUTPUTS = ("motion.npz", "track.json", "overlay.mp4", "track.png")
 
 
 def register(sub, fmt) -> None:
-    """Adds ``track`` to the ``physcap`` subparsers."""
+    """Adds ``track`` to the ``physcap`` subparsers (defaults: `TrackSettings`)."""
+    from physcap_jax.inference.settings import TrackSettings
+
+    d = TrackSettings()
     t = sub.add_parser(
         "track", formatter_class=fmt,
         help="particle-filter tracking (physics-based, PF or APF) -> motion.npz",
@@ -47,15 +52,15 @@ def register(sub, fmt) -> None:
             "prior clip that cannot be used) exits 2 with nothing written."))
     t.add_argument("capture", metavar="CAPTURE", help="capture directory")
     t.add_argument("--out", metavar="DIR", required=True, help="output directory")
-    t.add_argument("--method", choices=("physics", "pf", "apf"), default="physics",
+    t.add_argument("--method", choices=("physics", "pf", "apf"), default=d.method,
                    help="tracker (default: %(default)s)")
-    t.add_argument("--prior", choices=("smooth", "constvel", "mocap"), default="smooth",
+    t.add_argument("--prior", choices=("smooth", "constvel", "mocap"), default=d.prior,
                    help="temporal prior of pf / apf (default: %(default)s)")
-    t.add_argument("--noise", choices=("plausible", "hybrid"), default="hybrid",
+    t.add_argument("--noise", choices=("plausible", "hybrid"), default=d.noise,
                    help="physics noise model: plausible (noise on desired poses only, "
                         "output the MAP simulation) or hybrid (split rho between desired "
                         "pose and simulated state, output the expected pose; default)")
-    t.add_argument("--particles", type=int, default=1000, metavar="N",
+    t.add_argument("--particles", type=int, default=d.particles, metavar="N",
                    help="particles, >= 2 (default: %(default)s)")
     t.add_argument("--views", default="all", metavar="all|0,2",
                    help="views of the capture to use (default: all)")
@@ -63,20 +68,24 @@ def register(sub, fmt) -> None:
                    help="frames A..B-1 of the capture (default: all)")
     t.add_argument("--prior-data", nargs="+", default=(), metavar="CLIP",
                    help="training clips (motion.npz of vondrak18, .bvh, .amc)")
-    t.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    t.add_argument("--rho", type=_unit_interval, default=0.5,
+    t.add_argument("--seed", type=int, default=d.seed, help="random seed (default: %(default)s)")
+    t.add_argument("--rho", type=_unit_interval, default=d.rho,
                    help="hybrid noise split (default: %(default)s)")
-    t.add_argument("--p-active", type=_unit_interval, default=0.9,
+    t.add_argument("--p-active", type=_unit_interval, default=d.p_active,
                    help="p(active policy | no impact) (default: %(default)s)")
-    t.add_argument("--noise-scale", type=_positive_float, default=1.0,
+    t.add_argument("--noise-scale", type=_positive_float, default=d.noise_scale,
                    help="noise std in units of the training data's per-frame change "
                         "(default: %(default)s)")
-    t.add_argument("--likelihood-scale", type=_positive_float, default=10.0,
+    t.add_argument("--likelihood-scale", type=_positive_float, default=d.likelihood_scale,
                    help="likelihood sharpness: log p = -scale x energy (default: "
                         "%(default)s)")
-    t.add_argument("--knn-delta", action="store_true",
-                   help="exemplar regression of pose changes added to the particle's pose "
-                        "(an extension; default: eq. 4.4, the exemplars' next poses)")
+    t.add_argument("--knn-delta", action=argparse.BooleanOptionalAction, default=d.knn_delta,
+                   help="active policy: the exemplars' pose changes added to the particle's "
+                        "own pose (an extension, the default); --no-knn-delta: eq. 4.4, the "
+                        "exemplars' next poses")
+    t.add_argument("--knn-w", type=_unit_interval, default=d.knn_w,
+                   help="pose weight w of the exemplar distance, eq. 4.5 (default: "
+                        "%(default)s)")
     t.add_argument("--magic-root", action="store_true",
                    help="the thesis' magic root torques (default: off; recorded)")
     t.add_argument("--image-width", type=_positive_int, default=160,
@@ -102,7 +111,8 @@ def _track(args) -> str:
                       image_width=args.image_width, video=not args.no_video,
                       progress=not args.no_progress, rho=args.rho, p_active=args.p_active,
                       noise_scale=args.noise_scale, likelihood_scale=args.likelihood_scale,
-                      root_magic=args.magic_root, knn_delta=args.knn_delta)
+                      root_magic=args.magic_root, knn_delta=args.knn_delta,
+                      knn_w=args.knn_w)
     what = r["method"] + (f" ({r['noise']})" if r["method"] == "physics" else
                           f" ({args.prior} prior)")
     tm = r["timing"]

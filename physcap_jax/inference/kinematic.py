@@ -32,6 +32,7 @@ from physcap_jax.body.kinematics import ROOT_ORDER
 from physcap_jax.inference.checks import ValidityCheck, valid_poses
 from physcap_jax.inference.pf import take
 from physcap_jax.inference.resampling import ess, resample
+from physcap_jax.inference.settings import PRIORS
 from physcap_jax.math.rotations import euler_to_mat, mat_to_quat, quat_to_rotvec
 from physcap_jax.mocap.exemplars import ExemplarDB, predict
 
@@ -39,7 +40,6 @@ __all__ = ["PRIORS", "KinematicModel", "KinematicParticles", "anneal_beta",
            "initial_kinematic_particles", "kinematic_propagate", "kinematic_record",
            "pose_delta", "pose_velocity_world", "apf_frame"]
 
-PRIORS = ("smooth", "constvel", "mocap")
 
 
 class KinematicParticles(eqx.Module):

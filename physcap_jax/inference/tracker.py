@@ -37,7 +37,6 @@ import numpy as np
 from physcap_jax.body.kinematics import Kinematics
 from physcap_jax.inference.checks import validity_check
 from physcap_jax.inference.kinematic import (
-    PRIORS,
     KinematicModel,
     KinematicParticles,
     apf_frame,
@@ -67,96 +66,12 @@ from physcap_jax.inference.physics import (
 )
 from physcap_jax.inference.priors import PriorData, default_noise
 from physcap_jax.inference.resampling import normalized_weights, resample
+from physcap_jax.inference.settings import METHODS, NOISE_MODELS, TrackSettings
 
 __all__ = ["METHODS", "NOISE_MODELS", "TrackSettings", "Tracker", "build_tracker",
            "estimates", "lift_out_of_ground", "mpjpe", "pose_arrays", "subject_from_init"]
 
-METHODS = ("physics", "pf", "apf")
-NOISE_MODELS = ("plausible", "hybrid")
 SIM_RATE = 120.0
-
-
-@dataclass(frozen=True)
-class TrackSettings:
-    """Settings of a tracking run (defaults: the thesis' where it gives them).
-
-    Attributes:
-        method: "physics" (the physics-based PF), "pf" or "apf" (kinematic baselines).
-        prior: temporal prior of the baselines: "smooth", "constvel" or "mocap".
-        noise: physics noise model: "hybrid" (thesis default in its experiments) or
-            "plausible".
-        particles: P >= 2.
-        rho: hybrid split of Sigma between desired pose and simulated state.
-        noise_scale: Sigma's standard deviations are noise_scale x the training data's
-            per-frame change of q (`inference.priors`).
-        velocity_noise: factor of the velocity noise of the hybrid model.
-        init_spread: initial particle spread in units of Sigma.
-        p_active, p_active_impact, impact_speed: policy switching (4.2.2.1).
-        k: neighbours of the kernel regression (eq. 4.4).
-        knn_delta: regress pose changes instead of next poses (an extension; see
-            `mocap.exemplars.predict`).
-        layers, shrink, survival: APF layers (5), noise shrink per layer, survival rate.
-        likelihood_scale: sharpness of the likelihood (energies times this).
-        weight_next: exponent of the second factor of eq. (4.15).
-        resampling: "systematic" or "stratified".
-        root_magic: the thesis' magic root torques (off by default).
-        chunk: particles per rasterizer chunk.
-        seed: random seed.
-    """
-
-    method: str = "physics"
-    prior: str = "mocap"
-    noise: str = "hybrid"
-    particles: int = 1000
-    rho: float = 0.5
-    noise_scale: float = 1.0
-    velocity_noise: float = 0.5
-    init_spread: float = 1.0
-    p_active: float = 0.9
-    p_active_impact: float = 0.0
-    impact_speed: float = 1.0
-    k: int = 8
-    knn_delta: bool = False
-    layers: int = 5
-    shrink: float = 0.5
-    survival: float = 0.5
-    likelihood_scale: float = 10.0
-    weight_next: float = 1.0
-    resampling: str = "systematic"
-    root_magic: bool = False
-    chunk: int = 64
-    seed: int = 0
-
-    def check(self) -> None:
-        """Raises ValueError naming the first setting out of range."""
-        if self.method not in METHODS:
-            raise ValueError(f"--method: expected one of {', '.join(METHODS)}, got "
-                             f"{self.method!r}")
-        if self.prior not in PRIORS:
-            raise ValueError(f"--prior: expected one of {', '.join(PRIORS)}, got "
-                             f"{self.prior!r}")
-        if self.noise not in NOISE_MODELS:
-            raise ValueError(f"--noise: expected plausible or hybrid, got {self.noise!r}")
-        if self.particles < 2:
-            raise ValueError(f"--particles: need at least 2 particles, got {self.particles}")
-        if not 0.0 <= self.rho <= 1.0:
-            raise ValueError(f"rho must lie in [0, 1], got {self.rho}")
-        for name in ("p_active", "p_active_impact"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {v}")
-        if self.layers < 1:
-            raise ValueError(f"APF layers must be >= 1, got {self.layers}")
-        if self.resampling not in ("systematic", "stratified"):
-            raise ValueError(f"resampling: systematic or stratified, got {self.resampling!r}")
-
-    @property
-    def uses_database(self) -> bool:
-        return self.method == "physics" or self.prior == "mocap"
-
-    @property
-    def reports_map(self) -> bool:
-        return self.method == "physics" and self.noise == "plausible"
 
 
 def subject_from_init(init_joints, fps: float, body_name: str = "vondrak18"):
@@ -340,7 +255,7 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
     else:
         sigma, qdot_std = default_noise(ndof, fps)
     sigma = jnp.asarray(s.noise_scale * np.asarray(sigma), jnp.float32)
-    db = build_database(prior.clips, seed=s.seed) if prior is not None else None
+    db = build_database(prior.clips, w=s.knn_w, seed=s.seed) if prior is not None else None
     q0j = jnp.asarray(q0, jnp.float32)
     rast = Rasterizer(body)
     model, _ = build_model(body, None, dt=dt, options=SolverOptions(root_motor=s.root_magic))
