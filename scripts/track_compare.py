@@ -3,9 +3,12 @@
 
     .venv/bin/python scripts/track_compare.py CAPTURE [CAPTURE ...] --prior-data CLIP...
         [--particles 250] [--frames 0:30] [--methods physics,pf:smooth,apf:mocap,...]
-        [--json OUT.json]
+        [--seeds 0,1] [--json OUT.json]
 
-Every method runs on the same capture, particle count, frames and seed; the table gives
+A method is METHOD[:PRIOR][/SETTING=VALUE...], with SETTING a field of
+`inference.settings.TrackSettings` and VALUE JSON (e.g. `physics/root_magic=true`,
+`apf:smooth/likelihood_scale=10`). Every method runs on the same capture, particle count,
+frames and seeds; the table gives
 MPJPE absolute and pelvis-relative (mm) of each method's reported estimate, frames/s
 (excluding compilation) and mean ESS. The last line compares the physics tracker with
 the best baseline.
@@ -35,7 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", default=None)
     ap.add_argument("--methods", default=",".join(DEFAULT_METHODS))
     ap.add_argument("--noise", default="hybrid")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from physcap_jax.sim.parallel import use_cpu_cores
@@ -48,28 +51,45 @@ def main(argv=None) -> int:
     rows = []
     for cap in args.captures:
         for m in args.methods.split(","):
-            method, _, prior = m.partition(":")
-            with tempfile.TemporaryDirectory() as tmp:
-                r = track_capture(cap, tmp, method=method, prior=prior or "smooth",
-                                  noise=args.noise, particles=args.particles,
-                                  frames=args.frames, prior_data=args.prior_data,
-                                  seed=args.seed, video=False, plot=False, progress=False)
-            row = {"capture": cap, "method": m, "particles": args.particles,
-                   "mpjpe_mm": r.get("mpjpe_mm"), "mpjpe_rel_mm": r.get("mpjpe_rel_mm"),
-                   "frames_per_s": r["timing"]["frames_per_s"], "mean_ess": r["mean_ess"],
-                   "frames": r["frames"]}
-            rows.append(row)
-            print(f"{cap:32s} {m:14s} P={args.particles:5d} abs {row['mpjpe_mm']:7.1f} mm  "
-                  f"rel {row['mpjpe_rel_mm']:7.1f} mm  {row['frames_per_s']:.2f} frames/s  "
-                  f"ESS {row['mean_ess']:.0f}", flush=True)
-        phys = [r for r in rows if r["capture"] == cap and r["method"] == "physics"]
-        base = [r for r in rows if r["capture"] == cap and r["method"] != "physics"]
+            spec, *extra = m.split("/")
+            method, _, prior = spec.partition(":")
+            settings = {}
+            for e in extra:
+                key, _, val = e.partition("=")
+                settings[key] = json.loads(val)
+            for seed in (int(x) for x in args.seeds.split(",")):
+                with tempfile.TemporaryDirectory() as tmp:
+                    r = track_capture(cap, tmp, method=method, prior=prior or "smooth",
+                                      noise=args.noise, particles=args.particles,
+                                      frames=args.frames, prior_data=args.prior_data,
+                                      seed=seed, video=False, plot=False, progress=False,
+                                      **settings)
+                row = {"capture": cap, "method": m, "seed": seed, "particles": args.particles,
+                       "mpjpe_mm": r.get("mpjpe_mm"), "mpjpe_rel_mm": r.get("mpjpe_rel_mm"),
+                       "frames_per_s": r["timing"]["frames_per_s"], "mean_ess": r["mean_ess"],
+                       "frames": r["frames"]}
+                rows.append(row)
+                print(f"{cap:32s} {m:14s} seed {seed} P={args.particles:5d} abs "
+                      f"{row['mpjpe_mm']:7.1f} mm  rel {row['mpjpe_rel_mm']:7.1f} mm  "
+                      f"{row['frames_per_s']:.2f} frames/s  ESS {row['mean_ess']:.0f}",
+                      flush=True)
+        # per method, the mean over seeds; physics (first physics method) vs the best
+        # baseline
+        means = {}
+        for r in rows:
+            if r["capture"] == cap:
+                means.setdefault(r["method"], []).append(r)
+        means = {m: {k: sum(x[k] for x in v) / len(v) for k in ("mpjpe_mm", "mpjpe_rel_mm")}
+                 for m, v in means.items()}
+        phys = [m for m in means if m.startswith("physics")]
+        base = [m for m in means if not m.startswith("physics")]
         if phys and base:
             for key in ("mpjpe_mm", "mpjpe_rel_mm"):
-                best = min(base, key=lambda r: r[key])
-                gain = 100.0 * (1.0 - phys[0][key] / best[key])
-                print(f"{cap}: physics {key} {phys[0][key]:.1f} vs best baseline "
-                      f"{best['method']} {best[key]:.1f}: {gain:+.0f} %", flush=True)
+                best = min(base, key=lambda m: means[m][key])
+                p = means[phys[0]][key]
+                gain = 100.0 * (1.0 - p / means[best][key])
+                print(f"{cap}: {phys[0]} {key} {p:.1f} vs best baseline {best} "
+                      f"{means[best][key]:.1f} (means over seeds): {gain:+.0f} %", flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=1)

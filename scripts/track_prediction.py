@@ -8,6 +8,9 @@ true dynamic poses [q_s, qdot_s] of a held-out clip, predict the pose h frames a
 - active physics: the simulator under the tracking control of Algorithm 2 following the
   exemplar regression (policy always active, no noise);
 - passive physics: the simulator with the motors off;
+- physics tracking the truth: the same control with the clip's true next pose as the
+  desired pose of every frame (how well Algorithm 2 follows ideal targets: the error of
+  the control and simulation alone, without the exemplar regression's);
 
 and report the mean marker error (mm) absolute and pelvis-relative at each horizon,
 averaged over start frames (every `--stride` frames, all as one batch).
@@ -47,6 +50,24 @@ def _prop_with(pm, key, parts):
     from physcap_jax.inference.physics import physics_propagate
 
     return physics_propagate(pm, key, parts, 0)
+
+
+def _follow(pm, state, q_d):
+    """One frame of the tracking control towards the given desired poses (P, ndof)."""
+    import jax
+
+    from physcap_jax.control.tracking import TrackingCommand, pose_from_state, tracking_policy
+    from physcap_jax.sim.step import rollout_batch
+
+    P = q_d.shape[0]
+    params = jax.tree_util.tree_map(lambda x: jax.numpy.broadcast_to(x, (P,) + x.shape),
+                                    pm.params)
+    cmd = TrackingCommand(q_d, jax.numpy.ones((P,), q_d.dtype), params)
+    final, _, _, _ = rollout_batch(pm.model, state, None, pm.steps,
+                                   policy=tracking_policy(pm.layout), params=cmd, collect=True,
+                                   chunk=None, devices=None)
+    q1, _ = jax.vmap(lambda s: pose_from_state(pm.layout, s))(final)
+    return final, q1
 
 
 def main(argv=None) -> int:
@@ -104,7 +125,7 @@ def main(argv=None) -> int:
     vel = jax.jit(jax.vmap(lambda a, b: pose_velocity_world(a, b, fps)))
     cv = jax.jit(jax.vmap(lambda a, b, h: predict_pose(a, b, h / fps), in_axes=(0, 0, None)))
     preds = {"no motion": [], "constant velocity": [], "motion capture": [],
-             "active physics": [], "passive physics": []}
+             "active physics": [], "passive physics": [], "physics tracking the truth": []}
     # kinematic mocap prior: iterate the regression
     cur, prev_vel = q0, qd0
     nd = kin.ndof
@@ -120,6 +141,11 @@ def main(argv=None) -> int:
         for h in range(1, H + 1):
             parts = prop2(jax.random.PRNGKey(h), parts)
             preds[name].append(np.asarray(parts.q))
+    follow = sim_jit(functools.partial(_follow, pm))
+    st = states_from_poses(pm, q0, qd0)
+    for h in range(1, H + 1):
+        st, qh = follow(st, jnp.asarray(q[starts + h], jnp.float32))
+        preds["physics tracking the truth"].append(np.asarray(qh))
     for h in range(1, H + 1):
         preds["no motion"].append(np.asarray(q0))
         preds["constant velocity"].append(np.asarray(cv(q0, qd0, float(h))))
@@ -130,14 +156,14 @@ def main(argv=None) -> int:
     print(f"clip {args.clip}: {P} start frames, horizon 1..{H} frames at {fps:g} fps; "
           "marker error mm (absolute / relative)")
     hs = [h for h in (2, 3, 6, 9, 12, 15) if h <= H]
-    print(f"{'predictor':18s} " + " ".join(f"{h / fps:>11.2f}s" for h in hs))
+    print(f"{'predictor':26s} " + " ".join(f"{h / fps:>11.2f}s" for h in hs))
     for name, seq in preds.items():
         cells = []
         for h in hs:
             truth = q[starts + h]
             a, r = _err(kin, np.asarray(seq[h - 1], float).reshape(P, nd), truth)
             cells.append(f"{a:5.0f}/{r:5.0f}")
-        print(f"{name:18s} " + " ".join(f"{c:>12s}" for c in cells), flush=True)
+        print(f"{name:26s} " + " ".join(f"{c:>12s}" for c in cells), flush=True)
     return 0
 
 
