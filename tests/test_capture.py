@@ -445,6 +445,8 @@ print("OK")
 """
 
 
+@pytest.mark.slow  # 47 s (a subprocess, two compiles); the default suite's rollout and
+# policy-rollout splits (test_sim_parallel, test_sim_policy) cover the shard_map mechanism
 def test_window_objective_split_over_two_cpu_devices_is_the_same():
     """`run_window` with the batch split over two CPU devices (the `physcap` command's
     default on a 2-core machine) gives the same terms as one device, to float32
