@@ -37,7 +37,8 @@ def main(argv=None) -> int:
     ap.add_argument("--particles", type=int, default=250)
     ap.add_argument("--frames", default=None)
     ap.add_argument("--methods", default=",".join(DEFAULT_METHODS))
-    ap.add_argument("--noise", default="hybrid")
+    ap.add_argument("--noise", default=None, help="physics noise model (default: "
+                    "TrackSettings')")
     ap.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -53,14 +54,15 @@ def main(argv=None) -> int:
         for m in args.methods.split(","):
             spec, *extra = m.split("/")
             method, _, prior = spec.partition(":")
-            settings = {}
+            settings = {"prior": prior} if prior else {}
+            if args.noise:
+                settings["noise"] = args.noise
             for e in extra:
                 key, _, val = e.partition("=")
                 settings[key] = json.loads(val)
             for seed in (int(x) for x in args.seeds.split(",")):
                 with tempfile.TemporaryDirectory() as tmp:
-                    r = track_capture(cap, tmp, method=method, prior=prior or "smooth",
-                                      noise=args.noise, particles=args.particles,
+                    r = track_capture(cap, tmp, method=method, particles=args.particles,
                                       frames=args.frames, prior_data=args.prior_data,
                                       seed=seed, video=False, plot=False, progress=False,
                                       **settings)

@@ -55,17 +55,12 @@ def _prop_with(pm, key, parts):
 def _follow(pm, state, q_d):
     """One frame of the tracking control towards the given desired poses (P, ndof)."""
     import jax
+    import jax.numpy as jnp
 
-    from physcap_jax.control.tracking import TrackingCommand, pose_from_state, tracking_policy
-    from physcap_jax.sim.step import rollout_batch
+    from physcap_jax.control.tracking import pose_from_state
+    from physcap_jax.inference.physics import simulate_frame
 
-    P = q_d.shape[0]
-    params = jax.tree_util.tree_map(lambda x: jax.numpy.broadcast_to(x, (P,) + x.shape),
-                                    pm.params)
-    cmd = TrackingCommand(q_d, jax.numpy.ones((P,), q_d.dtype), params)
-    final, _, _, _ = rollout_batch(pm.model, state, None, pm.steps,
-                                   policy=tracking_policy(pm.layout), params=cmd, collect=True,
-                                   chunk=None, devices=None)
+    final, _, _ = simulate_frame(pm, state, q_d, jnp.ones((q_d.shape[0],), q_d.dtype))
     q1, _ = jax.vmap(lambda s: pose_from_state(pm.layout, s))(final)
     return final, q1
 

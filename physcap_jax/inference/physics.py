@@ -49,7 +49,7 @@ from physcap_jax.sim.model import Model, State
 from physcap_jax.sim.step import rollout_batch
 
 __all__ = ["PhysicsModel", "PhysicsParticles", "exemplar_velocities", "initial_physics_particles",
-           "physics_propagate", "physics_record", "states_from_poses"]
+           "physics_propagate", "physics_record", "simulate_frame", "states_from_poses"]
 
 
 class PhysicsParticles(eqx.Module):
@@ -174,12 +174,8 @@ def physics_propagate(pm: PhysicsModel, key, parts: PhysicsParticles, t) -> Phys
     # line 4: desired pose from the kernel regression (eq. 4.4); line 5: its noise
     q_pred = predict(pm.db, parts.q, parts.qdot, pm.k, delta=pm.delta)
     q_d = q_pred + sd_d[None] * jax.random.normal(k_d, (P, nd), dtype)
-    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (P,) + x.shape), pm.params)
-    cmd = TrackingCommand(q_d, parts.active, params)
     # line 9: simulate one frame under Algorithm 2
-    final, infos, _, last = rollout_batch(pm.model, parts.state, None, pm.steps,
-                                          policy=tracking_policy(pm.layout), params=cmd,
-                                          collect=True, chunk=_chunk(P), devices=None)
+    final, infos, last = simulate_frame(pm, parts.state, q_d, parts.active)
     impact = jnp.max(infos.impact_speed, 0) > pm.impact_speed
     nonfinite = jnp.any(infos.nonfinite, 0)
     q1, qd1 = jax.vmap(lambda s: pose_from_state(pm.layout, s))(final)
@@ -196,6 +192,19 @@ def physics_propagate(pm: PhysicsModel, key, parts: PhysicsParticles, t) -> Phys
     valid = valid_poses(pm.check, q1) & ~nonfinite
     contact = last.supported[:, :pm.layout.nchar]
     return PhysicsParticles(state, q1, qd1, active, impact, contact, valid)
+
+
+def simulate_frame(pm: PhysicsModel, state: State, q_d, active):
+    """One frame (`pm.steps` simulator steps) of all worlds under the tracking control of
+    Algorithm 2 towards the desired poses q_d (P, ndof), motors on where active (P,) is 1:
+    (final states, per-step `StepInfo` (steps, P, ...), the last step's info)."""
+    P = q_d.shape[0]
+    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (P,) + x.shape), pm.params)
+    cmd = TrackingCommand(q_d, active, params)
+    final, infos, _, last = rollout_batch(pm.model, state, None, pm.steps,
+                                          policy=tracking_policy(pm.layout), params=cmd,
+                                          collect=True, chunk=_chunk(P), devices=None)
+    return final, infos, last
 
 
 def _chunk(P: int, size: int = 16):
