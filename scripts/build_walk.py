@@ -247,10 +247,9 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
     head = names.index("head")
     nchar = info.body.nbody
     mass = np.asarray(model.body_mass)[:nchar]
-    from physcap_jax.app.pushtest import FALL_FRACTION, ground_height
+    from physcap_jax.app.pushtest import fall_heights, is_fallen
 
-    x0 = np.asarray(states.xpos)
-    z_head0, z_pel0 = ground_height(model, x0[:, head]), ground_height(model, x0[:, 0])
+    h0 = fall_heights(model, np.asarray(states.xpos), head)  # (B, 2)
     t_fall = np.full(nb, np.inf)
     path = []
     nsteps = int(round(seconds / DT))
@@ -265,9 +264,7 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
         idx = np.asarray(ps.index)
         steps += (idx != prev_index) & (idx % 2 == 0)
         prev_index = idx
-        bad = (np.asarray(nonfinite).any(0) | ~np.isfinite(x).all((1, 2))
-               | (ground_height(model, x[:, head]) < FALL_FRACTION * z_head0)
-               | (ground_height(model, x[:, 0]) < FALL_FRACTION * z_pel0))
+        bad = np.asarray(nonfinite).any(0) | is_fallen(model, x, head, h0)
         t_fall = np.where(bad & ~np.isfinite(t_fall), done * DT, t_fall)
         path.append(np.einsum("b,nbi->ni", mass, np.nan_to_num(x[:, :nchar])) / mass.sum())
     path = np.stack(path, 1)

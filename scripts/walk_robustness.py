@@ -46,7 +46,7 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
         controller_world,
         facing_direction,
     )
-    from physcap_jax.app.pushtest import FALL_FRACTION, ground_height
+    from physcap_jax.app.pushtest import fall_heights, is_fallen
     from physcap_jax.app.replay import replay_scene
     from physcap_jax.control.policy import (
         controller_policy,
@@ -80,7 +80,7 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
     nchar = info.body.nbody
     mass = np.asarray(model.body_mass)[:nchar]
     x0 = np.asarray(s.xpos)
-    h_head0, h_pel0 = ground_height(model, x0[head]), ground_height(model, x0[0])
+    h0 = fall_heights(model, x0, head)
     com = lambda x: mass @ x[:nchar] / mass.sum()
     c0 = com(x0)
     # heights count from the ground plane (`app.pushtest.ground_height`: a slope's from
@@ -98,10 +98,7 @@ def run_world(controller, env=None, seconds: float = 40.0, chunk_s: float = 0.5)
         path.append(c)
         if abs(done * dt - 1.0) < 0.5 * n * dt:
             c1 = c
-        fell = (not np.isfinite(x).all()
-                or ground_height(model, x[head]) < FALL_FRACTION * h_head0
-                or ground_height(model, x[0]) < FALL_FRACTION * h_pel0)
-        if fell:
+        if is_fallen(model, x, head, h0):
             t_fall = done * dt
             break
     jax.block_until_ready(s.xpos)

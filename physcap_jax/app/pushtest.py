@@ -40,8 +40,8 @@ import numpy as np
 from physcap_jax.app.progress import Compiling
 
 __all__ = ["CHUNK_S", "FALL_FRACTION", "KEEP_PROGRESS", "PROTOCOL", "WALK_PROGRESS",
-           "ground_distance", "ground_height", "plot_push_test", "push_test", "survives",
-           "with_push_forces"]
+           "fall_heights", "ground_distance", "ground_height", "is_fallen", "plot_push_test",
+           "push_test", "survives", "with_push_forces"]
 
 PROTOCOL = {"seconds": 40.0, "period": 4.0, "duration": 0.4, "point": "torso_com"}
 FALL_FRACTION = 0.6  # head or pelvis below this fraction of its initial height: fallen
@@ -117,12 +117,11 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
     run = _runner(policy, nchunk)
 
     names = info.body.part_names
-    head, pelvis = names.index("head"), 0
+    head = names.index("head")
     nchar = info.body.nbody
     mass = np.asarray(model.body_mass)[:nchar]
-    z0 = ground_height(model, np.asarray(s0.xpos))  # (nb,) heights above the ground
-    min_head = np.full(nb, np.inf)
-    min_pelvis = np.full(nb, np.inf)
+    h0 = fall_heights(model, np.asarray(s0.xpos), head)  # (2,) head, pelvis
+    min_h = np.full((nb, 2), np.inf)
     bad = np.zeros(nb, bool)
     com_at = {}
     last_period_start = max(0.0, seconds - period)
@@ -135,11 +134,8 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
             jax.block_until_ready(states)
         done += nchunk
         x = np.asarray(states.xpos)
-        bad |= np.asarray(nonfinite).any(0) | ~np.isfinite(x).all((1, 2))  # (steps, B)
-        h = ground_height(model, x[:, [head, pelvis]])  # (B, 2)
-        h = np.where(np.isfinite(h), h, -np.inf)
-        min_head = np.minimum(min_head, h[:, 0])
-        min_pelvis = np.minimum(min_pelvis, h[:, 1])
+        bad |= np.asarray(nonfinite).any(0)  # (steps, B)
+        min_h = np.minimum(min_h, fall_heights(model, x, head))  # -inf where not finite
         t = done * dt
         com = np.einsum("b,nbi->ni", mass, x[:, :nchar]) / mass.sum()
         if "start" not in com_at and t >= last_period_start - 1e-9:
@@ -150,10 +146,27 @@ def survives(cf, forces, seconds: float, period: float, duration: float, log=Non
                 f"{done * nb / (time.perf_counter() - t_start):.0f} world-steps/s)")
     moved = com_at["end"] - com_at.get("start", com_at["end"])
     progress = ground_distance(moved, np.asarray(model.gravity))
-    fallen = (bad | (min_head < FALL_FRACTION * z0[head])
-              | (min_pelvis < FALL_FRACTION * z0[pelvis]))
-    return {"fallen": fallen, "min_head": min_head, "min_pelvis": min_pelvis,
-            "progress": progress, "head0": float(z0[head])}
+    fallen = bad | np.any(min_h < FALL_FRACTION * h0, 1)  # is_fallen of the lowest heights
+    return {"fallen": fallen, "min_head": min_h[:, 0], "min_pelvis": min_h[:, 1],
+            "progress": progress, "head0": float(h0[0])}
+
+
+def fall_heights(model, xpos, head: int):
+    """(..., 2) heights of the head (part `head`) and the pelvis (part 0) above the ground
+    (`ground_height`) of world part positions `xpos` (..., nbody, 3); -inf where a
+    position is not finite (a blown-up state counts as fallen)."""
+    x = np.asarray(xpos, float)
+    h = ground_height(model, x[..., [head, 0], :])
+    ok = np.isfinite(x).all((-1, -2))[..., None]
+    return np.where(ok & np.isfinite(h), h, -np.inf)
+
+
+def is_fallen(model, xpos, head: int, heights0):
+    """(...) bool: the fall criterion (module docstring) of positions `xpos`
+    (..., nbody, 3) against the initial `fall_heights` `heights0` (..., 2): the head or
+    the pelvis below `FALL_FRACTION` of its initial height, or a non-finite state."""
+    h0 = np.asarray(heights0, float)
+    return np.any(fall_heights(model, xpos, head) < FALL_FRACTION * h0, -1)
 
 
 def ground_height(model, points):

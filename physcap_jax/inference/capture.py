@@ -185,55 +185,69 @@ class Codec:
             out += [p["q0"], p["qdot0"]]
         return np.concatenate([np.asarray(v, float).ravel() for v in out])
 
-    def apply(self, p: dict, v: np.ndarray, clip: bool = True) -> dict:
-        """A copy of host parameters `p` with the entries of values `v` (size,) set,
-        clipped into the valid ranges when `clip`."""
-        p = {k: np.array(x, float, copy=True) for k, x in p.items()}
+    def split(self, v):
+        """The raw fields of the values `v` (size,) (numpy or jnp): a list of (state index,
+        target, root target (3,), alpha (G,), log10 softness (G,), balance (3,),
+        duration ()) per varied state, and (q0, qdot0) (None without `initial`)."""
         nt, g = self.ntarget, self.ngroups
-        o = 0
+        blocks, o = [], 0
         for i in self.states:
             blk = v[o:o + self.block]
             o += self.block
-            p["target"][i] = blk[:nt]
-            p["root_target"][i] = blk[nt:nt + 3]
-            a = blk[nt + 3:nt + 3 + g]
-            s = 10.0 ** np.clip(blk[nt + 3 + g:nt + 3 + 2 * g], -8.0, 0.0)
-            b = blk[nt + 3 + 2 * g:nt + 6 + 2 * g]
-            d = blk[nt + 6 + 2 * g]
+            blocks.append((i, blk[:nt], blk[nt:nt + 3], blk[nt + 3:nt + 3 + g],
+                           blk[nt + 3 + g:nt + 3 + 2 * g], blk[nt + 3 + 2 * g:nt + 6 + 2 * g],
+                           blk[nt + 6 + 2 * g]))
+        init = (v[o:o + self.ndof], v[o + self.ndof:o + 2 * self.ndof]) if self.initial else None
+        return blocks, init
+
+    def fields(self, v, clip: bool = True, xp=np):
+        """`split` with the parameters' own values: softness 10^(log10 clipped to
+        [-8, 0]) and, when `clip`, alpha, balance and duration clipped into their valid
+        ranges; `xp` the array module (numpy, or jax.numpy to stay differentiable)."""
+        blocks, init = self.split(v)
+        out = []
+        for i, t, r, a, logs, b, d in blocks:
+            s = 10.0 ** xp.clip(logs, -8.0, 0.0)
             if clip:
-                a = np.clip(a, ALPHA_RANGE[0], 1.0)
-                b = np.array([np.clip(b[0], -2, 2), np.clip(b[1], -2, 2), np.clip(b[2], 0, 1)])
-                d = max(float(d), 0.02)
+                a = xp.clip(a, ALPHA_RANGE[0], 1.0)
+                b = xp.stack([xp.clip(b[0], -2.0, 2.0), xp.clip(b[1], -2.0, 2.0),
+                              xp.clip(b[2], 0.0, 1.0)])
+                d = xp.maximum(d, 0.02)
+            out.append((i, t, r, a, s, b, d))
+        return out, init
+
+    def apply(self, p: dict, v: np.ndarray, clip: bool = True) -> dict:
+        """A copy of host parameters `p` with the entries of values `v` (size,) set,
+        clipped into the valid ranges when `clip` (`fields`; a state whose duration is
+        the end of the chain keeps it)."""
+        p = {k: np.array(x, float, copy=True) for k, x in p.items()}
+        blocks, init = self.fields(np.asarray(v, float), clip)
+        for i, t, r, a, s, b, d in blocks:
+            p["target"][i], p["root_target"][i] = t, r
             p["alpha"][i], p["softness"][i], p["balance"][i] = a, s, b
             if p["duration"][i] < INF_DURATION:
                 p["duration"][i] = d
-        if self.initial:
-            p["q0"] = v[o:o + self.ndof]
-            p["qdot0"] = v[o + self.ndof:o + 2 * self.ndof]
+        if init is not None:
+            p["q0"], p["qdot0"] = init
         return p
 
 
-def prior_penalty(codec: Codec, v: np.ndarray, target_box=None) -> float:
+def prior_penalty(codec: Codec, v, target_box=None, xp=np):
     """E_prior (eq. 5.27) of the values v (size,): the linear penalty outside the uniform
-    priors of eqs. (5.20)-(5.26) (`target_box`: (lo, hi) of the targets; None: no box)."""
+    priors of eqs. (5.20)-(5.26) (`target_box`: (lo, hi) of the targets; None: no box).
+    A float with numpy; with `xp` = jax.numpy a differentiable scalar."""
     def out(x, lo, hi):
-        x = np.asarray(x, float)
-        return float(np.sum(np.maximum(0.0, x - hi) + np.maximum(0.0, lo - x)))
+        return xp.sum(xp.maximum(0.0, x - hi) + xp.maximum(0.0, lo - x))
 
-    nt, g = codec.ntarget, codec.ngroups
-    e, o = 0.0, 0
-    for _ in codec.states:
-        blk = v[o:o + codec.block]
-        o += codec.block
+    e = 0.0
+    for _, t, _, a, logs, b, d in codec.split(v if xp is not np else np.asarray(v, float))[0]:
         if target_box is not None:
-            e += out(blk[:nt], target_box[0], target_box[1])
-        e += out(blk[nt + 3:nt + 3 + g], *ALPHA_RANGE)
-        e += out(10.0 ** blk[nt + 3 + g:nt + 3 + 2 * g], *SOFTNESS_RANGE)
-        b = blk[nt + 3 + 2 * g:nt + 6 + 2 * g]
+            e = e + out(t, target_box[0], target_box[1])
+        e = e + out(a, *ALPHA_RANGE) + out(10.0 ** logs, *SOFTNESS_RANGE)
         for k in range(3):
-            e += out(b[k], *BALANCE_RANGE[k])
-        e += out(blk[nt + 6 + 2 * g], *DURATION_RANGE)
-    return e
+            e = e + out(b[k], *BALANCE_RANGE[k])
+        e = e + out(d, *DURATION_RANGE)
+    return float(e) if xp is np else xp.asarray(e, v.dtype)
 
 
 def host_params(params: ControllerParams) -> dict:

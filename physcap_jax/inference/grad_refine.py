@@ -72,11 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from physcap_jax.inference.capture import (
-    ALPHA_RANGE,
-    BALANCE_RANGE,
-    DURATION_RANGE,
     INF_DURATION,
-    SOFTNESS_RANGE,
     Candidate,
     Codec,
     evaluate,
@@ -95,60 +91,31 @@ __all__ = ["continuous_mask", "decode", "grad_refine", "prior_penalty_jnp",
 def decode(codec: Codec, base, v, clip: bool = True):
     """`Codec.apply` in jnp (differentiable in `v`): the `ControllerParams` `base` (ONE
     controller, no batch axis; jnp leaves) with the entries of the values `v` (size,)
-    set, clipped into the valid ranges when `clip`, the same mapping as the numpy
-    `Codec.apply` (a state whose duration is the end of the chain keeps it)."""
-    nt, g = codec.ntarget, codec.ngroups
+    set, clipped into the valid ranges when `clip` (`Codec.fields`, the mapping of the
+    numpy `Codec.apply`; a state whose duration is the end of the chain keeps it)."""
     dtype = base.target.dtype
     v = jnp.asarray(v, dtype)
     target, root, alpha = base.target, base.root_target, base.alpha
     soft, bal, dur = base.softness, base.balance, base.duration
-    o = 0
-    for i in codec.states:
-        blk = v[o:o + codec.block]
-        o += codec.block
-        a = blk[nt + 3:nt + 3 + g]
-        s = 10.0 ** jnp.clip(blk[nt + 3 + g:nt + 3 + 2 * g], -8.0, 0.0)
-        b = blk[nt + 3 + 2 * g:nt + 6 + 2 * g]
-        d = blk[nt + 6 + 2 * g]
-        if clip:
-            a = jnp.clip(a, ALPHA_RANGE[0], 1.0)
-            b = jnp.stack([jnp.clip(b[0], -2.0, 2.0), jnp.clip(b[1], -2.0, 2.0),
-                           jnp.clip(b[2], 0.0, 1.0)])
-            d = jnp.maximum(d, 0.02)
-        target = target.at[i].set(blk[:nt])
-        root = root.at[i].set(blk[nt:nt + 3])
+    blocks, init = codec.fields(v, clip, xp=jnp)
+    for i, t, r, a, s, b, d in blocks:
+        target = target.at[i].set(t)
+        root = root.at[i].set(r)
         alpha = alpha.at[i].set(a)
         soft = soft.at[i].set(s.astype(dtype))
         bal = bal.at[i].set(b)
         dur = dur.at[i].set(jnp.where(dur[i] < INF_DURATION, d, dur[i]))
     kw = {"target": target, "root_target": root, "alpha": alpha, "softness": soft,
           "balance": bal, "duration": dur}
-    if codec.initial:
-        kw["q0"] = v[o:o + codec.ndof]
-        kw["qdot0"] = v[o + codec.ndof:o + 2 * codec.ndof]
+    if init is not None:
+        kw["q0"], kw["qdot0"] = init
     return dataclasses.replace(base, **kw)
 
 
 def prior_penalty_jnp(codec: Codec, v, target_box=None):
-    """`capture.prior_penalty` (E_prior, eq. 5.27) in jnp: the linear penalty of the
-    unclipped values `v` (size,) outside the uniform priors; `target_box` (lo, hi)."""
-    def out(x, lo, hi):
-        return jnp.sum(jnp.maximum(0.0, x - hi) + jnp.maximum(0.0, lo - x))
-
-    nt, g = codec.ntarget, codec.ngroups
-    e, o = jnp.zeros((), v.dtype), 0
-    for _ in codec.states:
-        blk = v[o:o + codec.block]
-        o += codec.block
-        if target_box is not None:
-            e = e + out(blk[:nt], target_box[0], target_box[1])
-        e = e + out(blk[nt + 3:nt + 3 + g], *ALPHA_RANGE)
-        e = e + out(10.0 ** blk[nt + 3 + g:nt + 3 + 2 * g], *SOFTNESS_RANGE)
-        b = blk[nt + 3 + 2 * g:nt + 6 + 2 * g]
-        for k in range(3):
-            e = e + out(b[k], *BALANCE_RANGE[k])
-        e = e + out(blk[nt + 6 + 2 * g], *DURATION_RANGE)
-    return e
+    """`capture.prior_penalty` (E_prior, eq. 5.27) in jnp (differentiable): the linear
+    penalty of the unclipped values `v` (size,) outside the uniform priors."""
+    return prior_penalty(codec, v, target_box, xp=jnp)
 
 
 def refine_codec(problem, candidate: Candidate, states="chain") -> Codec:
