@@ -94,7 +94,7 @@ def main(argv=None) -> int:
         qd = jnp.asarray(res.qdot[h:-1], jnp.float32)
         pred = np.asarray(predict(others, q, qd, k=args.k))
         e_pred = np.mean(np.abs(pred[:, 6:] - res.q[h + 1:, 6:]))
-        pred_d = np.asarray(predict(others, q, qd, k=args.k, delta=True))
+        pred_d = np.asarray(predict(others, q, qd, k=args.k, mode="delta"))
         e_delta = np.mean(np.abs(pred_d[:, 6:] - res.q[h + 1:, 6:]))
         e_hold = np.mean(np.abs(res.q[h:-1, 6:] - res.q[h + 1:, 6:]))
         print(f"{res.info.get('source', str(i)):34s} {e_pred:9.4f} {e_delta:9.4f} {e_hold:9.4f}")

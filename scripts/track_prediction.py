@@ -74,8 +74,8 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=int, default=15, help="frames (default 15: 0.5 s)")
     ap.add_argument("--stride", type=int, default=2)
     ap.add_argument("--magic-root", action="store_true")
-    ap.add_argument("--delta", action="store_true",
-                    help="regress pose changes (mocap.exemplars.predict(delta=True))")
+    ap.add_argument("--knn-mode", choices=("next", "delta", "accel"), default="next",
+                    help="target of the exemplar regression (mocap.exemplars.predict)")
     args = ap.parse_args(argv)
     import jax
     import jax.numpy as jnp
@@ -114,9 +114,9 @@ def main(argv=None) -> int:
     pm = PhysicsModel(model, tracking_layout(body), validity_check(model, body), db,
                       default_tracking_params(root_magic=args.magic_root),
                       jnp.zeros(kin.ndof, jnp.float32), steps, fps, hybrid=False,
-                      p_active=1.0, p_active_impact=1.0, delta=args.delta)
+                      p_active=1.0, p_active_impact=1.0, knn_mode=args.knn_mode)
     prop = sim_jit(functools.partial(_prop_with, pm))
-    knn = jax.jit(lambda a, b: predict(db, a, b, delta=args.delta))
+    knn = jax.jit(lambda a, b: predict(db, a, b, mode=args.knn_mode, fps=fps))
     vel = jax.jit(jax.vmap(lambda a, b: pose_velocity_world(a, b, fps)))
     cv = jax.jit(jax.vmap(lambda a, b, h: predict_pose(a, b, h / fps), in_axes=(0, 0, None)))
     preds = {"no motion": [], "constant velocity": [], "motion capture": [],

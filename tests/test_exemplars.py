@@ -129,11 +129,39 @@ def test_training_frame_finds_itself_and_predicts_its_successor(db_and_clips):
     # delta mode: the neighbour's change added to the query's pose
     off = q[t:t + 1].copy()
     off[:, 8] += 0.01
-    pd = np.asarray(predict(db, f32(off), f32(qd[t:t + 1]), k=1, delta=True))[0]
+    pd = np.asarray(predict(db, f32(off), f32(qd[t:t + 1]), k=1, mode="delta"))[0]
     idx1, _, _ = query(db, f32(off), f32(qd[t:t + 1]), k=1)
     j = int(idx1[0, 0])
     want = off[0, 4:] + np.asarray(db.out)[j, 4:] - np.asarray(db.cur)[j]
     np.testing.assert_allclose(pd[4:], want, atol=1e-4)
+
+
+def test_accel_mode_is_the_exemplars_departure_from_constant_velocity(db_and_clips):
+    """mode="accel": at a training frame it predicts the successor (the query's own
+    velocity carried one frame plus the exemplar's residual); a faster query keeps its
+    extra velocity (q_{t+1} + dt x the difference); it moves with the query's heading."""
+    db, clips = db_and_clips
+    q, qd = clips[1]
+    t, fps = 40, 30.0
+    n_before = len(clips[0][0]) - 1
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    run = lambda a, b: np.asarray(predict(db, f32(a), f32(b), k=1, mode="accel", fps=fps))
+    np.testing.assert_allclose(run(q[t:t + 1], qd[t:t + 1])[0], q[t + 1], atol=2e-4)
+    fast = qd[t:t + 1].copy()
+    fast[:, 8] += 0.3
+    idx, _, _ = query(db, f32(q[t:t + 1]), f32(fast), k=1)
+    assert int(idx[0, 0]) == n_before + t  # the same neighbour
+    want = q[t + 1].copy()
+    want[8] += 0.3 / fps
+    np.testing.assert_allclose(run(q[t:t + 1], fast)[0], want, atol=2e-4)
+    q2, qd2 = _transform(q[t:t + 1], qd[t:t + 1], 0.8, np.array([-3.0, 1.0, 0.0]))
+    p2 = run(q2, qd2)
+    want2, _ = _transform(q[t + 1:t + 2], qd[t + 1:t + 2], 0.8, np.array([-3.0, 1.0, 0.0]))
+    np.testing.assert_allclose(p2, want2, atol=5e-4)
+    with pytest.raises(ValueError, match="fps"):
+        predict(db, f32(q[t:t + 1]), f32(qd[t:t + 1]), mode="accel")
+    with pytest.raises(ValueError, match="mode"):
+        predict(db, f32(q[t:t + 1]), f32(qd[t:t + 1]), mode="jerk")
 
 
 def test_sampling_reproduces_neighbours_successors(db_and_clips):

@@ -91,7 +91,7 @@ def test_physics_motion_model(scene):
         # eq. 4.4 (the exemplars' next poses: the prior sways around one pose); the
         # default delta regression moves the pose by the exemplars' changes instead
         s = TrackSettings(method="physics", particles=4, p_active=pa, p_active_impact=pa,
-                          noise="plausible", chunk=4, knn_delta=False)
+                          noise="plausible", chunk=4, knn_mode="next")
         tr = build_tracker(s, masks, cams, 30.0, qs[0], body, prior, devices=None)
         res = tr.run()
         rec = res.records

@@ -152,8 +152,8 @@ def test_command_line_defaults_are_the_track_settings_defaults():
     args = ap.parse_args(["track", "CAP", "--out", "OUT"])
     d = TrackSettings()
     for name in ("method", "prior", "noise", "particles", "seed", "rho", "p_active",
-                 "noise_scale", "likelihood_scale", "knn_delta", "knn_w"):
+                 "noise_scale", "likelihood_scale", "knn_mode", "knn_w"):
         assert getattr(args, name) == getattr(d, name), name
     assert args.magic_root == d.root_magic
-    off = ap.parse_args(["track", "CAP", "--out", "OUT", "--no-knn-delta", "--knn-w", "0.5"])
-    assert off.knn_delta is False and off.knn_w == 0.5
+    off = ap.parse_args(["track", "CAP", "--out", "OUT", "--knn-mode", "next", "--knn-w", "0.5"])
+    assert off.knn_mode == "next" and off.knn_w == 0.5

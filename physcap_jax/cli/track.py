@@ -3,8 +3,6 @@ baseline on a capture directory -> motion.npz, track.json, overlay.mp4, track.pn
 
 from __future__ import annotations
 
-import argparse
-
 from physcap_jax.cli.args import output_dir
 from physcap_jax.cli.args import paragraphs as _paragraphs
 from physcap_jax.cli.args import positive_float as _positive_float
@@ -18,7 +16,7 @@ _OUTPUTS = ("motion.npz", "track.json", "overlay.mp4", "track.png")
 
 def register(sub, fmt) -> None:
     """Adds ``track`` to the ``physcap`` subparsers (defaults: `TrackSettings`)."""
-    from physcap_jax.inference.settings import TrackSettings
+    from physcap_jax.inference.settings import KNN_MODES, TrackSettings
 
     d = TrackSettings()
     t = sub.add_parser(
@@ -79,10 +77,12 @@ def register(sub, fmt) -> None:
     t.add_argument("--likelihood-scale", type=_positive_float, default=d.likelihood_scale,
                    help="likelihood sharpness: log p = -scale x energy (default: "
                         "%(default)s)")
-    t.add_argument("--knn-delta", action=argparse.BooleanOptionalAction, default=d.knn_delta,
-                   help="active policy: the exemplars' pose changes added to the particle's "
-                        "own pose (an extension, the default); --no-knn-delta: eq. 4.4, the "
-                        "exemplars' next poses")
+    t.add_argument("--knn-mode", choices=KNN_MODES, default=d.knn_mode,
+                   help="target of the exemplar regression (active policy, mocap prior): "
+                        "next = eq. 4.4, the exemplars' next poses; delta = their pose "
+                        "changes added to the particle's own pose; accel = the particle's "
+                        "own velocity carried on plus the exemplars' departure from theirs "
+                        "(delta and accel are extensions; default: %(default)s)")
     t.add_argument("--knn-w", type=_unit_interval, default=d.knn_w,
                    help="pose weight w of the exemplar distance, eq. 4.5 (default: "
                         "%(default)s)")
@@ -111,7 +111,7 @@ def _track(args) -> str:
                       image_width=args.image_width, video=not args.no_video,
                       progress=not args.no_progress, rho=args.rho, p_active=args.p_active,
                       noise_scale=args.noise_scale, likelihood_scale=args.likelihood_scale,
-                      root_magic=args.magic_root, knn_delta=args.knn_delta,
+                      root_magic=args.magic_root, knn_mode=args.knn_mode,
                       knn_w=args.knn_w)
     what = r["method"] + (f" ({r['noise']})" if r["method"] == "physics" else
                           f" ({args.prior} prior)")

@@ -61,7 +61,7 @@ class KinematicModel:
     fps: float
     db: ExemplarDB | None = None
     k: int = 8
-    delta: bool = False
+    knn_mode: str = "next"
 
 
 def _wrap(a):
@@ -100,7 +100,7 @@ def _mean(km: KinematicModel, parts: KinematicParticles):
         if km.db is None:
             raise ValueError("the mocap prior needs an exemplar database (prior data)")
         qd = jax.vmap(lambda a, b: pose_velocity_world(a, b, km.fps))(parts.q, parts.qprev)
-        return predict(km.db, parts.q, qd, km.k, delta=km.delta)
+        return predict(km.db, parts.q, qd, km.k, mode=km.knn_mode, fps=km.fps)
     raise ValueError(f"unknown prior {km.prior!r} (expected one of {', '.join(PRIORS)})")
 
 

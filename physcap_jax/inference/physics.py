@@ -86,9 +86,10 @@ class PhysicsModel:
         p_active, p_active_impact: p(v' = A | e = 0), p(v' = A | e = 1).
         impact_speed: impact threshold (m/s).
         k: neighbours of the kernel regression.
-        delta: regress the exemplars' pose changes and add them to the particle's own
-            pose (`mocap.exemplars.predict(delta=True)`, an extension) instead of eq. 4.4's
-            weighted mean of their next poses.
+        knn_mode: the kernel regression's target (`mocap.exemplars.predict`): "next"
+            (eq. 4.4, the neighbours' next poses), "delta" or "accel" (extensions: their
+            pose changes, or their departures from constant velocity, added to the
+            particle's own pose).
     """
 
     model: Model
@@ -106,7 +107,7 @@ class PhysicsModel:
     p_active_impact: float = 0.0
     impact_speed: float = 1.0
     k: int = 8
-    delta: bool = False
+    knn_mode: str = "next"
 
 
 def states_from_poses(pm: PhysicsModel, q, qdot, like: State | None = None) -> State:
@@ -172,7 +173,7 @@ def physics_propagate(pm: PhysicsModel, key, parts: PhysicsParticles, t) -> Phys
     sd = pm.sigma.astype(dtype)
     sd_d = sd * (jnp.sqrt(pm.rho) if pm.hybrid else 1.0)
     # line 4: desired pose from the kernel regression (eq. 4.4); line 5: its noise
-    q_pred = predict(pm.db, parts.q, parts.qdot, pm.k, delta=pm.delta)
+    q_pred = predict(pm.db, parts.q, parts.qdot, pm.k, mode=pm.knn_mode, fps=pm.fps)
     q_d = q_pred + sd_d[None] * jax.random.normal(k_d, (P, nd), dtype)
     # line 9: simulate one frame under Algorithm 2
     final, infos, last = simulate_frame(pm, parts.state, q_d, parts.active)

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["METHODS", "NOISE_MODELS", "PRIORS", "TrackSettings"]
+__all__ = ["KNN_MODES", "METHODS", "NOISE_MODELS", "PRIORS", "TrackSettings"]
 
 PRIORS = ("smooth", "constvel", "mocap")
 METHODS = ("physics", "pf", "apf")
 NOISE_MODELS = ("plausible", "hybrid")
+KNN_MODES = ("next", "delta", "accel")  # mocap.exemplars.PREDICT_MODES
 
 
 @dataclass(frozen=True)
@@ -33,8 +34,8 @@ class TrackSettings:
         p_active, p_active_impact, impact_speed: policy switching (4.2.2.1).
         k: neighbours of the kernel regression (eq. 4.4).
         knn_w: pose weight w of the exemplar distance (eq. 4.5; thesis 0.9).
-        knn_delta: regress pose changes instead of next poses (an extension, on by
-            default; see `mocap.exemplars.predict`). Measured on CMU 02_01 with priors
+        knn_mode: target of the exemplar regression (`mocap.exemplars.predict`): "next"
+            (eq. 4.4), "delta" or "accel" (extensions). Measured on CMU 02_01 with priors
             from other subjects' walks (docs/tracking.md): eq. 4.4 snaps the desired
             poses to the other subjects' poses and more than doubles the error.
         layers, shrink, survival: APF layers (5), noise shrink per layer, survival rate.
@@ -60,7 +61,7 @@ class TrackSettings:
     impact_speed: float = 1.0
     k: int = 8
     knn_w: float = 0.9
-    knn_delta: bool = True
+    knn_mode: str = "delta"
     layers: int = 5
     shrink: float = 0.5
     survival: float = 0.5
@@ -89,6 +90,9 @@ class TrackSettings:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1], got {v}")
+        if self.knn_mode not in KNN_MODES:
+            raise ValueError(f"--knn-mode: expected one of {', '.join(KNN_MODES)}, got "
+                             f"{self.knn_mode!r}")
         if self.layers < 1:
             raise ValueError(f"APF layers must be >= 1, got {self.layers}")
         if self.resampling not in ("systematic", "stratified"):

@@ -276,11 +276,11 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
                           float(fps), hybrid=s.noise == "hybrid", rho=s.rho,
                           velocity_noise=s.velocity_noise, p_active=s.p_active,
                           p_active_impact=s.p_active_impact, impact_speed=s.impact_speed,
-                          k=s.k, delta=s.knn_delta)
+                          k=s.k, knn_mode=s.knn_mode)
         if key not in _COMPILED:
             _COMPILED[key] = _physics_functions(pm, rast, s, fps, devs)
     else:
-        pm = KinematicModel(s.prior, sigma, check, float(fps), db, s.k, s.knn_delta)
+        pm = KinematicModel(s.prior, sigma, check, float(fps), db, s.k, s.knn_mode)
         if key not in _COMPILED:
             _COMPILED[key] = _kinematic_functions(pm, rast, s, fps, devs)
     prop_c, ll_c, init_c, record = _COMPILED[key]

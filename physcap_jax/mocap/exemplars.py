@@ -40,8 +40,9 @@ from physcap_jax.io.atomic import atomic_open
 from physcap_jax.io.npz import read_npz
 
 __all__ = [
-    "ExemplarDB", "build_database", "dynamic_features", "local_successor", "load_database",
-    "query", "predict", "sample", "save_database", "successor_to_world", "training_pairs",
+    "PREDICT_MODES", "ExemplarDB", "build_database", "dynamic_features", "local_successor",
+    "load_database", "query", "predict", "sample", "save_database", "successor_to_world",
+    "training_pairs",
 ]
 
 W_POSE = 0.9  # thesis 4.2.2.1
@@ -286,20 +287,52 @@ def query(db: ExemplarDB, q, qdot, k: int = 8, chunk: int = 8192):
     return idx, dist, wgt / jnp.sum(wgt, 1, keepdims=True)
 
 
-def predict(db: ExemplarDB, q, qdot, k: int = 8, chunk: int = 8192, world: bool = True,
-            delta: bool = False):
-    """Kernel regression q_d (eq. 4.4) for a batch (P, ndof): weighted mean of the
-    neighbours' successors, in the queries' world frames (or local with world=False).
+PREDICT_MODES = ("next", "delta", "accel")
 
-    delta=True (an extension, not the thesis) averages the neighbours' changes
-    q*_{t+1}[4:] - q*_t[4:] and adds them to the query's own q[4:], which keeps the query's
-    pose offset from the exemplars instead of snapping to their poses.
+
+def predict(db: ExemplarDB, q, qdot, k: int = 8, chunk: int = 8192, world: bool = True,
+            mode: str = "next", fps: float | None = None):
+    """Kernel regression q_d (eq. 4.4) for a batch (P, ndof), in the queries' world frames
+    (or local with world=False). `mode`:
+
+    - "next": eq. 4.4, the weighted mean of the neighbours' successors q*_{t+1};
+    - "delta" (an extension): the weighted mean of the neighbours' changes
+      q*_{t+1}[4:] - q*_t[4:] added to the query's own q[4:], which keeps the query's pose
+      offset from the exemplars instead of snapping to their poses;
+    - "accel" (an extension; needs `fps`): a second-order step, the query's own velocity
+      carried one frame plus the neighbours' departure from theirs,
+      q_{t+1} = q_t + qdot_t / fps + sum_k w_k (q*_{t+1} - q*_t - qdot*_t / fps): with
+      central-difference training velocities the bracket is half the exemplar's
+      acceleration times dt^2, so a query no exemplar resembles still moves on at its
+      own velocity (constant velocity) instead of stopping (delta) or jumping to another
+      pose (next). Root position and yaw use the heading-frame linear velocity and the
+      angular velocity's z component; root pitch and roll use "delta"'s change.
     """
+    if mode not in PREDICT_MODES:
+        raise ValueError(f"predict: mode must be one of {', '.join(PREDICT_MODES)}, got "
+                         f"{mode!r}")
     idx, _, wgt = query(db, q, qdot, k, chunk)
-    local = jnp.einsum("pk,pkd->pd", wgt, db.out[idx])
-    if delta:
-        step = jnp.einsum("pk,pkd->pd", wgt, db.out[idx][..., 4:] - db.cur[idx])
-        local = local.at[..., 4:].set(jnp.asarray(q)[..., 4:] + step)
+    mean = lambda x: jnp.einsum("pk,pk...->p...", wgt, x)
+    out = db.out[idx]
+    q = jnp.asarray(q)
+    if mode == "next":
+        local = mean(out)
+    elif mode == "delta":
+        local = mean(out).at[..., 4:].set(q[..., 4:] + mean(out[..., 4:] - db.cur[idx]))
+    else:
+        if fps is None:
+            raise ValueError("predict: mode 'accel' needs the frame rate fps")
+        dt = 1.0 / float(fps)
+        vel_ex = jnp.einsum("ij,pkj->pki", db.chol_v, db.zv[idx]) + db.mean_v  # raw features
+        _, vel_q = dynamic_features(q, qdot)
+        root_vel = lambda v: jnp.concatenate([v[..., 0:3], v[..., 5:6]], -1)  # dp, yaw rate
+        res_root = out[..., 0:4] - dt * root_vel(vel_ex)
+        res_pr = out[..., 4:6] - db.cur[idx][..., 0:2]
+        res_j = out[..., 6:] - db.cur[idx][..., 2:] - dt * vel_ex[..., 6:]
+        root = dt * root_vel(vel_q) + mean(res_root)
+        local = jnp.concatenate([root, q[..., 4:6] + mean(res_pr),
+                                 q[..., 6:] + dt * jnp.asarray(qdot)[..., 6:] + mean(res_j)],
+                                -1)
     return successor_to_world(local, q) if world else local
 
 
