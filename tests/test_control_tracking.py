@@ -13,6 +13,7 @@ from physcap_jax.control.tracking import (
     desired_velocities,
     marker_positions,
     pose_from_state,
+    stance_targets,
     tracking_control,
     tracking_layout,
     wrap_angle,
@@ -187,3 +188,38 @@ def test_chain_markers_match_full_kinematics_and_states(world):
     st = state.xpos[part] + jnp.einsum("mij,mj->mi", quat_to_mat(state.xquat[part]),
                                        jnp.asarray(np.asarray(lay.marker_local), jnp.float32))
     np.testing.assert_allclose(np.asarray(st), np.asarray(full), atol=1e-5)
+
+
+def test_stance_targets_turn_the_pelvis_through_the_stance_hips(world):
+    """With both feet on the ground and a desired pelvis pitch 0.1 rad off, gain 1 sets
+    the hip targets to the angles whose forward kinematics, from the desired root
+    orientation, keeps both thighs where they are; gain 0, or the body in the air, leaves
+    q_d alone; the other DOFs never change."""
+    w, lay = world
+    from physcap_jax.math.rotations import quat_to_mat
+    from physcap_jax.sim.model import initial_state
+
+    q = np.asarray(w.q, np.float64).copy()
+    q[4:6] = 0.0  # upright: a pure pitch change is a rotation the saddle hips can undo
+    state = initial_state(w.model, w.info, jnp.asarray(q, jnp.float32))
+    q_d = q.copy()
+    q_d[4] += 0.1
+    q_d = jnp.asarray(q_d, jnp.float32)
+    off = np.asarray(stance_targets(lay, default_tracking_params(), w.model, state, q_d))
+    np.testing.assert_array_equal(off, np.asarray(q_d))
+    p = default_tracking_params(stance_balance=1.0)
+    out = np.asarray(stance_targets(lay, p, w.model, state, q_d))
+    hips = np.concatenate([np.asarray(d) + 6 for d in lay.hip_dofs])
+    rest = np.setdiff1d(np.arange(lay.ndof), hips)
+    np.testing.assert_array_equal(out[rest], np.asarray(q_d)[rest])
+    assert np.abs(out[hips] - np.asarray(q_d)[hips]).max() > 0.05
+    _, mats = lay.kin.forward_mats(jnp.asarray(out, jnp.float32))
+    for h in lay.hip_part:
+        np.testing.assert_allclose(np.asarray(mats[h]), np.asarray(quat_to_mat(state.xquat[h])),
+                                   atol=2e-5)
+    q_air = q.copy()
+    q_air[2] += 0.5
+    air = initial_state(w.model, w.info, jnp.asarray(q_air, jnp.float32))
+    q_d_air = q_d.at[2].add(0.5)
+    np.testing.assert_array_equal(np.asarray(stance_targets(lay, p, w.model, air, q_d_air)),
+                                  np.asarray(q_d_air))

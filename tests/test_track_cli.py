@@ -152,7 +152,7 @@ def test_command_line_defaults_are_the_track_settings_defaults():
     args = ap.parse_args(["track", "CAP", "--out", "OUT"])
     d = TrackSettings()
     for name in ("method", "prior", "noise", "particles", "seed", "rho", "p_active",
-                 "noise_scale", "likelihood_scale", "knn_mode", "knn_w"):
+                 "noise_scale", "likelihood_scale", "knn_mode", "knn_w", "stance_balance"):
         assert getattr(args, name) == getattr(d, name), name
     assert args.magic_root == d.root_magic
     off = ap.parse_args(["track", "CAP", "--out", "OUT", "--knn-mode", "next", "--knn-w", "0.5"])

@@ -11,7 +11,7 @@ import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-__all__ = ["int_list", "nonneg_int", "output_dir", "output_file", "paragraphs",
+__all__ = ["int_list", "nonneg_float", "nonneg_int", "output_dir", "output_file", "paragraphs",
            "positive_float", "positive_int", "text_table", "unit_interval", "whole_units"]
 
 
@@ -32,6 +32,13 @@ def positive_float(text: str) -> float:
     v = _number(float, text)
     if not (v > 0 and math.isfinite(v)):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    v = _number(float, text)
+    if not (v >= 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
     return v
 
 

@@ -3,6 +3,7 @@ baseline on a capture directory -> motion.npz, track.json, overlay.mp4, track.pn
 
 from __future__ import annotations
 
+from physcap_jax.cli.args import nonneg_float as _nonnegative_float
 from physcap_jax.cli.args import output_dir
 from physcap_jax.cli.args import paragraphs as _paragraphs
 from physcap_jax.cli.args import positive_float as _positive_float
@@ -86,6 +87,10 @@ def register(sub, fmt) -> None:
     t.add_argument("--knn-w", type=_unit_interval, default=d.knn_w,
                    help="pose weight w of the exemplar distance, eq. 4.5 (default: "
                         "%(default)s)")
+    t.add_argument("--stance-balance", type=_nonnegative_float, default=d.stance_balance,
+                   help="gain of the torso control through the hips of the legs on the "
+                        "ground (physically valid, an extension; 0: off, the thesis' "
+                        "control; default: %(default)s)")
     t.add_argument("--magic-root", action="store_true",
                    help="the thesis' magic root torques (default: off; recorded)")
     t.add_argument("--image-width", type=_positive_int, default=160,
@@ -112,6 +117,7 @@ def _track(args) -> str:
                       progress=not args.no_progress, rho=args.rho, p_active=args.p_active,
                       noise_scale=args.noise_scale, likelihood_scale=args.likelihood_scale,
                       root_magic=args.magic_root, knn_mode=args.knn_mode,
+                      stance_balance=args.stance_balance,
                       knn_w=args.knn_w)
     what = r["method"] + (f" ({r['noise']})" if r["method"] == "physics" else
                           f" ({args.prior} prior)")

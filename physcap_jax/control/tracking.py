@@ -47,12 +47,18 @@ import numpy as np
 
 from physcap_jax.body.kinematics import ROOT_ORDER, Kinematics
 from physcap_jax.body.models import BOX, CAPSULE, BodyModel
-from physcap_jax.math.rotations import euler_to_mat, mat_to_euler, mat_to_quat, quat_to_mat
+from physcap_jax.math.rotations import (
+    euler_to_mat,
+    mat_to_euler,
+    mat_to_quat,
+    quat_to_mat,
+)
 from physcap_jax.sim.model import Control, Model, State, joint_angles
 
 __all__ = ["ALPHA_DOF", "ALPHA_MARKER", "TrackingCommand", "TrackingLayout", "TrackingParams",
            "correct_marker_targets", "default_tracking_params", "desired_velocities",
-           "marker_positions", "pose_from_state", "tracking_control", "tracking_layout",
+           "marker_positions", "pose_from_state", "stance_targets", "tracking_control",
+           "tracking_layout",
            "tracking_policy", "velocity_control", "wrap_angle"]
 
 ALPHA_DOF = 0.2  # thesis 4.2.2.2 footnote 3
@@ -75,6 +81,13 @@ class TrackingLayout:
             (the leg chains); the others have zero columns in the marker Jacobian.
         chain: the parts from the root to the marker parts, parents first (forward
             kinematics of the markers runs over these only).
+        hip_part: the thighs (2,) in the order of `marker_part` (the legs); -1 entries
+            (and no stance balance) for a body without them.
+        hip_dofs: per leg, the indices (into the joint angles) of its hip DOFs.
+        hip_order: per leg, the hip's Euler axes.
+        foot_part: per leg, the part whose height says the leg is on the ground.
+        foot_rest_height: per leg, that part's centre-of-mass height above its lowest
+            point in the rest pose (its height standing on flat ground).
     """
 
     kin: Kinematics
@@ -85,6 +98,11 @@ class TrackingLayout:
     marker_local: tuple
     marker_dofs: tuple
     chain: tuple
+    hip_part: tuple = (-1, -1)
+    hip_dofs: tuple = ((), ())
+    hip_order: tuple = ("", "")
+    foot_part: tuple = (-1, -1)
+    foot_rest_height: tuple = (0.0, 0.0)
 
 
 def _bottom_point(part) -> np.ndarray:
@@ -119,8 +137,28 @@ def tracking_layout(body: BodyModel) -> TrackingLayout:
             i = int(kin.parent[i])
     dofs = tuple(d - 6 for i in sorted(chain) for d in range(kin.slices[i].start,
                                                              kin.slices[i].stop))
+    legs = {}
+    for i in idx:  # per leg: the root's child on the way to the marker (the thigh)
+        path = [i]
+        while int(kin.parent[path[-1]]) > 0:
+            path.append(int(kin.parent[path[-1]]))
+        hip = path[-1]
+        foot = next((j for j in path if "foot" in body.parts[j].name), i)
+        if int(kin.parent[hip]) == 0 and body.parts[hip].order:
+            legs[i] = (hip, foot)
+    if len(legs) == 2:
+        hips = tuple(legs[i][0] for i in idx)
+        feet = tuple(legs[i][1] for i in idx)
+        extra = dict(hip_part=hips,
+                     hip_dofs=tuple(tuple(range(kin.slices[h].start - 6, kin.slices[h].stop - 6))
+                                    for h in hips),
+                     hip_order=tuple(body.parts[h].order for h in hips), foot_part=feet,
+                     foot_rest_height=tuple(-float(_bottom_point(body.parts[f])[2])
+                                            for f in feet))
+    else:
+        extra = {}
     return TrackingLayout(kin, len(body.parts), kin.ndof, kin.ndof - 6, idx, local, dofs,
-                          (0,) + tuple(sorted(chain)))
+                          (0,) + tuple(sorted(chain)), **extra)
 
 
 class TrackingParams(eqx.Module):
@@ -131,6 +169,10 @@ class TrackingParams(eqx.Module):
     against the joint rows in pass 1. softness, gamma: motor rows of pass 2 (CFM, N m per
     kg). root_magic: 1 turns on the root-orientation rows (needs a model with
     `SolverOptions(root_motor=True)`), root_alpha / root_softness their gain.
+    stance_balance: in [0, 1], how far the hips of the legs on the ground are turned
+    towards the angles that would give the desired root pitch and roll with the thighs
+    where they are (`stance_targets`; 0: off, the thesis' control); stance_height: m
+    above its rest height within which a foot counts as on the ground.
     """
 
     alpha_dof: jax.Array
@@ -141,18 +183,22 @@ class TrackingParams(eqx.Module):
     root_magic: jax.Array
     root_alpha: jax.Array
     root_softness: jax.Array
+    stance_balance: jax.Array
+    stance_height: jax.Array
 
 
 def default_tracking_params(alpha_dof: float = ALPHA_DOF, alpha_marker: float = ALPHA_MARKER,
                             marker_weight: float = 1.0, softness: float = 1e-4,
                             gamma: float = 120.0, root_magic: bool = False,
                             root_alpha: float = 0.2, root_softness: float = 1e-4,
+                            stance_balance: float = 0.0, stance_height: float = 0.03,
                             dtype=jnp.float32) -> TrackingParams:
-    """The thesis' gains (alpha_dof 0.2, alpha_marker 0.5), magic root torques off."""
+    """The thesis' gains (alpha_dof 0.2, alpha_marker 0.5), magic root torques and stance
+    balance off."""
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     return TrackingParams(f(alpha_dof), f(alpha_marker), f(marker_weight), f(softness),
                           f(gamma), f(1.0 if root_magic else 0.0), f(root_alpha),
-                          f(root_softness))
+                          f(root_softness), f(stance_balance), f(stance_height))
 
 
 class TrackingCommand(eqx.Module):
@@ -290,6 +336,43 @@ def velocity_control(model: Model, params: TrackingParams, angles, u, active, ro
                    *root)
 
 
+def stance_targets(layout: TrackingLayout, params: TrackingParams, model: Model,
+                   state: State, q_d):
+    """q_d with the hip angles of the legs on the ground turned towards the root
+    orientation q_d asks for: the hip angles theta* = euler(R_d^T R_thigh) that, with each
+    stance thigh kept at its current world orientation R_thigh, give the pelvis q_d's
+    orientation R_d, blended in by `params.stance_balance`.
+
+    The hip motors then turn the pelvis against the thigh, whose foot pushes on the
+    ground: the torso control of SIMBICON (Yin et al. 2007) through the stance hips, a
+    physically valid alternative to the magic root torques (internal joint torques only;
+    an extension, not the thesis). A leg is on the ground when its foot part is within
+    `params.stance_height` of its rest height above the ground plane (`plane_offset`
+    along its normal; z without a plane). Saddle hips reach the pitch and roll, not the
+    yaw."""
+    if layout.hip_part[0] < 0:
+        return q_d
+    dtype = q_d.dtype
+    # the desired pitch and roll at the pelvis' current yaw (the hips cannot turn it)
+    yaw = mat_to_euler(quat_to_mat(state.xquat[0]), ROOT_ORDER)[0]
+    r_d = euler_to_mat(q_d[3:6].at[0].set(yaw), ROOT_ORDER)
+    if model.plane_normal.shape[0]:
+        n, off = model.plane_normal[0], model.plane_offset[0]
+    else:
+        n, off = jnp.array([0.0, 0.0, 1.0], dtype), jnp.zeros((), dtype)
+    r_p = quat_to_mat(state.xquat[0])
+    for leg in range(2):
+        dofs = np.asarray(layout.hip_dofs[leg], int) + 6
+        h = state.xpos[layout.foot_part[leg]] @ n - off
+        on = (h < layout.foot_rest_height[leg] + params.stance_height).astype(dtype)
+        r_t = quat_to_mat(state.xquat[layout.hip_part[leg]])
+        order = layout.hip_order[leg]
+        # the hip-angle change that turns the pelvis from R_p to R_d, the thigh held
+        fix = wrap_angle(mat_to_euler(r_d.T @ r_t, order) - mat_to_euler(r_p.T @ r_t, order))
+        q_d = q_d.at[dofs].add(on * params.stance_balance * fix)
+    return q_d
+
+
 def tracking_control(layout: TrackingLayout, model: Model, state: State, cmd: TrackingCommand
                      ) -> Control:
     """Algorithm 2 for one world and one simulation step: the `Control` that moves the
@@ -300,7 +383,8 @@ def tracking_control(layout: TrackingLayout, model: Model, state: State, cmd: Tr
     root = mat_to_euler(quat_to_mat(state.xquat[0]), ROOT_ORDER)
     q = jnp.concatenate([state.xpos[0], root, angles])
     qdot = jnp.concatenate([state.vel[0], state.angvel[0], jnp.zeros_like(angles)])
-    u = desired_velocities(layout, cmd.params, model, q, qdot, cmd.q_d,
+    q_d = stance_targets(layout, cmd.params, model, state, cmd.q_d)
+    u = desired_velocities(layout, cmd.params, model, q, qdot, q_d,
                            _state_markers(layout, state))
     u = u * cmd.active
     rq = None

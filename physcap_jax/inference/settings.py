@@ -44,6 +44,8 @@ class TrackSettings:
         weight_next: exponent of the second factor of eq. (4.15).
         resampling: "systematic" or "stratified".
         root_magic: the thesis' magic root torques (off by default).
+        stance_balance: gain of the torso control through the stance hips
+            (`control.tracking.stance_targets`, an extension; 0: off).
         chunk: particles per rasterizer chunk.
         seed: random seed.
     """
@@ -69,6 +71,7 @@ class TrackSettings:
     weight_next: float = 1.0
     resampling: str = "systematic"
     root_magic: bool = False
+    stance_balance: float = 0.0
     chunk: int = 64
     seed: int = 0
 
@@ -93,6 +96,8 @@ class TrackSettings:
         if self.knn_mode not in KNN_MODES:
             raise ValueError(f"--knn-mode: expected one of {', '.join(KNN_MODES)}, got "
                              f"{self.knn_mode!r}")
+        if not self.stance_balance >= 0.0:
+            raise ValueError(f"--stance-balance: must be >= 0, got {self.stance_balance}")
         if self.layers < 1:
             raise ValueError(f"APF layers must be >= 1, got {self.layers}")
         if self.resampling not in ("systematic", "stratified"):

@@ -272,7 +272,9 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
            tuple(str(d) for d in devs), db is None)
     if s.method == "physics":
         pm = PhysicsModel(model, tracking_layout(body), check, db,
-                          default_tracking_params(root_magic=s.root_magic), sigma, steps,
+                          default_tracking_params(root_magic=s.root_magic,
+                                                  stance_balance=s.stance_balance),
+                          sigma, steps,
                           float(fps), hybrid=s.noise == "hybrid", rho=s.rho,
                           velocity_noise=s.velocity_noise, p_active=s.p_active,
                           p_active_impact=s.p_active_impact, impact_speed=s.impact_speed,
