@@ -24,7 +24,7 @@ test: $(VENV)/.installed-dev
 	$(BIN)/pytest
 
 test-all: $(VENV)/.installed-dev
-	$(BIN)/pytest -m ''
+	PHYSCAP_TEST_XLA_OPT=default $(BIN)/pytest -m ''
 
 bench: $(VENV)/.installed-dev
 	$(BIN)/physcap bench sim

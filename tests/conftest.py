@@ -7,12 +7,26 @@ user's own cache directory: the `physcap` commands that tests run, in-process or
 subprocesses, see it as ``PHYSCAP_CACHE_DIR``. ``PHYSCAP_TEST_CACHE_DIR=off`` runs the
 session without a cache (as does ``-p no:cacheprovider``), ``PHYSCAP_TEST_CACHE_DIR=DIR``
 uses DIR.
+
+Compiler optimisation: the default suite's time goes mostly to XLA compiling, so the
+session compiles at XLA's optimisation level 0 (``--xla_backend_optimization_level=0``
+in XLA_FLAGS, which the commands run as subprocesses inherit): about 35 % less time,
+the same programs, results equal within float rounding (other instruction selection,
+e.g. no fused multiply-adds). ``PHYSCAP_TEST_XLA_OPT=default`` (what ``make test-all``
+sets) compiles as the `physcap` commands do; a test that compares bits with a reference
+written at the default level reruns itself that way (fixture `at_default_optimisation`). A
+session started with XLA_FLAGS already set keeps them.
 """
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+XLA_OPT_ENV = "PHYSCAP_TEST_XLA_OPT"  # "default", or an XLA optimisation level (0: default)
+_OPT = os.environ.get(XLA_OPT_ENV, "0").strip()
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false" + (
+    "" if _OPT == "default" else f" --xla_backend_optimization_level={int(_OPT)}"))
 
 import pytest  # noqa: E402
 
@@ -31,6 +45,36 @@ def pytest_configure(config):
     os.environ[CACHE_ENV] = path  # the commands under test use the same cache (or none)
     if enable_cache() is not None:
         _prune(Path(path), TEST_CACHE_LIMIT)
+
+
+def lowered_optimisation() -> bool:
+    """Whether this session compiles below XLA's default optimisation level."""
+    return "--xla_backend_optimization_level" in os.environ.get("XLA_FLAGS", "")
+
+
+def _rerun_at_default_optimisation(nodeid: str) -> None:
+    """Runs the test `nodeid` in a new pytest process compiling at XLA's default
+    optimisation level (the level of the `physcap` commands); fails with its output if
+    it fails there."""
+    env = dict(os.environ, **{XLA_OPT_ENV: "default"})
+    flags = [f for f in env.get("XLA_FLAGS", "").split()
+             if not f.startswith("--xla_backend_optimization_level")]
+    env["XLA_FLAGS"] = " ".join(flags)
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n0", "-m", "", nodeid],
+                       cwd=root, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, f"{nodeid} at the default optimisation level:\n{r.stdout}{r.stderr}"
+
+
+@pytest.fixture
+def at_default_optimisation(request):
+    """For tests that compare with a reference bit for bit: in a session compiling at a
+    lowered optimisation level, runs the test again in a pytest process at XLA's default
+    level and gives True (the test then returns: it has passed there); else False."""
+    if not lowered_optimisation():
+        return False
+    _rerun_at_default_optimisation(request.node.nodeid)
+    return True
 
 
 def _prune(d: Path, limit: int) -> None:
