@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["main"]
+__all__ = ["centroid_point", "main"]
 
 
 def synthetic(seeds, thresholds) -> list[dict]:
@@ -53,6 +53,26 @@ def synthetic(seeds, thresholds) -> list[dict]:
     return rows
 
 
+def centroid_point(c, t: int):
+    """The world point (3,) triangulated (DLT) from the silhouette centroids of frame t in
+    the views of capture `c` (`io.capture.Capture`), and [(camera, centroid uv)] of the
+    views with foreground; (None, obs) with fewer than 2 such views."""
+    rows, obs = [], []
+    for v, cam in enumerate(c.cameras):
+        ys, xs = np.nonzero(c.masks[v, t])
+        if len(xs) == 0:
+            continue
+        uv = np.array([xs.mean(), ys.mean()])
+        xy = cv2.undistortPoints(uv.reshape(1, 1, 2), cam.K, cam.dist).reshape(2)
+        P = np.hstack([cam.R, cam.t[:, None]])
+        rows += [xy[0] * P[2] - P[0], xy[1] * P[2] - P[1]]
+        obs.append((cam, uv))
+    if len(obs) < 2:
+        return None, obs
+    X = np.linalg.svd(np.array(rows))[2][-1]
+    return X[:3] / X[3], obs
+
+
 def multiview(path) -> dict:
     from physcap_jax.io.capture import load_capture
 
@@ -62,20 +82,9 @@ def multiview(path) -> dict:
         raise SystemExit("multiview: needs a capture with >= 2 views")
     errs, pts = [], []
     for t in range(T):
-        rows, obs = [], []
-        for v, cam in enumerate(c.cameras):
-            ys, xs = np.nonzero(c.masks[v, t])
-            if len(xs) == 0:
-                continue
-            uv = np.array([xs.mean(), ys.mean()])
-            xy = cv2.undistortPoints(uv.reshape(1, 1, 2), cam.K, cam.dist).reshape(2)
-            P = np.hstack([cam.R, cam.t[:, None]])
-            rows += [xy[0] * P[2] - P[0], xy[1] * P[2] - P[1]]
-            obs.append((cam, uv))
-        if len(obs) < 2:
+        X, obs = centroid_point(c, t)
+        if X is None:
             continue
-        X = np.linalg.svd(np.array(rows))[2][-1]
-        X = X[:3] / X[3]
         for cam, uv in obs:
             rv, _ = cv2.Rodrigues(cam.R)
             p, _ = cv2.projectPoints(X.reshape(1, 1, 3), rv, cam.t, cam.K, cam.dist)

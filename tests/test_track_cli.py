@@ -138,6 +138,41 @@ def test_pf_end_to_end(capture, tmp_path, capsys):
     assert rep["mpjpe_mm"] == pytest.approx(a, rel=1e-6)
     assert rep["mpjpe_rel_mm"] == pytest.approx(r, rel=1e-6)
     assert (out / "overlay.mp4").stat().st_size > 0 and (out / "track.png").is_file()
+    iou = rep["silhouette_iou"]
+    assert len(iou["per_frame"]) == T and len(iou["per_view"]) == len(rep["views"])
+    assert 0.0 < iou["mean"] <= 1.0 and iou["mean"] == pytest.approx(
+        np.mean(iou["per_frame"]), abs=1e-4)
+
+
+def test_silhouette_iou_of_the_rendering_poses_is_one():
+    """`app.track.silhouette_iou`: the poses that rendered the masks overlap them fully;
+    a pose moved 10 cm sideways overlaps less, by the IoU counted directly."""
+    import jax.numpy as jnp
+
+    from physcap_jax.app.track import silhouette_iou
+    from physcap_jax.body.kinematics import Kinematics
+    from physcap_jax.body.models import get_body_model
+    from physcap_jax.io.camera import Camera
+    from physcap_jax.vision.camera import stack_cameras
+    from physcap_jax.vision.raster import Rasterizer
+
+    body = get_body_model("vondrak18")
+    q = np.repeat(np.asarray(Kinematics(body).stand_pose(), float)[None], 2, 0)
+    cams = [Camera.look_at([0, -5, 1.0], [0, 0, 0.9], 48, 32, fov_x_deg=40.0),
+            Camera.look_at([5, 0, 1.0], [0, 0, 0.9], 48, 32, fov_x_deg=40.0)]
+    rast = Rasterizer(body)
+    masks = np.asarray(rast.masks_from_q(jnp.asarray(q, jnp.float32), stack_cameras(cams),
+                                         hard=True)) > 0.5  # (T, V, H, W)
+    obs = np.moveaxis(masks, 0, 1).astype(np.uint8)
+    np.testing.assert_array_equal(silhouette_iou(body, q, obs, cams), np.ones((2, 2)))
+    moved = q.copy()
+    moved[:, 0] += 0.1
+    got = silhouette_iou(body, moved, obs, cams, chunk=1)
+    hyp = np.asarray(rast.masks_from_q(jnp.asarray(moved, jnp.float32), stack_cameras(cams),
+                                       hard=True)) > 0.5
+    want = (hyp & masks).sum((2, 3)) / (hyp | masks).sum((2, 3))
+    np.testing.assert_allclose(got, want)
+    assert got[:, 0].max() < 0.95  # the side-on view sees the shift
 
 
 def test_command_line_defaults_are_the_track_settings_defaults():

@@ -11,7 +11,9 @@ Everything the command writes into ``--out DIR``:
   (T,, the capture frames tracked), ``height`` / ``body_scale`` (the subject's body,
   fitted to init.json) and ``magic_root`` (the thesis' root torques used or not);
 - ``track.json``: settings, the fitted subject, timings (compile apart, per frame: motion
-  model and likelihood), per-frame ESS and log-likelihood, MPJPE when truth.npz exists;
+  model and likelihood), per-frame ESS and log-likelihood, ``silhouette_iou`` (the
+  estimate's silhouettes against the observed ones: mean, per view, per frame; how well
+  it explains each view of a capture without truth), MPJPE when truth.npz exists;
 - ``overlay.mp4``: per view, the observed silhouette (grey) with the estimate's
   silhouette outline (red) and its projected markers (green);
 - ``track.png``: ESS, log-likelihood, active-policy fraction and foot contacts over time.
@@ -30,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["mask_overlay", "parse_frames", "parse_views", "prepare_masks", "track_capture",
+__all__ = ["mask_overlay", "parse_frames", "parse_views", "prepare_masks", "silhouette_iou",
+           "track_capture",
            "truth_for"]
 
 
@@ -91,6 +94,27 @@ def truth_for(cap, lo: int, hi: int):
     if idx.max() >= len(cap.truth_joints):
         return None
     return cap.truth_joints[idx]
+
+
+def silhouette_iou(body, q, masks, cameras, chunk: int = 32) -> np.ndarray:
+    """(T, V) intersection over union of the silhouettes of poses q (T, ndof) (the hard
+    rasterizer masks) with the observed masks (V, T, H, W): how well an estimate explains
+    each view, the agreement between views of a capture without truth."""
+    import jax.numpy as jnp
+
+    from physcap_jax.vision.camera import stack_cameras
+    from physcap_jax.vision.raster import Rasterizer
+
+    rast = Rasterizer(body)
+    cams = stack_cameras(list(cameras))
+    seen = np.moveaxis(np.asarray(masks) > 0.5, 0, 1)  # (T, V, H, W)
+    out = []
+    for t0 in range(0, len(q), chunk):
+        hyp = np.asarray(rast.masks_from_q(jnp.asarray(q[t0:t0 + chunk], jnp.float32), cams,
+                                           hard=True)) > 0.5
+        obs = seen[t0:t0 + chunk]
+        out.append((hyp & obs).sum((2, 3)) / np.maximum((hyp | obs).sum((2, 3)), 1))
+    return np.concatenate(out, 0)
 
 
 def mask_overlay(path: Path, body, q, masks, cameras, fps: float, joints) -> None:
@@ -277,6 +301,10 @@ def track_capture(capture, out, *, views: str | None = None, frames: str | None 
         "mean_ess": float(est["ess"].mean()),
         "mean_policy_active": float(est["policy_active"].mean()),
     }
+    iou = silhouette_iou(body, est["q"], np.moveaxis(obs, 0, 1), cams)
+    summary["silhouette_iou"] = {"mean": float(iou.mean()),
+                                 "per_view": iou.mean(0).round(4).tolist(),
+                                 "per_frame": iou.mean(1).round(4).tolist()}
     if truth is not None:
         a, r = mpjpe(est["joints"], truth)
         ae, re_ = mpjpe(est["joints_expected"], truth)

@@ -126,6 +126,7 @@ def _track(args) -> str:
             f"{r['frames'][0]}:{r['frames'][1]} -> {r['out']}/motion.npz; "
             f"{tm['frames_per_s'] or 0:.2f} frames/s (+{tm['compile_s']:.0f} s compile), mean "
             f"ESS {r['mean_ess']:.0f}")
+    line += f"; silhouette IoU {r['silhouette_iou']['mean']:.2f}"
     if "mpjpe_mm" in r:
         line += (f"; MPJPE {r['mpjpe_mm']:.1f} mm absolute, {r['mpjpe_rel_mm']:.1f} mm "
                  "relative")
