@@ -3,8 +3,10 @@ p(v_{t+1} = A | v_t, e = 0) (the probability of the active policy without an imp
 
     .venv/bin/python scripts/track_sweep_pactive.py CAPTURE --prior-data CLIP...
         [--values 0.95,0.9,0.75,0.5,0.25,0.0] [--particles 250] [--frames 0:30]
+        [--magic-root]
 
-Prints one line per value: MPJPE absolute and relative (mm), mean active fraction.
+Prints one line per value: MPJPE absolute and relative (mm), mean active fraction, and
+the thesis' error for that value (Table 4.1, its walk L1, 4 views).
 """
 
 from __future__ import annotations
@@ -16,7 +18,9 @@ import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-__all__ = ["main"]
+__all__ = ["THESIS_TABLE_4_1", "main"]
+
+THESIS_TABLE_4_1 = {0.95: 32.1, 0.9: 30.2, 0.75: 35.0, 0.5: 37.1, 0.25: 38.3, 0.0: 70.8}  # mm
 
 
 def main(argv=None) -> int:
@@ -28,6 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("--particles", type=int, default=250)
     ap.add_argument("--frames", default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--magic-root", action="store_true", help="the thesis' root torques")
     args = ap.parse_args(argv)
     from physcap_jax.sim.parallel import use_cpu_cores
 
@@ -38,10 +43,13 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             r = track_capture(args.capture, tmp, method="physics", particles=args.particles,
                               frames=args.frames, prior_data=args.prior_data, seed=args.seed,
-                              p_active=v, video=False, plot=False, progress=False)
+                              p_active=v, root_magic=args.magic_root, video=False,
+                              plot=False, progress=False)
+        thesis = THESIS_TABLE_4_1.get(round(v, 2))
         print(f"p_active {v:4.2f}: MPJPE {r.get('mpjpe_mm', float('nan')):7.1f} mm abs, "
               f"{r.get('mpjpe_rel_mm', float('nan')):7.1f} mm rel, active fraction "
-              f"{r['mean_policy_active']:.2f}", flush=True)
+              f"{r['mean_policy_active']:.2f}"
+              + (f" (thesis {thesis:.1f} mm)" if thesis is not None else ""), flush=True)
     return 0
 
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import pickle
 import sys
 import time
@@ -37,6 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from physcap_jax.io.controller import json_ready
 
 __all__ = ["CHECKPOINT", "capture_images", "capture_mocap", "frame_range", "load_prior"]
 
@@ -335,7 +336,7 @@ def _run(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bool,
             + summary["outputs"][3:]
     from physcap_jax.io.atomic import atomic_write_text
 
-    atomic_write_text(out / "capture.json", json.dumps(_plain(summary), indent=1) + "\n")
+    atomic_write_text(out / "capture.json", json.dumps(json_ready(summary), indent=1) + "\n")
     return summary
 
 
@@ -488,28 +489,13 @@ def _capture(sub: _Subject, s, out: Path, ckpt: Path, resume: bool, progress: bo
     }
     from physcap_jax.io.atomic import atomic_write_text
 
-    atomic_write_text(out / "capture.json", json.dumps(_plain(summary), indent=1) + "\n")
+    atomic_write_text(out / "capture.json", json.dumps(json_ready(summary), indent=1) + "\n")
     _plot(state.history, out / "objective.png")
     from physcap_jax.app.plot import load_plot_motion, plot_motion
 
     plot_motion(load_plot_motion(out / "motion.npz"), out / "plot.png",
                 source=str(out / "motion.npz"))  # contacts and ground forces over time
     return summary
-
-
-def _plain(x):
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def _replay(structure, params: dict, world, sub, offsets, out: Path, seconds: float,

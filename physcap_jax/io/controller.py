@@ -69,6 +69,7 @@ __all__ = [
     "WORLD_KEYS",
     "apply_env_file",
     "controller_to_dict",
+    "json_ready",
     "load_controller",
     "load_env_file",
     "parse_controller",
@@ -357,13 +358,20 @@ def load_controller(path: str | os.PathLike) -> ControllerFile:
     return parse_controller(_read_json(src, "controller file"), src)
 
 
-def _plain(x):
+def json_ready(x):
+    """`x` with numpy scalars as Python numbers, tuples as lists, dict keys as strings and
+    non-finite floats as None (strict JSON), recursively; other values unchanged."""
     if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
+        return {str(k): json_ready(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
+        return [json_ready(v) for v in x]
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, np.integer):
+        return int(x)
     return x
 
 
@@ -385,7 +393,7 @@ def controller_to_dict(c: ControllerFile) -> dict:
         scale["body_scale"] = [list(r) for r in c.body_scale]
     if c.marker_offsets:
         scale["marker_offsets"] = [list(r) for r in c.marker_offsets]
-    return _plain({
+    return json_ready({
         "format": CONTROLLER_FORMAT, "body": c.body, "height": c.height, "mass": c.mass,
         "dt": c.dt, **scale, **{k: world[k] for k in WORLD_KEYS}, "gamma": c.gamma,
         "groups": list(c.groups), "encoding": enc,
