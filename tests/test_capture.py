@@ -115,7 +115,7 @@ def test_robust_choice_prefers_what_holds_under_perturbation(monkeypatch):
     """A candidate whose E is low only at its exact initial velocity (a stumble that
     happened not to happen) loses to one whose E holds when the velocity is perturbed;
     without the check (robust=0) the lowest E as evaluated wins. Every distinct
-    candidate gets the same perturbations, in batches of the given size."""
+    candidate gets the same perturbations, evaluated with the given batch size."""
     st = _structure(2)
     p = _params(st)
     sharp = dict(p, target=p["target"] + 0.1)  # E 0 at qdot0 exactly, else 50
@@ -144,7 +144,7 @@ def test_robust_choice_prefers_what_holds_under_perturbation(monkeypatch):
     b = Candidate(st, smooth, 1.0, {"prior": 0.0}, 2)
     best, log = cap.robust_choice(problem, [a, b, a], 10, 4, seed=3)
     assert best.params is smooth and best.robust is not None
-    assert [c[1] for c in calls] == [4, 4, 4] and sum(c[0] for c in calls) == 10
+    assert calls == [(10, 4)]  # evaluate splits it (test_evaluate_runs_batches_of_batch)
     assert len(log) == 2 and log[0]["perturbed_mean"] == 50.0
     assert 1.0 < log[1]["perturbed_mean"] < 1.0 + 1e-2
     np.testing.assert_array_equal(np.stack(seen[:5]), np.stack(seen[5:]))  # same noise
@@ -153,6 +153,31 @@ def test_robust_choice_prefers_what_holds_under_perturbation(monkeypatch):
                                                       CaptureSettings(robust=0)),
                                     [a, b], 10, 4, seed=3)
     assert best0.params is sharp and log0 == []
+
+
+def test_evaluate_runs_batches_of_batch(monkeypatch):
+    """More candidates than `batch`: simulated in batches of exactly `batch` (the last
+    padded with copies of its first), the terms of all candidates in order."""
+    st = _structure(2)
+    p = _params(st)
+    plist = [dict(p, target=p["target"] + 0.01 * i) for i in range(10)]
+    sizes = []
+
+    def fake_run_window(structure, model, info, params, *args):
+        t = np.asarray(params.target)[:, 0, 0]
+        sizes.append(len(t))
+        z = np.zeros(len(t))
+        return {"like": t, "stability": z, "contact": z, "torque": z,
+                "failed": np.zeros(len(t), bool), "energy": t}
+
+    monkeypatch.setattr(cap, "run_window", fake_run_window)
+    problem = cap.Problem(None, None, None, 1, 120.0, CaptureSettings())
+    out = cap.evaluate(problem, st, plist, 10, batch=4)
+    assert sizes == [4, 4, 4] and problem.evaluations == 10
+    want = np.float32(p["target"][0, 0]) + np.float32(0.01) * np.arange(10, dtype=np.float32)
+    np.testing.assert_allclose(out["energy"], want, rtol=1e-6)
+    one = cap.evaluate(problem, st, plist[:3], 10, batch=4)
+    assert sizes[-1] == 4 and len(one["energy"]) == 3
 
 
 def test_contact_transitions_and_loop():

@@ -297,7 +297,11 @@ def evaluate(problem: Problem, structure: Structure, plist: list[dict], n_obs: i
              batch: int | None = None) -> dict:
     """Objective terms of host parameter dicts over the first n_obs frames (one batch,
     padded to `batch` candidates with copies of the first so that the compiled program
-    is reused)."""
+    is reused; more than `batch` candidates: batches of `batch`, the terms concatenated)."""
+    if batch and len(plist) > batch:
+        outs = [evaluate(problem, structure, plist[o:o + batch], n_obs, batch)
+                for o in range(0, len(plist), batch)]
+        return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
     n = len(plist)
     pad = plist + [plist[0]] * max(0, (batch or n) - n)
     t0 = time.perf_counter()
@@ -406,9 +410,7 @@ def robust_choice(problem: Problem, cands: list[Candidate], n_obs: int,
     noise = rng.standard_normal((s.robust, len(uniq[0].params["qdot0"]))) * s.robust_noise
     plist = [dict(c.params, qdot0=np.asarray(c.params["qdot0"], float) + n)
              for c in uniq for n in noise]
-    step = batch or len(plist)
-    e = np.concatenate([evaluate(problem, uniq[0].structure, plist[o:o + step], n_obs,
-                                 batch)["energy"] for o in range(0, len(plist), step)])
+    e = np.asarray(evaluate(problem, uniq[0].structure, plist, n_obs, batch)["energy"])
     e = e.reshape(len(uniq), s.robust)
     prior = np.array([s.lambdas[2] * c.terms.get("prior", 0.0) for c in uniq])
     mean = e.mean(1) + prior

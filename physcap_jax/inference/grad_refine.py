@@ -292,17 +292,10 @@ def refine_loss(problem, structure, codec: Codec, base_params: dict, n_frames: i
 def _true_energy(problem, structure, codec, plist, vlist, n_frames, batch):
     """E (with the prior of `codec`'s entries) of host parameter dicts, in batches of
     `batch`; returns (energies, terms per candidate)."""
-    s = problem.settings
-    step = batch or len(plist)
-    es, terms = [], []
-    for o in range(0, len(plist), step):
-        out = evaluate(problem, structure, plist[o:o + step], n_frames, batch)
-        for j in range(len(plist[o:o + step])):
-            pr = prior_penalty(codec, vlist[o + j], problem.target_box)
-            t = terms_of(out, j, pr, s.lambdas)
-            es.append(t["energy"])
-            terms.append(t)
-    return np.asarray(es), terms
+    out = evaluate(problem, structure, plist, n_frames, batch)
+    terms = [terms_of(out, j, prior_penalty(codec, v, problem.target_box),
+                      problem.settings.lambdas) for j, v in enumerate(vlist)]
+    return np.asarray([t["energy"] for t in terms]), terms
 
 
 def grad_refine(problem, candidate: Candidate, n_frames: int, steps: int = 30,
