@@ -169,10 +169,10 @@ class TrackingParams(eqx.Module):
     against the joint rows in pass 1. softness, gamma: motor rows of pass 2 (CFM, N m per
     kg). root_magic: 1 turns on the root-orientation rows (needs a model with
     `SolverOptions(root_motor=True)`), root_alpha / root_softness their gain.
-    stance_balance: in [0, 1], how far the hips of the legs on the ground are turned
-    towards the angles that would give the desired root pitch and roll with the thighs
-    where they are (`stance_targets`; 0: off, the thesis' control); stance_height: m
-    above its rest height within which a foot counts as on the ground.
+    stance_balance: >= 0, the gain of the correction of the hips of the legs on the
+    ground towards the desired root pitch and roll with the thighs where they are
+    (`stance_targets`; 0: off, the thesis' control); stance_height: m above its rest
+    height within which a foot counts as on the ground.
     """
 
     alpha_dof: jax.Array
@@ -338,10 +338,13 @@ def velocity_control(model: Model, params: TrackingParams, angles, u, active, ro
 
 def stance_targets(layout: TrackingLayout, params: TrackingParams, model: Model,
                    state: State, q_d):
-    """q_d with the hip angles of the legs on the ground turned towards the root
-    orientation q_d asks for: the hip angles theta* = euler(R_d^T R_thigh) that, with each
-    stance thigh kept at its current world orientation R_thigh, give the pelvis q_d's
-    orientation R_d, blended in by `params.stance_balance`.
+    """q_d with the hip angles of the legs on the ground corrected towards the root
+    orientation q_d asks for: each stance hip's q_d angles plus `params.stance_balance`
+    times euler(R_d^T R_thigh) - euler(R_p^T R_thigh), the hip-angle change that, with the
+    thigh held at its world orientation R_thigh, turns the pelvis from its orientation R_p
+    to q_d's pitch and roll R_d (at the pelvis' own yaw). q_d's own hip motion is kept;
+    with gain 1 and q_d's hips at the current angles the targets are exactly the angles
+    that give R_d.
 
     The hip motors then turn the pelvis against the thigh, whose foot pushes on the
     ground: the torso control of SIMBICON (Yin et al. 2007) through the stance hips, a
