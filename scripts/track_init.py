@@ -53,6 +53,7 @@ def main(argv=None) -> int:
 
     from physcap_jax.body.kinematics import Kinematics
     from physcap_jax.body.models import get_body_model
+    from physcap_jax.inference.tracker import pose_arrays
     from physcap_jax.io.atomic import atomic_open
     from physcap_jax.io.capture import load_capture
     from physcap_jax.vision.camera import stack_cameras
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
     iou = (mine & seen).sum((2, 3)) / np.maximum((mine | seen).sum((2, 3)), 1)
     score = iou.mean(1)
     best = int(np.argmax(score))
-    joints = np.asarray(kin.markers(*[jnp.asarray(a) for a in _states(kin, qs[best])]))
+    joints = pose_arrays(body, qs[best][None])["joints"][0]  # the 15 markers
     with atomic_open(out, "w") as fh:
         json.dump({"joints": np.round(joints, 4).tolist()}, fh)
     print(f"{out}: rest pose at centroid ({X[0]:.2f}, {X[1]:.2f}) m (triangulated height "
@@ -92,15 +93,6 @@ def main(argv=None) -> int:
           "IoU per heading: " + " ".join(f"{np.degrees(h):.0f}:{s:.2f}"
                                         for h, s in zip(heads, score)))
     return 0
-
-
-def _states(kin, q):
-    import jax.numpy as jnp
-
-    from physcap_jax.math.rotations import mat_to_quat
-
-    pos, mats = kin.forward_mats(jnp.asarray(q, jnp.float32))
-    return pos, mat_to_quat(mats)
 
 
 if __name__ == "__main__":

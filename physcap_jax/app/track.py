@@ -96,16 +96,17 @@ def truth_for(cap, lo: int, hi: int):
     return cap.truth_joints[idx]
 
 
-def silhouette_iou(body, q, masks, cameras, chunk: int = 32) -> np.ndarray:
+def silhouette_iou(body, q, masks, cameras, chunk: int = 32, rast=None) -> np.ndarray:
     """(T, V) intersection over union of the silhouettes of poses q (T, ndof) (the hard
     rasterizer masks) with the observed masks (V, T, H, W): how well an estimate explains
-    each view, the agreement between views of a capture without truth."""
+    each view, the agreement between views of a capture without truth. `rast`: the body's
+    `Rasterizer` (its compiled programs are reused; None: a new one)."""
     import jax.numpy as jnp
 
     from physcap_jax.vision.camera import stack_cameras
     from physcap_jax.vision.raster import Rasterizer
 
-    rast = Rasterizer(body)
+    rast = Rasterizer(body) if rast is None else rast
     cams = stack_cameras(list(cameras))
     seen = np.moveaxis(np.asarray(masks) > 0.5, 0, 1)  # (T, V, H, W)
     out = []
@@ -117,15 +118,16 @@ def silhouette_iou(body, q, masks, cameras, chunk: int = 32) -> np.ndarray:
     return np.concatenate(out, 0)
 
 
-def mask_overlay(path: Path, body, q, masks, cameras, fps: float, joints) -> None:
-    """overlay.mp4: observed silhouettes with the estimate's outline and markers."""
+def mask_overlay(path: Path, body, q, masks, cameras, fps: float, joints, rast=None) -> None:
+    """overlay.mp4: observed silhouettes with the estimate's outline and markers (`rast`
+    as in `silhouette_iou`)."""
     import cv2
     import jax.numpy as jnp
 
     from physcap_jax.vision.camera import stack_cameras
     from physcap_jax.vision.raster import Rasterizer
 
-    rast = Rasterizer(body)
+    rast = Rasterizer(body) if rast is None else rast
     cams = stack_cameras(list(cameras))
     V, T, H, W = masks.shape
     scale = max(1, int(math.ceil(240 / H)))
@@ -301,7 +303,10 @@ def track_capture(capture, out, *, views: str | None = None, frames: str | None 
         "mean_ess": float(est["ess"].mean()),
         "mean_policy_active": float(est["policy_active"].mean()),
     }
-    iou = silhouette_iou(body, est["q"], np.moveaxis(obs, 0, 1), cams)
+    from physcap_jax.vision.raster import Rasterizer
+
+    rast = Rasterizer(body)  # one for the IoU and the overlay: their programs compile once
+    iou = silhouette_iou(body, est["q"], np.moveaxis(obs, 0, 1), cams, rast=rast)
     summary["silhouette_iou"] = {"mean": float(iou.mean()),
                                  "per_view": iou.mean(0).round(4).tolist(),
                                  "per_frame": iou.mean(1).round(4).tolist()}
@@ -321,7 +326,7 @@ def track_capture(capture, out, *, views: str | None = None, frames: str | None 
     if video:
         with atomic_path(out / "overlay.mp4") as tmp:
             mask_overlay(tmp, body, est["q"], np.moveaxis(obs, 0, 1), cams, cap.fps,
-                     est["joints"])
+                     est["joints"], rast=rast)
     if plot:
         names = [p.name for p in body.parts]
         feet = [names.index(b) for b in ("l_foot", "l_toes", "r_foot", "r_toes")

@@ -32,7 +32,7 @@ from physcap_jax.body.kinematics import ROOT_ORDER
 from physcap_jax.inference.checks import ValidityCheck, valid_poses
 from physcap_jax.inference.pf import take
 from physcap_jax.inference.resampling import ess, resample
-from physcap_jax.inference.settings import PRIORS
+from physcap_jax.inference.settings import PRIORS, TrackSettings
 from physcap_jax.math.rotations import euler_to_mat, mat_to_quat, quat_to_rotvec
 from physcap_jax.mocap.exemplars import ExemplarDB, predict
 
@@ -60,8 +60,8 @@ class KinematicModel:
     check: ValidityCheck
     fps: float
     db: ExemplarDB | None = None
-    k: int = 8
-    knn_mode: str = "next"
+    k: int = TrackSettings.k  # defaults: `TrackSettings`'
+    knn_mode: str = TrackSettings.knn_mode
 
 
 def _wrap(a):

@@ -44,6 +44,7 @@ from physcap_jax.control.tracking import (
     tracking_policy,
 )
 from physcap_jax.inference.checks import ValidityCheck, valid_poses
+from physcap_jax.inference.settings import TrackSettings
 from physcap_jax.mocap.exemplars import ExemplarDB, predict
 from physcap_jax.sim.model import Model, State
 from physcap_jax.sim.step import rollout_batch
@@ -100,14 +101,15 @@ class PhysicsModel:
     sigma: jax.Array
     steps: int
     fps: float
-    hybrid: bool = True
-    rho: float = 0.5
-    velocity_noise: float = 0.5
-    p_active: float = 0.9
-    p_active_impact: float = 0.0
-    impact_speed: float = 1.0
-    k: int = 8
-    knn_mode: str = "next"
+    # defaults: `TrackSettings`' (one home for each default)
+    hybrid: bool = TrackSettings.noise == "hybrid"
+    rho: float = TrackSettings.rho
+    velocity_noise: float = TrackSettings.velocity_noise
+    p_active: float = TrackSettings.p_active
+    p_active_impact: float = TrackSettings.p_active_impact
+    impact_speed: float = TrackSettings.impact_speed
+    k: int = TrackSettings.k
+    knn_mode: str = TrackSettings.knn_mode
 
 
 def states_from_poses(pm: PhysicsModel, q, qdot, like: State | None = None) -> State:
