@@ -117,6 +117,46 @@ def test_a_world_gives_the_same_bits_alone_and_in_a_batch(solve_args):
         np.testing.assert_array_equal(np.asarray(x)[..., 9], np.asarray(y)[..., 0])
 
 
+def test_a_single_world_matches_the_pure_jax_solve(solve_args):
+    """A world alone is solved in a tile of one float (scalar code, not the vector code of
+    a batch): as a batch of one (batch-last, bs = (1,)) and as one world (bs = ()) it
+    gives the pure-JAX solve to float32 round-off, for each of three worlds."""
+    from physcap_jax.sim import solver
+
+    topo, args = solve_args
+    reference = jit(lambda a: solver._solve_jax(topo, *a))
+    kernel = jit(lambda a: solver._solve_native(topo, *a))
+    for i in (0, 5, 10):
+        one = jax.tree_util.tree_map(lambda x, i=i: x[..., i:i + 1], args)
+        ref, got = reference(one), kernel(one)
+        got0 = kernel(jax.tree_util.tree_map(lambda x: x[..., 0], one))
+        for name, a, b, c in zip(("v", "p", "lam", "rmax", "rrms"), ref, got, got0):
+            a, b, c = np.asarray(a), np.asarray(b), np.asarray(c)
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * (np.abs(a).max() + 1e-3),
+                                       err_msg=f"{name} world {i}")
+            np.testing.assert_array_equal(c, b[..., 0], err_msg=f"{name} world {i}")
+
+
+def test_vmap_of_a_batch_last_solve_is_one_kernel_call(solve_args):
+    """`jax.vmap` over batch-last solves (a leading mapped axis in front of the trailing
+    worlds) merges the two into the kernel's worlds: the same bits as solving the worlds
+    of each slice as their own batch, in one custom call."""
+    from physcap_jax.sim import solver
+
+    topo, args = solve_args
+    a = jax.tree_util.tree_map(lambda x: x[..., :4], args)
+    b = jax.tree_util.tree_map(lambda x: x[..., 4:8], args)
+    both = jax.tree_util.tree_map(lambda x, y: jnp.stack([x, y]), a, b)
+    f = lambda z: solver._solve_native(topo, *z)
+    mapped = jax.vmap(f)
+    assert jax.jit(mapped).lower(both).as_text().count(native._TARGET) == 1
+    got = jit(mapped)(both)
+    for k, part in enumerate((a, b)):
+        ref = jit(f)(part)
+        for x, y in zip(got, ref):
+            np.testing.assert_array_equal(np.asarray(x)[k], np.asarray(y))
+
+
 def test_vmap_of_the_single_world_step_is_the_batch_step(worlds):
     """`jax.vmap(step)` reaches the kernel through its batching rule (the mapped axis
     joins the kernel's worlds): the same states as `step_batch`."""

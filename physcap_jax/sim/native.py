@@ -6,7 +6,10 @@ per sweep, 16 sweeps per step, and its cost is the number of kernels, not their 
 row set-up, the sweeps and the residual of the pure-JAX solve, the row updates in the
 same order (`solver._solve_jax` with its compact sweeps), for a whole batch of worlds in
 one call: tiles of 8 worlds whose rows stay in cache for all sweeps, every operation
-vectorised over the tile's worlds.
+vectorised over the tile's worlds (a single world in a tile of one), skipping the
+structural zeros of the rows. It reads the batch where it is: the trailing axis of
+`step_batch`'s batch-last arrays, or the leading axis that `jax.vmap` of a single-world
+step adds.
 
 Used by `solver.solve` when the topology asks for it (`SolverOptions.native`, on by
 default), the arrays are float32 and the program runs on a CPU
@@ -79,34 +82,44 @@ def available() -> bool:
     return _load()
 
 
-def _call(nsweeps, index, *args):
-    """The custom call on batch-first arrays whose batch is one leading axis W."""
+def _call(nsweeps, index, last, *args):
+    """The custom call on arrays whose batch is one axis W: leading (batch-first) or,
+    with `last`, trailing (batch-last)."""
     jx, _, _, v0 = args[:4]
-    w, r = jx.shape[:2]
+    w, r = (jx.shape[2], jx.shape[0]) if last else jx.shape[:2]
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
-    out = (f32(*v0.shape), f32(*v0.shape), f32(w, r), f32(w), f32(w))
+    out = (f32(*v0.shape), f32(*v0.shape), f32(r, w) if last else f32(w, r), f32(w), f32(w))
     return jax.ffi.ffi_call(_TARGET, out)(
-        *args, *(jnp.asarray(a, jnp.int32) for a in index), nsweeps=np.int64(nsweeps))
+        *args, *(jnp.asarray(a, jnp.int32) for a in index), nsweeps=np.int64(nsweeps),
+        batch_last=np.int64(last))
 
 
-def _kernel(nsweeps, index):
+def _kernel(nsweeps, index, last):
     """`_call` for this plan, with a vmap rule: the mapped axis joins the worlds (merged
-    with W in front) and is split off again in the results."""
+    with W, in front of it) and is split off again in the results."""
 
     @jax.custom_batching.custom_vmap
     def kernel(*args):
-        return _call(nsweeps, index, *args)
+        return _call(nsweeps, index, last, *args)
 
     @kernel.def_vmap
     def rule(axis_size, in_batched, *args):
-        w = args[0].shape[1 if in_batched[0] else 0]  # jx ([L,] W, R, 6)
         full = []
         for a, b in zip(args, in_batched):
             if not b:
                 a = jnp.broadcast_to(a, (axis_size,) + a.shape)
-            full.append(a.reshape((axis_size * w,) + a.shape[2:]))  # world l * W + w
+            if last:  # (L, ..., W) -> (..., L * W): world l * W + w
+                a = jnp.moveaxis(a, 0, -2)
+                a = a.reshape(a.shape[:-2] + (-1,))
+            else:  # (L, W, ...) -> (L * W, ...)
+                a = a.reshape((-1,) + a.shape[2:])
+            full.append(a)
         outs = kernel(*full)
-        res = tuple(o.reshape((axis_size, w) + o.shape[1:]) for o in outs)
+        if last:
+            res = tuple(jnp.moveaxis(o.reshape(o.shape[:-1] + (axis_size, -1)), -2, 0)
+                        for o in outs)
+        else:
+            res = tuple(o.reshape((axis_size, -1) + o.shape[1:]) for o in outs)
         return res, (True,) * len(res)
 
     return kernel
@@ -119,30 +132,28 @@ def solve(nsweeps, index, jx, jy, scal, v, minv, iinv, omega, momentum):
     Arrays are float32, batch-last with any trailing batch axes `bs` (the solver's
     layout): jx, jy (R, 6, *bs), scal (R, 9, *bs) (the fields `solver._SCALARS` and the
     initial impulse), v (nb, 6, *bs), minv (nb, *bs), iinv (nb, 3, 3, *bs); omega and
-    momentum () or (*bs). The kernel reads them batch-first (each world contiguous; in
-    `step_batch` the transposes cancel against those that made them batch-last).
-    `index` = (row, bx, by, norm, split) per entry of the sweep order (static numpy,
-    `solver._entries`). Returns (v, p, lam (R, *bs), residual max (*bs), rms (*bs)).
+    momentum () or (*bs). The kernel reads them as they are, the batch axes merged into
+    one (a reshape, no copy); a single world (bs = ()) is one world, and `jax.vmap` of it
+    a batch-first batch (the mapped axis in front). `index` = (row, bx, by, norm, split)
+    per entry of the sweep order (static numpy, `solver._entries`). Returns (v, p, lam
+    (R, *bs), residual max (*bs), rms (*bs)).
     """
     if not _load():
         raise RuntimeError("the physcap_jax CPU kernel is not available "
                            f"(built: {library_path() is not None}; ${ENV}: "
                            f"{os.environ.get(ENV, 'unset')})")
     bs = v.shape[2:]
-    nbs = len(bs)
-    w = int(np.prod(bs)) if bs else 1
-
-    def first(a, k):  # (k item axes, *bs) -> (W, item axes)
-        a = jnp.moveaxis(a, tuple(range(k, k + nbs)), tuple(range(nbs)))
-        return a.reshape((w,) + a.shape[nbs:])
-
-    def last(a):  # (W, item axes) -> (item axes, *bs)
-        a = a.reshape(bs + a.shape[1:])
-        return jnp.moveaxis(a, tuple(range(nbs)), tuple(range(a.ndim - nbs, a.ndim)))
-
-    per_world = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), bs).reshape(w)
     nb = v.shape[0]
-    outs = _kernel(int(nsweeps), index)(
-        first(jx, 2), first(jy, 2), first(scal, 2), first(v, 2), first(minv, 1),
-        first(iinv, 3).reshape(w, nb, 9), per_world(omega), per_world(momentum))
-    return tuple(last(o) for o in outs)
+    if not bs:  # one world: a batch of one, batch-first (vmap adds worlds in front)
+        one = lambda a: a[None]
+        outs = _kernel(int(nsweeps), index, False)(
+            one(jx), one(jy), one(scal), one(v), one(minv), one(iinv.reshape(nb, 9)),
+            one(jnp.asarray(omega, jnp.float32)), one(jnp.asarray(momentum, jnp.float32)))
+        return tuple(o[0] for o in outs)
+    w = int(np.prod(bs))
+    merge = lambda a, k: a.reshape(a.shape[:k] + (w,))  # (item axes, *bs) -> (items, W)
+    per_world = lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), bs).reshape(w)
+    outs = _kernel(int(nsweeps), index, True)(
+        merge(jx, 2), merge(jy, 2), merge(scal, 2), merge(v, 2), merge(minv, 1),
+        iinv.reshape((nb, 9, w)), per_world(omega), per_world(momentum))
+    return tuple(o.reshape(o.shape[:-1] + bs) for o in outs)
