@@ -431,7 +431,7 @@ PHYSCAP_CLONES void SolveSingle(const Index& I, int64_t nb, int64_t nsweeps,
 struct Problem {
   const float *jx, *jy, *scal, *v0, *minv, *iinv, *omega, *momentum;
   float *v_out, *p_out, *lam_out, *rmax_out, *rrms_out;
-  int64_t W, R, nb, nsweeps;
+  int64_t R, nb, nsweeps;
   Layout ljx, lsc, lv, lm, li, llam;  // jx and jy share a layout, v and p
 };
 
@@ -484,13 +484,14 @@ ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jx, ffi::Buffer<ffi::F32> jy,
   const auto dj = jx.dimensions();
   const auto dv = v0.dimensions();
   const bool last = batch_last != 0;
-  // batch-first (W, R, 6) or batch-last (R, 6, W)
-  const int64_t W = last ? dj[2] : dj[0], R = last ? dj[0] : dj[1];
-  const int64_t nb = last ? dv[0] : dv[1];
-  if (dj.size() != 3 || dj[last ? 1 : 2] != 6 || scal.dimensions()[last ? 1 : 2] != kNScal ||
-      dv.size() != 3)
+  // batch-first (W, R, 6) or batch-last (R, 6, W); the ranks are checked before any axis
+  // is read
+  if (dj.size() != 3 || scal.dimensions().size() != 3 || dv.size() != 3 ||
+      dj[last ? 1 : 2] != 6 || scal.dimensions()[last ? 1 : 2] != kNScal)
     return ffi::Error::InvalidArgument(
         "physcap pgs: jx (W, R, 6) and scal (W, R, 9), or (R, 6, W) and (R, 9, W)");
+  const int64_t W = last ? dj[2] : dj[0], R = last ? dj[0] : dj[1];
+  const int64_t nb = last ? dv[0] : dv[1];
   Index I;
   I.ne = static_cast<int64_t>(erow.element_count());
   I.row = erow.typed_data();
@@ -504,7 +505,7 @@ ffi::Error SolveImpl(ffi::Buffer<ffi::F32> jx, ffi::Buffer<ffi::F32> jy,
             v0.typed_data(),       minv.typed_data(),      iinv.typed_data(),
             omega.typed_data(),    momentum.typed_data(),  v_out->typed_data(),
             p_out->typed_data(),   lam_out->typed_data(),  rmax_out->typed_data(),
-            rrms_out->typed_data(), W, R, nb, nsweeps,
+            rrms_out->typed_data(), R, nb, nsweeps,
             Strides(last, W, R, 6), Strides(last, W, R, kNScal), Strides(last, W, nb, 6),
             Strides(last, W, nb, 1), Strides(last, W, nb, 9), Strides(last, W, R, 1)};
   if (I.ne < R)  // rows without an entry (none today) keep a zero impulse
