@@ -84,6 +84,7 @@ THETA = {
     "vx0": 0.9996,  # initial forward velocity (m/s)
 }
 KEYS = tuple(THETA)
+HEADING = "stance_foot"  # Structure.heading of the walk (--heading)
 
 
 def _layout_info():
@@ -139,7 +140,7 @@ def controller(theta: dict | None = None):
     th = dict(THETA if theta is None else theta)
     body, lay = _layout_info()
     structure = make_structure(lay, ("time", "left", "time", "right"),
-                               ("right", "right", "left", "left"), loop=0)
+                               ("right", "right", "left", "left"), loop=0, heading=HEADING)
     targets = np.stack([_pose_targets(th, "l", 0), _pose_targets(th, "l", 1),
                         _pose_targets(th, "r", 0), _pose_targets(th, "r", 1)])
     g = {n: i for i, n in enumerate(lay.group_names)}
@@ -217,8 +218,8 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
     get these force vectors (N) per simulated world (the model's push forces batched).
     Returns a dict of (B,) arrays: t_fall (s, inf if it never fell: pelvis or head below
     60 % of their initial height, or non-finite), com (B, 3) final centre of mass,
-    com_path (B, K, 3) the COM at the chunk ends, steps (B,) FSM transitions into a
-    stance state (steps taken)."""
+    com_path (B, K, 3) the COM at the chunk ends, yaw_path (B, K) the pelvis' yaw (rad)
+    there, steps (B,) FSM transitions into a stance state (steps taken)."""
     import jax
     import jax.numpy as jnp
 
@@ -238,7 +239,9 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
     params = jax.tree_util.tree_map(jnp.asarray, params)
     nb = len(thetas)
     states = initial_world_states(model, info, params)
-    ps = initial_policy_states(structure, model, states, record=0)
+    nsteps = int(round(seconds / DT))
+    # with TARGET_STEP the FSM state of every step is kept, to count every step taken
+    ps = initial_policy_states(structure, model, states, record=nsteps if TARGET_STEP else 0)
     infos = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape),
                                    zero_info(model))
     nchunk = max(1, int(round(chunk_s / DT)))
@@ -251,8 +254,7 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
 
     h0 = fall_heights(model, np.asarray(states.xpos), head)  # (B, 2)
     t_fall = np.full(nb, np.inf)
-    path = []
-    nsteps = int(round(seconds / DT))
+    path, yaws = [], []
     done = 0
     prev_index = np.asarray(ps.index)
     steps = np.zeros(nb, int)
@@ -267,14 +269,25 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
         bad = np.asarray(nonfinite).any(0) | is_fallen(model, x, head, h0)
         t_fall = np.where(bad & ~np.isfinite(t_fall), done * DT, t_fall)
         path.append(np.einsum("b,nbi->ni", mass, np.nan_to_num(x[:, :nchar])) / mass.sum())
+        qp = np.asarray(states.xquat)[:, 0]  # pelvis wxyz
+        yaws.append(np.arctan2(2 * (qp[:, 0] * qp[:, 3] + qp[:, 1] * qp[:, 2]),
+                               1 - 2 * (qp[:, 2] ** 2 + qp[:, 3] ** 2)))
     path = np.stack(path, 1)
-    return {"t_fall": t_fall, "com": path[:, -1], "com_path": path, "steps": steps}
+    if TARGET_STEP:  # every transition into a stance state, from the per-step trace
+        tr = np.asarray(ps.trace_index)
+        steps = np.sum((tr[:, 1:] != tr[:, :-1]) & (tr[:, 1:] % 2 == 0), 1)
+    return {"t_fall": t_fall, "com": path[:, -1], "com_path": path, "steps": steps,
+            "yaw_path": np.stack(yaws, 1)}
+
+
+TARGET_STEP = None  # m: with --step-length, `score` also wants this step length
 
 
 def score(res, seconds: float, target_speed: float = 1.0) -> np.ndarray:
     """Lower is better: staying up dominates, then forward progress (COM along +x),
     then, for those that stay up, speed near `target_speed` over the second half and
-    little lateral drift."""
+    little lateral drift; with `TARGET_STEP` set, also a step length (distance along +x
+    over the steps taken) near it: 3 per 100 % of relative error."""
     t_fall = np.minimum(res["t_fall"], seconds)
     path = res["com_path"]
     k = path.shape[1] // 2
@@ -285,7 +298,11 @@ def score(res, seconds: float, target_speed: float = 1.0) -> np.ndarray:
     alive = np.isinf(res["t_fall"])
     s = -10.0 * t_fall / seconds - 3.0 * np.clip(x_end / (seconds * target_speed), -1, 1)
     s = s + np.minimum(drift / (0.1 * seconds), 3.0)  # 1 per 0.1 m/s of lateral drift
-    return s + np.where(alive, 2.0 * np.abs(speed - target_speed), 0.0)
+    s = s + np.where(alive, 2.0 * np.abs(speed - target_speed), 0.0)
+    if TARGET_STEP:
+        step = x_end / np.maximum(res["steps"], 1)
+        s = s + np.minimum(3.0 * np.abs(step - TARGET_STEP) / TARGET_STEP, 3.0)
+    return s
 
 
 @functools.lru_cache(maxsize=16)
@@ -436,7 +453,14 @@ def main(argv=None):
     ap.add_argument("--theta", help="JSON file of a parameter vector to write instead of "
                     "THETA")
     ap.add_argument("--start", help="JSON file of a parameter vector to start the search at")
+    ap.add_argument("--step-length", type=float, default=0.0, help="search for this "
+                    "step length (m) too (`score`)")
+    ap.add_argument("--heading", default="stance_foot", choices=("stance_foot", "initial",
+                    "steer"), help="the walk's Structure.heading (default %(default)s)")
     a = ap.parse_args(argv)
+    global TARGET_STEP, HEADING
+    TARGET_STEP = a.step_length or None
+    HEADING = a.heading
     from physcap_jax.sim.compile import enable_cache
 
     enable_cache()

@@ -305,6 +305,37 @@ def test_balance_quantities_match_numpy(world):
     np.testing.assert_allclose(ax1, (goal - hip) / np.linalg.norm(goal - hip), atol=1e-6)
 
 
+def test_steer_heading_moves_the_stance_ankle_twist(world):
+    """Structure heading "steer": the root yaw target counts from the initial heading,
+    and the stance ankle's twist target is its current angle plus the pelvis' yaw error
+    (wrapped); every other target is that of heading "initial"."""
+    from physcap_jax.sim.model import joint_angles
+
+    lay = body_layout(world.info)
+    names = world.info.body.dof_names()[6:]
+    assert [names[i] for i in lay.ankle_twist] == ["r_ankle_z", "l_ankle_z"]
+    obs = Observation(world.state, zero_info(world.model), world.model)
+    want = 0.3  # rad: the state's root yaw target
+    terms = {}
+    for mode in ("initial", "steer"):
+        s = make_structure(world.info, "T", heading=mode)
+        p = default_params(s, world.q)
+        p = replace(p, root_target=jnp.asarray([[want, 0.0, 0.0]], jnp.float32))
+        ps = initial_policy_state(s, world.model, world.state)
+        terms[mode] = jit(lambda ps, s=s, p=p: control_terms(s, p, ps, obs))(ps)
+    a, b = (np.asarray(terms[m].targets) for m in ("initial", "steer"))
+    stance = int(terms["steer"].pstate.stance)
+    tw = lay.ankle_twist[stance]
+    r = quat_to_mat_np(np.asarray(world.state.xquat[0]))
+    err = np.arctan2(r[1, 0], r[0, 0]) - float(terms["steer"].pstate.heading) - want
+    now = float(jax.jit(joint_angles)(world.model, world.state)[tw])
+    assert b[tw] == pytest.approx(now + np.arctan2(np.sin(err), np.cos(err)), abs=1e-5)
+    assert abs(b[tw] - a[tw]) > 0.25  # the standing pelvis faces 0.3 rad off the target
+    np.testing.assert_array_equal(np.delete(a, tw), np.delete(b, tw))
+    np.testing.assert_array_equal(np.asarray(terms["initial"].root_quat),
+                                  np.asarray(terms["steer"].root_quat))
+
+
 def test_slerp_of_unit_vectors():
     rng = np.random.default_rng(4)
     for _ in range(5):

@@ -92,6 +92,24 @@ def test_subject_body_round_trip(tmp_path):
     assert "body_scale" not in controller_to_dict(parse_controller(_doc(), "c.json"))
 
 
+def test_heading_round_trip(tmp_path):
+    """The optional "heading" (the root yaw's reference, `control.Structure.heading`):
+    absent means "stance_foot" and is not written; another value reads back and reaches
+    the controller's structure."""
+    from physcap_jax.app.controller import controller_from_file
+
+    assert parse_controller(_doc(), "c.json").heading == "stance_foot"
+    assert "heading" not in controller_to_dict(parse_controller(_doc(), "c.json"))
+    doc = _doc()
+    doc["heading"] = "steer"
+    c = parse_controller(doc, "c.json")
+    save_controller(tmp_path / "c.json", c)
+    back = load_controller(tmp_path / "c.json")
+    assert back == c and back.heading == "steer"
+    assert json.loads((tmp_path / "c.json").read_text())["heading"] == "steer"
+    assert controller_from_file(back)[0].heading == "steer"
+
+
 def _set(doc, path, value):
     d = doc
     for k in path[:-1]:
@@ -124,6 +142,7 @@ BAD = [
     (("body_scale",), [[1.0, 1.0, 1.0]] * 3, "body_scale: must be a list of 18 rows"),
     (("body_scale",), [[1.0, 0.0, 1.0]] * 18, "body_scale[0][1]: must be > 0"),
     (("marker_offsets",), [[0.0, 0.0]] * 15, "marker_offsets[0]: must have 3"),
+    (("heading",), "north", "heading: must be one of stance_foot, initial, steer"),
 ]
 
 

@@ -183,6 +183,23 @@ def _onehot_rows(n, rows, dtype):
     return jnp.asarray(out, dtype)
 
 
+def _steer(targets, lay, model, state, pelvis_mat, stance, want):
+    """Heading control through the stance ankle (`Structure.heading` "steer").
+
+    The saddle hips and the hinge knee have no twist, so a leg standing on its foot holds
+    the pelvis' yaw to the foot's, up to the ankle's twist: foot yaw = pelvis yaw + the
+    ankle's twist angle (about the foot's up axis). The stance ankle's twist target is the
+    angle that puts the pelvis at the wanted yaw `want` with the foot where it is: its
+    current angle plus the pelvis' yaw error (wrapped to (-pi, pi]); the ankle group's
+    alpha sets how fast the motor closes it. The swing foot lands with the pelvis' yaw
+    (its own twist target unchanged), so each step starts from the corrected heading."""
+    tw = np.asarray(lay.ankle_twist, int)
+    yaw = jnp.arctan2(pelvis_mat[1, 0], pelvis_mat[0, 0])
+    err = jnp.arctan2(jnp.sin(yaw - want), jnp.cos(yaw - want))
+    now = joint_angles(model, state)[tw]  # (2,) twist angles of both ankles
+    return targets.at[tw].set(jnp.where(stance == jnp.arange(2), now + err, targets[tw]))
+
+
 def pass_one_control(structure: Structure, params: ControllerParams, index, targets,
                      root_quat, nbody: int, dtype) -> Control:
     """The pass-1 `Control` of state `index`: motor rows on every DOF towards `targets`
@@ -244,6 +261,9 @@ def control_terms(structure: Structure, params: ControllerParams, pstate: Policy
         heading = jnp.arctan2(foot_rot[1, 0], foot_rot[0, 0])
     else:
         heading = pstate.heading
+    if structure.heading == "steer":
+        targets = _steer(targets, lay, model, state, mats[0], stance,
+                         heading + params.root_target[index, 0])
     root_quat = root_target_quat(params, index, heading)
     ctrl1 = pass_one_control(structure, params, index, targets, root_quat, nb, dtype)
     # pass 1 warm-starts from its own previous impulses (PolicyState.lam), not from the

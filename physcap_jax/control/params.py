@@ -59,7 +59,7 @@ KINDS = ("time", "left", "right")  # transition kinds kappa_i (thesis 5.4.1.3)
 STANCES = ("right", "left", "auto")  # stance side of a state; "auto": the supported foot
 SIDES = ("right", "left")  # side index 0 = right, 1 = left (everywhere in control/)
 ENCODINGS = ("angles", "pca")
-HEADINGS = ("stance_foot", "initial")  # what the root target's yaw is counted from
+HEADINGS = ("stance_foot", "initial", "steer")  # the root target's yaw reference
 ROOT_TORQUES = ("swing", "support")  # which thighs take the reaction of tau_root
 _PCA_ROOT = {"all": 3, "pitch_roll": 2, "none": 0}  # mocap.pca root modes -> root angles
 
@@ -80,6 +80,9 @@ class BodyLayout:
         hip_dofs: per side the two angular DOF indices of the saddle hip (y, x).
         hip_joint: per side the joint index of the hip (`Topology` joint order).
         part_names: the body model's part names.
+        ankle_twist: per side the angular DOF index of the ankle's twist (`*_ankle_z`,
+            about the foot's up axis), or -1 where the body has none (`Structure`'s
+            heading "steer" needs it).
     """
 
     nchar: int
@@ -92,6 +95,7 @@ class BodyLayout:
     hip_dofs: tuple
     hip_joint: tuple
     part_names: tuple
+    ankle_twist: tuple = (-1, -1)
 
     @property
     def ngroups(self) -> int:
@@ -156,10 +160,14 @@ def body_layout(body) -> BodyLayout:
         feet.append(foot)
         hips.append((int(starts[th - 1]), int(starts[th - 1]) + 1))
         hip_joint.append(th - 1)
+    ang = list(model.dof_names()[6:])
+    twist = tuple(ang.index(f"{s}_ankle_z") if f"{s}_ankle_z" in ang else -1
+                  for s in ("r", "l"))
     return BodyLayout(nchar=len(parts), ndof=model.ndof, nang=model.nang,
                       group_names=tuple(groups), dof_group=tuple(dof_group),
                       thigh=tuple(thigh), foot_parts=tuple(feet), hip_dofs=tuple(hips),
-                      hip_joint=tuple(hip_joint), part_names=tuple(names))
+                      hip_joint=tuple(hip_joint), part_names=tuple(names),
+                      ankle_twist=twist)
 
 
 @dataclass(frozen=True)
@@ -189,8 +197,11 @@ class Structure:
             a space fitted on q[3:], 2 on q[4:], 0 on q[6:]); they are not used (the root
             target is `ControllerParams.root_target`).
         heading: what the root target's yaw is counted from: "stance_foot" (the yaw of
-            the current stance foot; default) or "initial" (the pelvis' yaw when the
-            controller started, `PolicyState.heading`).
+            the current stance foot; default), "initial" (the pelvis' yaw when the
+            controller started, `PolicyState.heading`) or "steer": counted from the
+            initial yaw as with "initial", and the stance ankle's twist target is moved
+            by the pelvis' yaw error, so the stance foot turns the body towards the
+            target heading (`control.lowlevel`; needs `BodyLayout.ankle_twist`).
         root_torque: which upper legs take the reaction of the root torque in Algorithm
             3: "support" (the supported feet's, default) or "swing" (`control.lowlevel`).
     """
@@ -228,6 +239,9 @@ class Structure:
             raise ValueError("Structure: a 'pca' encoding needs npc >= 1")
         if self.heading not in HEADINGS:
             raise ValueError(f"Structure: heading must be in {HEADINGS}, got {self.heading!r}")
+        if self.heading == "steer" and min(self.layout.ankle_twist) < 0:
+            raise ValueError("Structure: heading 'steer' needs ankles with a twist DOF "
+                             "(*_ankle_z)")
         if self.root_torque not in ROOT_TORQUES:
             raise ValueError(f"Structure: root_torque must be in {ROOT_TORQUES}, got "
                              f"{self.root_torque!r}")

@@ -79,7 +79,9 @@ __all__ = [
 CONTROLLER_FORMAT = "physcap-controller/1"
 WORLD_KEYS = ("environment", "objects", "pushes", "attachments")
 _TOP_KEYS = ("format", "body", "height", "mass", "dt", "body_scale", "marker_offsets",
-             *WORLD_KEYS, "gamma", "groups", "encoding", "initial", "states", "loop")
+             *WORLD_KEYS, "gamma", "groups", "encoding", "initial", "states", "loop",
+             "heading")
+_HEADINGS = ("stance_foot", "initial", "steer")
 N_MARKERS = 15
 _STATE_KEYS = ("name", "target", "root", "alpha", "softness", "balance", "stance",
                "transition", "duration")
@@ -130,6 +132,7 @@ class ControllerFile:
     pca_root: int = 0
     body_scale: tuple = ()  # (B, 3) per-part stretch of the height-scaled model, or ()
     marker_offsets: tuple = ()  # (15, 3) calibrated marker offsets in their parts, or ()
+    heading: str = "stance_foot"  # the root yaw's reference (`control.Structure.heading`)
     source: str = field(default="<controller>", compare=False)
 
     @property
@@ -325,6 +328,9 @@ def parse_controller(d: Any, source: str = "<controller>") -> ControllerFile:
     loop = d.get("loop")
     if loop is not None:
         loop = _int(loop, err.key("loop"), 0, m)
+    heading = d.get("heading", "stance_foot")
+    if heading not in _HEADINGS:
+        raise err.key("heading")(f"must be one of {', '.join(_HEADINGS)}, got {heading!r}")
     if enc == "pca" and len(basis) != (2 if sincos else 1) * (root + bm.nang):
         raise err.key("encoding").key("pca").key("basis")(
             f"must have {(2 if sincos else 1) * (root + bm.nang)} rows for {body} "
@@ -334,7 +340,8 @@ def parse_controller(d: Any, source: str = "<controller>") -> ControllerFile:
                           gamma=gamma, groups=tuple(groups), encoding=enc, q0=q0,
                           qdot0=qdot0, states=specs, initial_state=init_state, loop=loop,
                           pca_basis=basis, pca_mean=mean, pca_sincos=sincos, pca_root=root,
-                          body_scale=body_scale, marker_offsets=offsets, source=source)
+                          body_scale=body_scale, marker_offsets=offsets, heading=heading,
+                          source=source)
 
 
 def _read_json(path: str | os.PathLike, what: str) -> Any:
@@ -398,7 +405,8 @@ def controller_to_dict(c: ControllerFile) -> dict:
         "dt": c.dt, **scale, **{k: world[k] for k in WORLD_KEYS}, "gamma": c.gamma,
         "groups": list(c.groups), "encoding": enc,
         "initial": {"q": list(c.q0), "qdot": list(c.qdot0), "state": c.initial_state},
-        "states": states, "loop": c.loop})
+        "states": states, "loop": c.loop,
+        **({"heading": c.heading} if c.heading != "stance_foot" else {})})
 
 
 def save_controller(path: str | os.PathLike, c: ControllerFile) -> str:
