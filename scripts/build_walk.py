@@ -22,6 +22,9 @@ and right sides mirrored (y angles equal, x and z angles negated).
         --worlds slope_up5,slope_down5,carry13kg,friction03,step_down10
                                                   # ... scored pushed and in changed worlds
     python scripts/build_walk.py --theta best.json  # write walk.json from a found vector
+    python scripts/build_walk.py --search 45 --heading steer --step-length 0.5
+                                                  # ... with another Structure.heading,
+                                                  # scoring the step length too
 
 The default mode is deterministic: it writes the file from `THETA` alone. The search
 mode simulates every CMA-ES population as ONE `rollout_batch` call (parameters with a
@@ -85,6 +88,7 @@ THETA = {
 }
 KEYS = tuple(THETA)
 HEADING = "stance_foot"  # Structure.heading of the walk (--heading)
+ANKLES = "joint"  # Structure.ankles of the walk (--ankles)
 
 
 def _layout_info():
@@ -140,7 +144,8 @@ def controller(theta: dict | None = None):
     th = dict(THETA if theta is None else theta)
     body, lay = _layout_info()
     structure = make_structure(lay, ("time", "left", "time", "right"),
-                               ("right", "right", "left", "left"), loop=0, heading=HEADING)
+                               ("right", "right", "left", "left"), loop=0, heading=HEADING,
+                               ankles=ANKLES)
     targets = np.stack([_pose_targets(th, "l", 0), _pose_targets(th, "l", 1),
                         _pose_targets(th, "r", 0), _pose_targets(th, "r", 1)])
     g = {n: i for i, n in enumerate(lay.group_names)}
@@ -457,10 +462,13 @@ def main(argv=None):
                     "step length (m) too (`score`)")
     ap.add_argument("--heading", default="stance_foot", choices=("stance_foot", "initial",
                     "steer"), help="the walk's Structure.heading (default %(default)s)")
+    ap.add_argument("--ankles", default="joint", choices=("joint", "ground"),
+                    help="the walk's Structure.ankles (default %(default)s)")
     a = ap.parse_args(argv)
-    global TARGET_STEP, HEADING
+    global TARGET_STEP, HEADING, ANKLES
     TARGET_STEP = a.step_length or None
     HEADING = a.heading
+    ANKLES = a.ankles
     from physcap_jax.sim.compile import enable_cache
 
     enable_cache()

@@ -336,6 +336,38 @@ def test_steer_heading_moves_the_stance_ankle_twist(world):
                                   np.asarray(terms["steer"].root_quat))
 
 
+def test_ground_ankles_follow_the_slope_along_the_heading(world):
+    """Structure ankles "ground": both ankle pitch targets shift by minus the ground's
+    rise along the pelvis' heading (toes up on an upward slope), nothing across the
+    slope or on level ground, where the controller's targets are those of "joint" to
+    the bit."""
+    from physcap_jax.control.lowlevel import _ground_ankles
+
+    lay = body_layout(world.info)
+    names = world.info.body.dof_names()[6:]
+    assert [names[i] for i in lay.ankle_pitch] == ["r_ankle_y", "l_ankle_y"]
+    t = jnp.asarray(np.random.default_rng(4).normal(0, 0.2, lay.nang), jnp.float32)
+    s5 = np.deg2rad(5.0)
+    up5 = jnp.asarray([-np.sin(s5), 0.0, np.cos(s5)], jnp.float32)  # rises along +x
+    for yaw, rise in ((0.0, s5), (np.pi, -s5), (np.pi / 2, 0.0), (np.pi / 4, None)):
+        mat = jnp.asarray(euler_to_mat_np([yaw], "z"), jnp.float32)
+        out = np.asarray(_ground_ankles(t, lay, mat, up5))
+        if rise is None:  # along the diagonal: sin(rise) = sin(5 deg) cos(45 deg)
+            rise = np.arcsin(np.sin(s5) * np.cos(np.pi / 4))
+        d = out - np.asarray(t)
+        np.testing.assert_allclose(d[list(lay.ankle_pitch)], -rise, atol=1e-6)
+        np.testing.assert_array_equal(np.delete(d, lay.ankle_pitch), 0.0)
+    obs = Observation(world.state, zero_info(world.model), world.model)
+    got = []
+    for mode in ("joint", "ground"):
+        s = make_structure(world.info, "T", ankles=mode)
+        p = default_params(s, world.q)
+        ps = initial_policy_state(s, world.model, world.state)
+        got.append(np.asarray(jit(lambda ps, s=s, p=p: control_terms(s, p, ps, obs))(ps)
+                              .targets))
+    np.testing.assert_array_equal(got[0], got[1])
+
+
 def test_slerp_of_unit_vectors():
     rng = np.random.default_rng(4)
     for _ in range(5):

@@ -92,22 +92,25 @@ def test_subject_body_round_trip(tmp_path):
     assert "body_scale" not in controller_to_dict(parse_controller(_doc(), "c.json"))
 
 
-def test_heading_round_trip(tmp_path):
-    """The optional "heading" (the root yaw's reference, `control.Structure.heading`):
-    absent means "stance_foot" and is not written; another value reads back and reaches
-    the controller's structure."""
+def test_heading_and_ankles_round_trip(tmp_path):
+    """The optional "heading" and "ankles" (`control.Structure.heading`, `.ankles`):
+    absent means the default ("stance_foot", "joint") and is not written; another value
+    reads back and reaches the controller's structure."""
     from physcap_jax.app.controller import controller_from_file
 
     assert parse_controller(_doc(), "c.json").heading == "stance_foot"
     assert "heading" not in controller_to_dict(parse_controller(_doc(), "c.json"))
     doc = _doc()
     doc["heading"] = "steer"
+    doc["ankles"] = "ground"
     c = parse_controller(doc, "c.json")
     save_controller(tmp_path / "c.json", c)
     back = load_controller(tmp_path / "c.json")
     assert back == c and back.heading == "steer"
     assert json.loads((tmp_path / "c.json").read_text())["heading"] == "steer"
-    assert controller_from_file(back)[0].heading == "steer"
+    st = controller_from_file(back)[0]
+    assert st.heading == "steer" and st.ankles == "ground"
+    assert "ankles" not in controller_to_dict(parse_controller(_doc(), "c.json"))
 
 
 def _set(doc, path, value):
@@ -143,6 +146,7 @@ BAD = [
     (("body_scale",), [[1.0, 0.0, 1.0]] * 18, "body_scale[0][1]: must be > 0"),
     (("marker_offsets",), [[0.0, 0.0]] * 15, "marker_offsets[0]: must have 3"),
     (("heading",), "north", "heading: must be one of stance_foot, initial, steer"),
+    (("ankles",), "knees", "ankles: must be one of joint, ground"),
 ]
 
 

@@ -110,7 +110,8 @@ def controller_from_file(cf: ControllerFile, info=None, dtype=None) -> tuple[Str
                          f"order: {', '.join(layout.group_names)}")
     structure = make_structure(layout, [s.transition for s in cf.states],
                                [s.stance for s in cf.states], cf.loop, cf.encoding,
-                               cf.npc, cf.pca_sincos, cf.pca_root, heading=cf.heading)
+                               cf.npc, cf.pca_sincos, cf.pca_root, heading=cf.heading,
+                               ankles=cf.ankles)
     a = lambda key: jnp.asarray(np.array([getattr(s, key) for s in cf.states], float), dtype)
     nf = structure.nfeatures
     params = ControllerParams(
@@ -156,7 +157,7 @@ def controller_file(structure: Structure, params: ControllerParams, world: World
         pca_sincos=structure.pca_sincos, pca_root=structure.pca_root,
         body_scale=() if body_scale is None else tuple(tup(r) for r in body_scale),
         marker_offsets=() if marker_offsets is None else tuple(tup(r) for r in marker_offsets),
-        heading=structure.heading, source=source)
+        heading=structure.heading, ankles=structure.ankles, source=source)
 
 
 def facing_direction(body, q0) -> np.ndarray:

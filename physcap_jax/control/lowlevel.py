@@ -42,7 +42,8 @@ Two details keep the pair well posed:
   twist) would go straight back into the pelvis through the joint rows. So the pelvis'
   yaw is not driven through the hips (vondrak18's hips have no twist DOF); the yaw target
   is counted from the stance foot's heading by default (`Structure.heading`), which the
-  stance leg's joints hold.
+  stance leg's joints hold. With heading "steer" the yaw is driven where a twist DOF
+  exists: the stance ankle's twist target takes the pelvis' yaw error (`_steer`).
 - Pass 1 warm-starts from its own previous impulses (`PolicyState.lam`), not from the
   real step's: with both feet down the split of a torque between the root rows and the
   legs is not unique, and the real step's impulses (which carry the pair through the
@@ -200,6 +201,22 @@ def _steer(targets, lay, model, state, pelvis_mat, stance, want):
     return targets.at[tw].set(jnp.where(stance == jnp.arange(2), now + err, targets[tw]))
 
 
+def _ground_ankles(targets, lay, pelvis_mat, normal):
+    """Ankle pitch targets relative to the ground's slope (`Structure.ankles` "ground").
+
+    The ground rises along the pelvis' heading h (horizontal unit vector) by the angle
+    s = asin(-n . h) (n the ground normal; 0 on level ground). A foot flat on it is
+    pitched toes-up by s, so the ankle angle that gives the shank its level-ground
+    inclination is the target minus s (ankle_y > 0 points the toes down), on both sides:
+    the stance shank keeps its lean against gravity, the swing foot meets the slope flat.
+    """
+    yaw = jnp.arctan2(pelvis_mat[1, 0], pelvis_mat[0, 0])
+    h = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
+    rise = jnp.arcsin(jnp.clip(-jnp.dot(normal, h), -1.0, 1.0))
+    pitch = np.asarray(lay.ankle_pitch, int)
+    return targets.at[pitch].add(-rise)
+
+
 def pass_one_control(structure: Structure, params: ControllerParams, index, targets,
                      root_quat, nbody: int, dtype) -> Control:
     """The pass-1 `Control` of state `index`: motor rows on every DOF towards `targets`
@@ -264,6 +281,8 @@ def control_terms(structure: Structure, params: ControllerParams, pstate: Policy
     if structure.heading == "steer":
         targets = _steer(targets, lay, model, state, mats[0], stance,
                          heading + params.root_target[index, 0])
+    if structure.ankles == "ground":
+        targets = _ground_ankles(targets, lay, mats[0], normal)
     root_quat = root_target_quat(params, index, heading)
     ctrl1 = pass_one_control(structure, params, index, targets, root_quat, nb, dtype)
     # pass 1 warm-starts from its own previous impulses (PolicyState.lam), not from the

@@ -36,6 +36,7 @@ from physcap_jax.body.models import JOINT_DOFS, BodyModel
 from physcap_jax.math.rotations import quat_mul
 
 __all__ = [
+    "ANKLES",
     "ENCODINGS",
     "HEADINGS",
     "ROOT_TORQUES",
@@ -61,6 +62,7 @@ SIDES = ("right", "left")  # side index 0 = right, 1 = left (everywhere in contr
 ENCODINGS = ("angles", "pca")
 HEADINGS = ("stance_foot", "initial", "steer")  # the root target's yaw reference
 ROOT_TORQUES = ("swing", "support")  # which thighs take the reaction of tau_root
+ANKLES = ("joint", "ground")  # what the ankles' pitch targets are relative to
 _PCA_ROOT = {"all": 3, "pitch_roll": 2, "none": 0}  # mocap.pca root modes -> root angles
 
 
@@ -83,6 +85,8 @@ class BodyLayout:
         ankle_twist: per side the angular DOF index of the ankle's twist (`*_ankle_z`,
             about the foot's up axis), or -1 where the body has none (`Structure`'s
             heading "steer" needs it).
+        ankle_pitch: per side the angular DOF index of the ankle's pitch (`*_ankle_y`),
+            or -1 (`Structure.ankles` "ground" needs it).
     """
 
     nchar: int
@@ -96,6 +100,7 @@ class BodyLayout:
     hip_joint: tuple
     part_names: tuple
     ankle_twist: tuple = (-1, -1)
+    ankle_pitch: tuple = (-1, -1)
 
     @property
     def ngroups(self) -> int:
@@ -163,11 +168,13 @@ def body_layout(body) -> BodyLayout:
     ang = list(model.dof_names()[6:])
     twist = tuple(ang.index(f"{s}_ankle_z") if f"{s}_ankle_z" in ang else -1
                   for s in ("r", "l"))
+    pitch = tuple(ang.index(f"{s}_ankle_y") if f"{s}_ankle_y" in ang else -1
+                  for s in ("r", "l"))
     return BodyLayout(nchar=len(parts), ndof=model.ndof, nang=model.nang,
                       group_names=tuple(groups), dof_group=tuple(dof_group),
                       thigh=tuple(thigh), foot_parts=tuple(feet), hip_dofs=tuple(hips),
                       hip_joint=tuple(hip_joint), part_names=tuple(names),
-                      ankle_twist=twist)
+                      ankle_twist=twist, ankle_pitch=pitch)
 
 
 @dataclass(frozen=True)
@@ -204,6 +211,11 @@ class Structure:
             target heading (`control.lowlevel`; needs `BodyLayout.ankle_twist`).
         root_torque: which upper legs take the reaction of the root torque in Algorithm
             3: "support" (the supported feet's, default) or "swing" (`control.lowlevel`).
+        ankles: "joint" (default: the ankles' pitch targets are joint angles, foot
+            against shank) or "ground": both ankles' pitch targets are shifted by the
+            ground's slope along the pelvis' heading, so on a slope the shank keeps the
+            inclination to gravity the target gives it on flat ground, and the swing foot
+            lands parallel to the slope (`control.lowlevel`; no change on level ground).
     """
 
     layout: BodyLayout
@@ -216,6 +228,7 @@ class Structure:
     pca_root: int = 0
     heading: str = "stance_foot"
     root_torque: str = "support"
+    ankles: str = "joint"
 
     def __post_init__(self):
         m = len(self.kinds)
@@ -245,6 +258,11 @@ class Structure:
         if self.root_torque not in ROOT_TORQUES:
             raise ValueError(f"Structure: root_torque must be in {ROOT_TORQUES}, got "
                              f"{self.root_torque!r}")
+        if self.ankles not in ANKLES:
+            raise ValueError(f"Structure: ankles must be in {ANKLES}, got {self.ankles!r}")
+        if self.ankles == "ground" and min(self.layout.ankle_pitch) < 0:
+            raise ValueError("Structure: ankles 'ground' needs ankles with a pitch DOF "
+                             "(*_ankle_y)")
         if self.pca_root not in (0, 2, 3):
             raise ValueError(f"Structure: pca_root must be 0, 2 or 3, got {self.pca_root}")
 
@@ -286,7 +304,7 @@ class Structure:
 
 def make_structure(body, kinds, stance=None, loop=None, encoding="angles", npc=0,
                    pca_sincos=True, pca_root=0, heading="stance_foot",
-                   root_torque="support") -> Structure:
+                   root_torque="support", ankles="joint") -> Structure:
     """A `Structure` for a body (a `BodyModel`, a `HostInfo` or a `BodyLayout`).
 
     kinds: a sequence of "time" / "left" / "right" (or the letters "T", "L", "R" of eq.
@@ -297,7 +315,7 @@ def make_structure(body, kinds, stance=None, loop=None, encoding="angles", npc=0
     if stance is None or isinstance(stance, str):
         stance = (stance or "auto",) * len(kinds)
     return Structure(layout, kinds, tuple(stance), loop, encoding, int(npc), bool(pca_sincos),
-                     int(pca_root), heading, root_torque)
+                     int(pca_root), heading, root_torque, ankles)
 
 
 def pca_structure_fields(space) -> dict:

@@ -80,8 +80,9 @@ CONTROLLER_FORMAT = "physcap-controller/1"
 WORLD_KEYS = ("environment", "objects", "pushes", "attachments")
 _TOP_KEYS = ("format", "body", "height", "mass", "dt", "body_scale", "marker_offsets",
              *WORLD_KEYS, "gamma", "groups", "encoding", "initial", "states", "loop",
-             "heading")
+             "heading", "ankles")
 _HEADINGS = ("stance_foot", "initial", "steer")
+_ANKLES = ("joint", "ground")
 N_MARKERS = 15
 _STATE_KEYS = ("name", "target", "root", "alpha", "softness", "balance", "stance",
                "transition", "duration")
@@ -133,6 +134,7 @@ class ControllerFile:
     body_scale: tuple = ()  # (B, 3) per-part stretch of the height-scaled model, or ()
     marker_offsets: tuple = ()  # (15, 3) calibrated marker offsets in their parts, or ()
     heading: str = "stance_foot"  # the root yaw's reference (`control.Structure.heading`)
+    ankles: str = "joint"  # the ankle pitch targets' reference (`control.Structure.ankles`)
     source: str = field(default="<controller>", compare=False)
 
     @property
@@ -331,6 +333,9 @@ def parse_controller(d: Any, source: str = "<controller>") -> ControllerFile:
     heading = d.get("heading", "stance_foot")
     if heading not in _HEADINGS:
         raise err.key("heading")(f"must be one of {', '.join(_HEADINGS)}, got {heading!r}")
+    ankles = d.get("ankles", "joint")
+    if ankles not in _ANKLES:
+        raise err.key("ankles")(f"must be one of {', '.join(_ANKLES)}, got {ankles!r}")
     if enc == "pca" and len(basis) != (2 if sincos else 1) * (root + bm.nang):
         raise err.key("encoding").key("pca").key("basis")(
             f"must have {(2 if sincos else 1) * (root + bm.nang)} rows for {body} "
@@ -341,6 +346,7 @@ def parse_controller(d: Any, source: str = "<controller>") -> ControllerFile:
                           qdot0=qdot0, states=specs, initial_state=init_state, loop=loop,
                           pca_basis=basis, pca_mean=mean, pca_sincos=sincos, pca_root=root,
                           body_scale=body_scale, marker_offsets=offsets, heading=heading,
+                          ankles=ankles,
                           source=source)
 
 
@@ -406,7 +412,8 @@ def controller_to_dict(c: ControllerFile) -> dict:
         "groups": list(c.groups), "encoding": enc,
         "initial": {"q": list(c.q0), "qdot": list(c.qdot0), "state": c.initial_state},
         "states": states, "loop": c.loop,
-        **({"heading": c.heading} if c.heading != "stance_foot" else {})})
+        **({"heading": c.heading} if c.heading != "stance_foot" else {}),
+        **({"ankles": c.ankles} if c.ankles != "joint" else {})})
 
 
 def save_controller(path: str | os.PathLike, c: ControllerFile) -> str:
