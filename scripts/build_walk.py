@@ -48,47 +48,48 @@ OUT = ROOT / "configs" / "controllers" / "walk.json"
 DT = 1.0 / 120.0
 NAMES = ("right_stance_early", "right_stance_late", "left_stance_early", "left_stance_late")
 
-# The tuned parameter vector, found by --search (flat ground first, then --worlds with all
-# six worlds of scripts/walk_robustness.py, then --pushes 80, 120 and 180 N with those
-# worlds, then 150 N with heights counted from the ground plane: the command in the
-# module docstring). Angles in rad, vondrak18 conventions: hip_y < 0
-# flexes the thigh forward, knee > 0 bends, ankle_y > 0 points the toes down.
+# The tuned parameter vector (with HEADING "steer" and ANKLES "ground"), found by
+# --search from the vector of scripts/walk_push_theta.json (configs/controllers/
+# walk_push.json): on flat ground with --step-length 0.5 (10 s), then --worlds with all six
+# worlds of scripts/walk_robustness.py (20 s, then 40 s), then with --ankles ground (40 s,
+# twice), printed values rounded to 4 digits. Angles in rad, vondrak18 conventions:
+# hip_y < 0 flexes the thigh forward, knee > 0 bends, ankle_y > 0 points the toes down.
 THETA = {
-    "phi_early": 0.1364,  # s in each early state
-    "swh0": -0.9915,  # early swing hip, knee, ankle
-    "swk0": 1.1911,
-    "swa0": -0.5483,
-    "swh1": -0.4273,  # late swing
-    "swk1": 0.2041,
-    "swa1": 0.4395,
-    "sth0": -0.124,  # early stance hip, knee, ankle
-    "stk0": 0.1533,
-    "sta0": -0.0766,
-    "sth1": -0.1207,  # late stance
-    "stk1": -0.2298,
-    "sta1": -0.175,
-    "hipx": 0.0741,  # hip abduction (mirrored; > 0 moves the legs outwards)
-    "pitch": 0.3803,  # root pitch target (> 0 leans forward), every state
-    "spine": 0.1908,  # spine_y
-    "arm": 0.1655,  # shoulder swing (the swing side's arm goes back)
-    "elbow": -0.6431,  # elbow flexion
-    "b1_0": 0.1471,  # early balance vartheta (COM-COP, velocity, slerp weight)
-    "b2_0": 0.5381,
-    "b3_0": 0.2762,
-    "b1_1": -0.0203,  # late balance vartheta
-    "b2_1": 0.467,
-    "b3_1": 0.4384,
-    "a_root": 0.1222,  # alphas of the root rows and leg groups
-    "a_hip": 0.127,
-    "a_knee": 0.2011,
-    "a_ankle": 0.0908,
-    "s_hip": -1.6353,  # log10 softness of the hip group
-    "s_root": -2.3036,  # log10 softness of the root rows
-    "vx0": 0.9996,  # initial forward velocity (m/s)
+    "phi_early": 0.1485,  # s in each early state
+    "swh0": -1.0394,  # early swing hip, knee, ankle
+    "swk0": 1.2232,
+    "swa0": -0.5464,
+    "swh1": -0.5721,  # late swing
+    "swk1": 0.2784,
+    "swa1": 0.5209,
+    "sth0": -0.1327,  # early stance hip, knee, ankle
+    "stk0": 0.1474,
+    "sta0": -0.0589,
+    "sth1": 0.1743,  # late stance
+    "stk1": -0.2482,
+    "sta1": -0.1356,
+    "hipx": -0.1805,  # hip abduction (mirrored; > 0 moves the legs outwards)
+    "pitch": 0.2514,  # root pitch target (> 0 leans forward), every state
+    "spine": 0.2282,  # spine_y
+    "arm": 0.2047,  # shoulder swing (the swing side's arm goes back)
+    "elbow": -0.7515,  # elbow flexion
+    "b1_0": 0.0721,  # early balance vartheta (COM-COP, velocity, slerp weight)
+    "b2_0": 0.4235,
+    "b3_0": 0.2652,
+    "b1_1": -0.3406,  # late balance vartheta
+    "b2_1": 0.2959,
+    "b3_1": 0.6702,
+    "a_root": 0.0856,  # alphas of the root rows and leg groups
+    "a_hip": 0.1519,
+    "a_knee": 0.1602,
+    "a_ankle": 0.0671,
+    "s_hip": -1.2103,  # log10 softness of the hip group
+    "s_root": -4.5436,  # log10 softness of the root rows
+    "vx0": 1.0105,  # initial forward velocity (m/s)
 }
 KEYS = tuple(THETA)
-HEADING = "stance_foot"  # Structure.heading of the walk (--heading)
-ANKLES = "joint"  # Structure.ankles of the walk (--ankles)
+HEADING = "steer"  # Structure.heading of the walk (--heading)
+ANKLES = "ground"  # Structure.ankles of the walk (--ankles)
 
 
 def _layout_info():
@@ -460,9 +461,9 @@ def main(argv=None):
     ap.add_argument("--start", help="JSON file of a parameter vector to start the search at")
     ap.add_argument("--step-length", type=float, default=0.0, help="search for this "
                     "step length (m) too (`score`)")
-    ap.add_argument("--heading", default="stance_foot", choices=("stance_foot", "initial",
+    ap.add_argument("--heading", default="steer", choices=("stance_foot", "initial",
                     "steer"), help="the walk's Structure.heading (default %(default)s)")
-    ap.add_argument("--ankles", default="joint", choices=("joint", "ground"),
+    ap.add_argument("--ankles", default="ground", choices=("joint", "ground"),
                     help="the walk's Structure.ankles (default %(default)s)")
     a = ap.parse_args(argv)
     global TARGET_STEP, HEADING, ANKLES

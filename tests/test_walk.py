@@ -40,6 +40,18 @@ def test_file_is_what_the_build_script_writes(walk):
     assert built == on_disk
 
 
+def test_push_variant_is_what_the_build_script_writes():
+    """configs/controllers/walk_push.json: the parameter vector of
+    scripts/walk_push_theta.json with heading "stance_foot" and ankles "joint"."""
+    bw = _script("build_walk")
+    bw.HEADING, bw.ANKLES = "stance_foot", "joint"
+    theta = json.loads((ROOT / "scripts" / "walk_push_theta.json").read_text())
+    _, _, cf = bw.controller(theta)
+    on_disk = json.loads((ROOT / "configs" / "controllers" / "walk_push.json").read_text())
+    assert json.loads(json.dumps(controller_to_dict(cf))) == on_disk
+    assert "heading" not in on_disk and "ankles" not in on_disk
+
+
 def _mirror(names, v):
     """Swap r_/l_ DOFs; x and z angles change sign (the sagittal plane is x-z)."""
     idx = {n: i for i, n in enumerate(names)}
