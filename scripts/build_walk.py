@@ -224,8 +224,8 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
     get these force vectors (N) per simulated world (the model's push forces batched).
     Returns a dict of (B,) arrays: t_fall (s, inf if it never fell: pelvis or head below
     60 % of their initial height, or non-finite), com (B, 3) final centre of mass,
-    com_path (B, K, 3) the COM at the chunk ends, yaw_path (B, K) the pelvis' yaw (rad)
-    there, steps (B,) FSM transitions into a stance state (steps taken)."""
+    com_path (B, K, 3) the COM at the chunk ends, steps (B,) FSM transitions into a
+    stance state (steps taken)."""
     import jax
     import jax.numpy as jnp
 
@@ -260,7 +260,7 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
 
     h0 = fall_heights(model, np.asarray(states.xpos), head)  # (B, 2)
     t_fall = np.full(nb, np.inf)
-    path, yaws = [], []
+    path = []
     done = 0
     prev_index = np.asarray(ps.index)
     steps = np.zeros(nb, int)
@@ -275,15 +275,11 @@ def simulate_batch(thetas, seconds: float, cf_world=None, chunk_s: float = 0.5,
         bad = np.asarray(nonfinite).any(0) | is_fallen(model, x, head, h0)
         t_fall = np.where(bad & ~np.isfinite(t_fall), done * DT, t_fall)
         path.append(np.einsum("b,nbi->ni", mass, np.nan_to_num(x[:, :nchar])) / mass.sum())
-        qp = np.asarray(states.xquat)[:, 0]  # pelvis wxyz
-        yaws.append(np.arctan2(2 * (qp[:, 0] * qp[:, 3] + qp[:, 1] * qp[:, 2]),
-                               1 - 2 * (qp[:, 2] ** 2 + qp[:, 3] ** 2)))
     path = np.stack(path, 1)
     if TARGET_STEP:  # every transition into a stance state, from the per-step trace
         tr = np.asarray(ps.trace_index)
         steps = np.sum((tr[:, 1:] != tr[:, :-1]) & (tr[:, 1:] % 2 == 0), 1)
-    return {"t_fall": t_fall, "com": path[:, -1], "com_path": path, "steps": steps,
-            "yaw_path": np.stack(yaws, 1)}
+    return {"t_fall": t_fall, "com": path[:, -1], "com_path": path, "steps": steps}
 
 
 TARGET_STEP = None  # m: with --step-length, `score` also wants this step length
@@ -444,6 +440,7 @@ def summary(theta=None, seconds: float = 10.0):
 
 
 def main(argv=None):
+    global TARGET_STEP, HEADING, ANKLES
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--check", type=float, default=0.0, help="simulate S seconds, print")
@@ -461,12 +458,14 @@ def main(argv=None):
     ap.add_argument("--start", help="JSON file of a parameter vector to start the search at")
     ap.add_argument("--step-length", type=float, default=0.0, help="search for this "
                     "step length (m) too (`score`)")
-    ap.add_argument("--heading", default="steer", choices=("stance_foot", "initial",
-                    "steer"), help="the walk's Structure.heading (default %(default)s)")
-    ap.add_argument("--ankles", default="ground", choices=("joint", "ground"),
+    from physcap_jax.control.params import ANKLES as ankle_modes
+    from physcap_jax.control.params import HEADINGS
+
+    ap.add_argument("--heading", default=HEADING, choices=HEADINGS,
+                    help="the walk's Structure.heading (default %(default)s)")
+    ap.add_argument("--ankles", default=ANKLES, choices=ankle_modes,
                     help="the walk's Structure.ankles (default %(default)s)")
     a = ap.parse_args(argv)
-    global TARGET_STEP, HEADING, ANKLES
     TARGET_STEP = a.step_length or None
     HEADING = a.heading
     ANKLES = a.ankles

@@ -350,8 +350,7 @@ def test_ground_ankles_follow_the_slope_along_the_heading(world):
     s5 = np.deg2rad(5.0)
     up5 = jnp.asarray([-np.sin(s5), 0.0, np.cos(s5)], jnp.float32)  # rises along +x
     for yaw, rise in ((0.0, s5), (np.pi, -s5), (np.pi / 2, 0.0), (np.pi / 4, None)):
-        mat = jnp.asarray(euler_to_mat_np([yaw], "z"), jnp.float32)
-        out = np.asarray(_ground_ankles(t, lay, mat, up5))
+        out = np.asarray(_ground_ankles(t, lay, jnp.float32(yaw), up5))
         if rise is None:  # along the diagonal: sin(rise) = sin(5 deg) cos(45 deg)
             rise = np.arcsin(np.sin(s5) * np.cos(np.pi / 4))
         d = out - np.asarray(t)

@@ -184,7 +184,7 @@ def _onehot_rows(n, rows, dtype):
     return jnp.asarray(out, dtype)
 
 
-def _steer(targets, lay, model, state, pelvis_mat, stance, want):
+def _steer(targets, lay, angles, yaw, stance, want):
     """Heading control through the stance ankle (`Structure.heading` "steer").
 
     The saddle hips and the hinge knee have no twist, so a leg standing on its foot holds
@@ -193,15 +193,15 @@ def _steer(targets, lay, model, state, pelvis_mat, stance, want):
     angle that puts the pelvis at the wanted yaw `want` with the foot where it is: its
     current angle plus the pelvis' yaw error (wrapped to (-pi, pi]); the ankle group's
     alpha sets how fast the motor closes it. The swing foot lands with the pelvis' yaw
-    (its own twist target unchanged), so each step starts from the corrected heading."""
+    (its own twist target unchanged), so each step starts from the corrected heading.
+    `angles`: the current joint angles (nang,); `yaw`: the pelvis' current yaw."""
     tw = np.asarray(lay.ankle_twist, int)
-    yaw = jnp.arctan2(pelvis_mat[1, 0], pelvis_mat[0, 0])
     err = jnp.arctan2(jnp.sin(yaw - want), jnp.cos(yaw - want))
-    now = joint_angles(model, state)[tw]  # (2,) twist angles of both ankles
+    now = angles[tw]  # (2,) twist angles of both ankles
     return targets.at[tw].set(jnp.where(stance == jnp.arange(2), now + err, targets[tw]))
 
 
-def _ground_ankles(targets, lay, pelvis_mat, normal):
+def _ground_ankles(targets, lay, yaw, normal):
     """Ankle pitch targets relative to the ground's slope (`Structure.ankles` "ground").
 
     The ground rises along the pelvis' heading h (horizontal unit vector) by the angle
@@ -209,8 +209,8 @@ def _ground_ankles(targets, lay, pelvis_mat, normal):
     pitched toes-up by s, so the ankle angle that gives the shank its level-ground
     inclination is the target minus s (ankle_y > 0 points the toes down), on both sides:
     the stance shank keeps its lean against gravity, the swing foot meets the slope flat.
+    `yaw`: the pelvis' current yaw.
     """
-    yaw = jnp.arctan2(pelvis_mat[1, 0], pelvis_mat[0, 0])
     h = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
     rise = jnp.arcsin(jnp.clip(-jnp.dot(normal, h), -1.0, 1.0))
     pitch = np.asarray(lay.ankle_pitch, int)
@@ -278,11 +278,13 @@ def control_terms(structure: Structure, params: ControllerParams, pstate: Policy
         heading = jnp.arctan2(foot_rot[1, 0], foot_rot[0, 0])
     else:
         heading = pstate.heading
+    angles = joint_angles(model, state)
+    pelvis_yaw = jnp.arctan2(mats[0][1, 0], mats[0][0, 0])
     if structure.heading == "steer":
-        targets = _steer(targets, lay, model, state, mats[0], stance,
+        targets = _steer(targets, lay, angles, pelvis_yaw, stance,
                          heading + params.root_target[index, 0])
     if structure.ankles == "ground":
-        targets = _ground_ankles(targets, lay, mats[0], normal)
+        targets = _ground_ankles(targets, lay, pelvis_yaw, normal)
     root_quat = root_target_quat(params, index, heading)
     ctrl1 = pass_one_control(structure, params, index, targets, root_quat, nb, dtype)
     # pass 1 warm-starts from its own previous impulses (PolicyState.lam), not from the
@@ -295,7 +297,7 @@ def control_terms(structure: Structure, params: ControllerParams, pstate: Policy
 
     # pass 2: root rows off, -tau on the swing thigh, +tau on the pelvis; the swing hip's
     # motor rows replaced by their pass-1 torque (Algorithm 3, lines 3-4)
-    axes = dof_axes(model, state, joint_angles(model, state))  # (nang, 3)
+    axes = dof_axes(model, state, angles)  # (nang, 3)
     m0 = topo.motor_row_start
     lam_hip = lam[m0 + hip_dofs]  # (2 sides, 2)
     tau_hip = jnp.einsum("sk,ski->si", lam_hip, axes[hip_dofs]) / dt  # on each thigh
