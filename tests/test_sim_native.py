@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -135,6 +136,52 @@ def test_a_single_world_matches_the_pure_jax_solve(solve_args):
             np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * (np.abs(a).max() + 1e-3),
                                        err_msg=f"{name} world {i}")
             np.testing.assert_array_equal(c, b[..., 0], err_msg=f"{name} world {i}")
+
+
+def _pinned(topo, args, slots, worlds):
+    """`solve_args` with the three rows of contact `slots` pinned to zero (bounds [0, 0],
+    friction 0, pseudo bounds [0, 0], no warm start) in the worlds `worlds` (a slice)."""
+    rows, v, minv, iinv, lam0, omega, beta = args
+    idx = np.concatenate([topo.contact_row_start + 3 * np.asarray(slots) + k
+                          for k in range(3)])
+    z = lambda x: x.at[idx, worlds].set(0.0)
+    names = ("lo", "hi", "mu", "plo", "phi")
+    rows = eqx.tree_at(lambda r: [getattr(r, k) for k in names], rows,
+                       [z(getattr(rows, k)) for k in names])
+    return (rows, v, minv, iinv, z(lam0), omega, beta), idx
+
+
+def test_rows_pinned_to_zero_are_skipped_to_the_same_bits(solve_args):
+    """The kernel leaves out of its sweeps the rows pinned to zero in every world of a
+    tile (SolverOptions.contact_skip's far contacts, motors without torque). Ten contact
+    slots that do not push pinned in all 11 worlds and those that push in world 9 pinned
+    in world 9 only: the solve matches the pure-JAX solve, which sweeps every row, to float32
+    round-off; the pinned impulses are exactly zero; and world 9 alone, whose tile of one
+    skips them, gives the bits it gets in the batch, whose tile sweeps them for the
+    other worlds."""
+    from physcap_jax.sim import solver
+
+    topo, args = solve_args
+    kernel = jit(lambda a: solver._solve_native(topo, *a))
+    lam_n = np.asarray(kernel(args)[2])[topo.contact_row_start::3][:topo.ncp]
+    pushing = np.nonzero((lam_n[:, 9] > 0) & (lam_n[:, :9].max(1) > 0))[0]
+    free = np.nonzero(lam_n.max(1) == 0)[0]
+    assert len(pushing) >= 2 and len(free) >= 10
+    args, idx_all = _pinned(topo, args, free[:10], slice(None))
+    args, idx_9 = _pinned(topo, args, pushing[:4], slice(9, 10))
+    got = kernel(args)
+    ref = jit(lambda a: solver._solve_jax(topo, *a))(args)
+    for name, a, b in zip(("v", "p", "lam", "rmax", "rrms"), ref, got):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-5 * (np.abs(a).max() + 1e-3),
+                                   err_msg=name)
+    lam = np.asarray(got[2])
+    assert np.all(lam[idx_all] == 0) and np.all(lam[idx_9, 9] == 0)
+    assert np.abs(lam[idx_9][:, :9]).max() > 0  # the other worlds' rows push
+    alone = kernel(jax.tree_util.tree_map(lambda x: x[..., 9:10], args))
+    for name, x, y in zip(("v", "p", "lam", "rmax", "rrms"), got, alone):
+        np.testing.assert_array_equal(np.asarray(x)[..., 9], np.asarray(y)[..., 0],
+                                      err_msg=name)
 
 
 def test_vmap_of_a_batch_last_solve_is_one_kernel_call(solve_args):

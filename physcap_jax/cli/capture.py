@@ -29,8 +29,10 @@ def register(sub, fmt) -> None:
             "of a stage simulated as one batch), then refine the structure (transitions "
             "on foot contact, a loop) when that costs less than 15 % of the objective.",
             "With --prior the state targets are coefficients of a PCA pose space (U t + b, "
-            "eq. 5.12) inside +-4 sigma (eq. 5.26); --prior auto and gradient refinement "
-            "are not built yet."),
+            "eq. 5.12) inside +-4 sigma (eq. 5.26); --prior auto runs a capture with each "
+            "space and keeps the lowest objective. --grad-refine then descends the "
+            "objective's gradient through the simulator (optax Adam) and keeps the result "
+            "only when it lowers the objective."),
         epilog=_paragraphs(
             "Outputs in DIR: controller.json (replayable alone: `physcap replay "
             "DIR/controller.json --seconds S --fps F` gives DIR/motion.npz again), "

@@ -220,6 +220,7 @@ class Model(eqx.Module):
     limit_erp: jax.Array
     contact_erp: jax.Array
     contact_cfm: jax.Array
+    contact_skip: jax.Array  # () far contacts pinned to zero (SolverOptions.contact_skip)
     omega: jax.Array  # () PGS over-relaxation
     momentum: jax.Array  # () heavy-ball momentum between PGS sweeps (sim.solver)
     warm_factor: jax.Array  # () fraction of last step's impulses used as a warm start
@@ -347,6 +348,15 @@ class SolverOptions:
     limit_erp: float = 0.5
     contact_erp: float = 0.2  # standing: deepest corner 1.1 mm (0.3: 1.8-2.0 mm; docs/design.md)
     contact_cfm: float = 1e-6
+    # a contact slot farther from the environment than this (m) plus its approach within
+    # the step (dist > contact_skip + dt max(-v_n, 0)), and not warm-started, gets no
+    # impulse this step: its rows are pinned to zero, which the CPU kernel leaves out of
+    # its sweeps (faster: docs/performance.md). inf (the default) pins none. Off by default
+    # because the 16 sweeps do not converge: during an impact a separating slot a few cm
+    # away can take an impulse that a pinned one does not, and a chaotic motion then
+    # diverges (a 0.3 m drop: 8 of 64 worlds differ after 5 s at 0.1 m; standing worlds
+    # keep their bits)
+    contact_skip: float = float("inf")
     limit_projection: float = 0.2
     sweep_unroll: int = 1  # sweeps per iteration of the compiled loop (static; speed only)
     warmstart_grad: bool = False  # static; AD through the warm-start impulses (see above)
@@ -1029,7 +1039,8 @@ def _environment_arrays(planes, boxes, dtype) -> dict:
 
 def _option_arrays(options: SolverOptions, dtype) -> dict:
     """`Model` fields of the traced solver settings."""
-    names = ("joint_erp", "joint_cfm", "limit_erp", "contact_erp", "contact_cfm", "omega",
+    names = ("joint_erp", "joint_cfm", "limit_erp", "contact_erp", "contact_cfm",
+             "contact_skip", "omega",
              "momentum", "warm_factor", "limit_projection")
     return {k: _array(getattr(options, k), dtype) for k in names}
 

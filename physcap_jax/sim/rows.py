@@ -624,14 +624,24 @@ def build_rows(model, state, vel, angvel, ctrl):
     big = jnp.full(jrhs.shape, INF, dtype)
     lo = jnp.concatenate([-big, jnp.zeros_like(lrhs), -mb,
                           jnp.zeros(3 * ncp, dtype)])
-    hi = jnp.concatenate([big, jnp.full(lrhs.shape, INF, dtype), mb,
-                          jnp.tile(jnp.array([INF, 0.0, 0.0], dtype), ncp)])
+    # a slot too far to be reached within the step, and without a warm start, is pinned
+    # to zero (bounds [0, 0], friction 0): the sweeps would leave its impulse at zero
+    # anyway, and the CPU kernel skips it (SolverOptions.contact_skip). A slot's last
+    # impulse may belong to another corner of its box (contact_slots picks the deepest),
+    # so a warm-started slot is swept as before
+    near = con.dist <= model.contact_skip + model.dt * jnp.maximum(-vn, 0.0)
+    if t.warmstart:
+        c0 = t.contact_row_start
+        near = near | (state.lam[c0:c0 + 3 * ncp:3] != 0.0)
+    zc = jnp.zeros_like(con.dist)
+    reach = jnp.stack([jnp.where(near, INF, 0.0).astype(dtype), zc, zc], 1).reshape(-1)
+    hi = jnp.concatenate([big, jnp.full(lrhs.shape, INF, dtype), mb, reach])
     mu = jnp.concatenate([jnp.zeros(jrhs.shape[0] + 2 * t.nang, dtype),
-                          (con.friction[:, None] * jnp.array([0.0, 1.0, 1.0], dtype)).reshape(-1)])
+                          (jnp.where(near, con.friction, 0.0)[:, None]
+                           * jnp.array([0.0, 1.0, 1.0], dtype)).reshape(-1)])
     zl = jnp.zeros_like(lrhs)
     plo = jnp.concatenate([-big, zl, zl, jnp.zeros(3 * ncp, dtype)])
-    phi = jnp.concatenate([big, zl + INF, zl,
-                           jnp.tile(jnp.array([INF, 0.0, 0.0], dtype), ncp)])
+    phi = jnp.concatenate([big, zl + INF, zl, reach])
     if t.nself:  # self-collision rows after the environment contacts
         ns = t.nself
         sjx, sjy, srhs, sprhs, _ = self_rows(model, state, vel, angvel, mats)

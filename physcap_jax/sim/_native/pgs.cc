@@ -80,6 +80,15 @@ PHYSCAP_INLINE float Lane(const float& x, int) { return x; }
 template <class V>
 PHYSCAP_INLINE auto NonzeroBit(const V& x, int32_t bit) { return (x != V{}) & bit; }
 PHYSCAP_INLINE int32_t NonzeroBit(float x, int32_t bit) { return x != 0.f ? bit : 0; }
+// whether every lane of a compare's mask is set
+template <class M>
+PHYSCAP_INLINE bool AllSet(const M& m) {
+  bool all = true;
+  for (size_t l = 0; l < sizeof(M) / sizeof(int32_t); ++l) all = all && m[l] != 0;
+  return all;
+}
+PHYSCAP_INLINE bool AllSet(bool m) { return m; }
+PHYSCAP_INLINE bool AllSet(int m) { return m != 0; }
 constexpr int kTile = Wide::n;
 constexpr int kAlone = 1;  // leftover worlds up to this many are solved in tiles of one
 
@@ -235,8 +244,12 @@ template <class T>
 struct Tile {
   VBuf<T> rows, v, vprev, p, pprev, lam, lprev, plam, plprev, minv, iinv, om, mo;
   Sparse* zs = nullptr;
-  int64_t nzs = 0;
-  ~Tile() { std::free(zs); }
+  int32_t* act = nullptr;  // the entries the sweeps update (`SetUp`), in order
+  int64_t nzs = 0, nact = 0;
+  ~Tile() {
+    std::free(zs);
+    std::free(act);
+  }
   void reserve(int64_t ne, int64_t nb) {
     const int64_t nv = (nb + 1) * 6;
     rows.reserve(ne * kFields);
@@ -248,20 +261,29 @@ struct Tile {
     mo.reserve(1);
     if (ne > nzs) {
       std::free(zs);
+      std::free(act);
       nzs = ne;
       zs = static_cast<Sparse*>(std::malloc(sizeof(Sparse) * ne));
+      act = static_cast<int32_t*>(std::malloc(sizeof(int32_t) * ne));
     }
   }
 };
 
 // The set-up of solver._colour_setup / _set_up_colours for one tile, on the gathered
 // rows: M^-1 J^T and the inverse diagonal, the structural zeros, the warm-start impulses
-// clipped to their bounds and applied.
+// clipped to their bounds and applied, and the list of the entries the sweeps update.
+// An entry pinned to zero in every world of the tile is left out of it: its bounds are
+// [0, 0] (a friction row: mu = 0), so is its split-impulse pseudo row's if it has one,
+// and its warm start is 0, so every update of the reference projects its impulse back
+// to 0 and adds zeros to the velocities (the far contacts of SolverOptions.contact_skip
+// are such rows). Skipping it gives the same bits (up to the sign of a zero); so does
+// leaving it out of the residual, where a row at both bounds counts 0.
 template <class T>
 PHYSCAP_INLINE void SetUp(const Index& I, int64_t nb, Tile<T>& t) {
   typedef typename T::vf vf;
   typedef typename T::vi vi;
   const vf zero = vf{};
+  t.nact = 0;
   for (int64_t e = 0; e < I.ne; ++e) {
     vf* r = t.rows.data() + e * kFields;
     const int32_t bodies[2] = {I.bx[e], I.by[e]};
@@ -317,6 +339,12 @@ PHYSCAP_INLINE void SetUp(const Index& I, int64_t nb, Tile<T>& t) {
     vf* vx = t.v.data() + static_cast<int64_t>(I.bx[e]) * 6;
     vf* vy = t.v.data() + static_cast<int64_t>(I.by[e]) * 6;
     Apply(r, vx, vy, l0, z);
+    auto pinned = I.norm[e] >= 0 ? (r[kSc + kMu] == zero)
+                                 : ((r[kSc + kLo] == zero) & (r[kSc + kHi] == zero));
+    pinned = pinned & (l0 == zero);
+    if (I.split[e]) pinned = pinned & (r[kSc + kPlo] == zero) & (r[kSc + kPhi] == zero);
+    t.act[t.nact] = static_cast<int32_t>(e);
+    t.nact += !AllSet(pinned);  // written, then kept or not
   }
   for (int k = 0; k < 6; ++k) t.v[nb * 6 + k] = zero;  // the world stays at rest
 }
@@ -324,9 +352,10 @@ PHYSCAP_INLINE void SetUp(const Index& I, int64_t nb, Tile<T>& t) {
 // One sweep (solver._sweep_compact): per entry the split-impulse pseudo row, then the
 // real row, its impulse projected onto [lo, hi] or onto +-mu lambda_n (3.4.4).
 template <class V>
-PHYSCAP_INLINE void Sweep(const Index& I, const V* rows, const Sparse* zs, const V& om,
-                          V* v, V* p, V* lam, V* plam) {
-  for (int64_t e = 0; e < I.ne; ++e) {
+PHYSCAP_INLINE void Sweep(const Index& I, const int32_t* act, int64_t nact, const V* rows,
+                          const Sparse* zs, const V& om, V* v, V* p, V* lam, V* plam) {
+  for (int64_t q = 0; q < nact; ++q) {
+    const int64_t e = act[q];
     const V* r = rows + e * kFields;
     const Sparse& z = zs[e];
     const V dinv = r[kDinv];
@@ -365,11 +394,13 @@ PHYSCAP_INLINE void Extrapolate(V* x, V* prev, int64_t n, const V& b) {
 // The LCP residual of solver._residual: per row J v + cfm lambda - rhs, projected on the
 // active bounds; returns (max |.|, sum of squares) over the entries.
 template <class V>
-PHYSCAP_INLINE void Residual(const Index& I, const V* rows, const Sparse* zs, const V* v,
-                             const V* lam, V* mx, V* sq) {
+PHYSCAP_INLINE void Residual(const Index& I, const int32_t* act, int64_t nact,
+                             const V* rows, const Sparse* zs, const V* v, const V* lam,
+                             V* mx, V* sq) {
   const V tol = Splat<V>(1e-7f), zero = V{};
   V m = zero, s = zero;
-  for (int64_t e = 0; e < I.ne; ++e) {
+  for (int64_t q = 0; q < nact; ++q) {
+    const int64_t e = act[q];
     const V* r = rows + e * kFields;
     const V l = lam[e];
     const V jv = Dot(r, v + static_cast<int64_t>(I.bx[e]) * 6,
@@ -412,10 +443,10 @@ PHYSCAP_INLINE void SolveTile(const Index& I, int64_t nb, int64_t nsweeps, Tile<
       Extrapolate(t.p.data(), t.pprev.data(), nv, b);
       Extrapolate(t.plam.data(), t.plprev.data(), I.ne, b);
     }
-    Sweep(I, t.rows.data(), t.zs, t.om[0], t.v.data(), t.p.data(), t.lam.data(),
-          t.plam.data());
+    Sweep(I, t.act, t.nact, t.rows.data(), t.zs, t.om[0], t.v.data(), t.p.data(),
+          t.lam.data(), t.plam.data());
   }
-  Residual(I, t.rows.data(), t.zs, t.v.data(), t.lam.data(), mx, sq);
+  Residual(I, t.act, t.nact, t.rows.data(), t.zs, t.v.data(), t.lam.data(), mx, sq);
 }
 
 // the arithmetic of each width, compiled for each vector extension
