@@ -625,10 +625,11 @@ def build_rows(model, state, vel, angvel, ctrl):
     lo = jnp.concatenate([-big, jnp.zeros_like(lrhs), -mb,
                           jnp.zeros(3 * ncp, dtype)])
     # a slot too far to be reached within the step, and without a warm start, is pinned
-    # to zero (bounds [0, 0], friction 0): the sweeps would leave its impulse at zero
-    # anyway, and the CPU kernel skips it (SolverOptions.contact_skip). A slot's last
-    # impulse may belong to another corner of its box (contact_slots picks the deepest),
-    # so a warm-started slot is swept as before
+    # to zero (bounds [0, 0], friction 0), which the CPU kernel skips
+    # (SolverOptions.contact_skip). Swept, such a slot nearly always keeps a zero impulse
+    # too; not always, since the sweeps do not converge (docs/performance.md). A slot's
+    # last impulse may belong to another corner of its box (contact_slots picks the
+    # deepest), so a warm-started slot is swept as before
     near = con.dist <= model.contact_skip + model.dt * jnp.maximum(-vn, 0.0)
     if t.warmstart:
         c0 = t.contact_row_start
