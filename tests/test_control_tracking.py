@@ -223,3 +223,23 @@ def test_stance_targets_turn_the_pelvis_through_the_stance_hips(world):
     q_d_air = q_d.at[2].add(0.5)
     np.testing.assert_array_equal(np.asarray(stance_targets(lay, p, w.model, air, q_d_air)),
                                   np.asarray(q_d_air))
+
+
+@pytest.mark.parametrize("n", [1, 3, 6])
+def test_spd_solve_matches_numpy_on_a_batch(n):
+    """`spd_solve` (the unrolled Cholesky of pass 1's 6 x 6 Woodbury system) against
+    numpy's LU solve, vmapped over 50 random positive definite systems of the form
+    I + w J J^T, w up to 100."""
+    import jax
+
+    from physcap_jax.control.tracking import spd_solve
+
+    rng = np.random.default_rng(n)
+    j = rng.normal(size=(50, n, 37))
+    w = rng.uniform(0.0, 100.0, size=(50, 1, 1))
+    a = np.eye(n) + w * j @ np.swapaxes(j, 1, 2)
+    b = rng.normal(size=(50, n)) * 10
+    ref = np.linalg.solve(a, b[..., None])[..., 0]
+    got = np.asarray(jax.jit(jax.vmap(spd_solve))(jnp.asarray(a, jnp.float32),
+                                                  jnp.asarray(b, jnp.float32)))
+    np.testing.assert_allclose(got, ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())

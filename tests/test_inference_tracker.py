@@ -128,3 +128,43 @@ def test_tracker_compiles_once_per_configuration(scene):
     rc = c.run()
     np.testing.assert_allclose(rb.records["q"], rc.records["q"], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(rb.loglik, rc.loglik, rtol=1e-4, atol=1e-4)
+
+
+_SPLIT_RUN = """
+import os, sys
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + \\
+    " --xla_force_host_platform_device_count=2"
+import numpy as np
+import jax
+import jax.numpy as jnp
+sys.path.insert(0, sys.argv[1])
+import test_inference_tracker as t
+from physcap_jax.inference.tracker import TrackSettings, build_tracker
+assert len(jax.local_devices()) == 2
+body, qs, masks, cams, _, prior = t.scene.__wrapped__()
+s = TrackSettings(method="physics", particles=512, noise="plausible")
+tr = build_tracker(s, masks, cams, 30.0, qs[0], body, prior, devices="auto")
+res = tr.run()
+assert tr.devices == 2
+valid = np.asarray(res.records["valid"][1:])
+assert valid.mean() > 0.5, valid.mean()
+assert np.all(np.isfinite(np.asarray(res.records["q"])))
+print("split ok")
+"""
+
+
+def test_the_physics_filter_split_over_two_devices_runs(tmp_path):
+    """The physics filter with 512 particles split over two CPU devices (`physcap track
+    --split`) runs to the end, most particles valid. Pass 1 of its control once solved
+    with LAPACK's batched LU, whose thread-pool tasks deadlocked when both devices ran it
+    at this batch (it hung; 8 particles did not), so the run has a time limit."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "split_run.py"
+    script.write_text(_SPLIT_RUN)
+    out = subprocess.run([sys.executable, str(script), os.path.dirname(__file__)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "split ok" in out.stdout

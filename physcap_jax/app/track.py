@@ -219,8 +219,7 @@ def track_capture(capture, out, *, views: str | None = None, frames: str | None 
         video, plot: write overlay.mp4 / track.png.
         progress: a tqdm bar per frame on stderr.
         devices: None (one device, the default) or "auto": split the particles over the
-            local devices (shard_map); "auto" hangs in the motion model on a 2-device
-            CPU (a deadlock not yet understood), so it is off.
+            local devices (shard_map) when they divide evenly (`physcap track --split`).
         **settings: `inference.settings.TrackSettings` fields (method, prior, noise,
             particles, seed, rho, likelihood_scale, ...; their defaults where left out).
 
@@ -288,7 +287,8 @@ def track_capture(capture, out, *, views: str | None = None, frames: str | None 
         "capture": str(capture), "out": str(out), "method": s.method,
         "prior": s.prior if s.method != "physics" else "exemplars (active) / passive",
         "noise": s.noise if s.method == "physics" else "additive",
-        "estimate": est["estimate"], "particles": s.particles, "views": vsel,
+        "estimate": est["estimate"], "particles": s.particles, "devices": tr.devices,
+        "views": vsel,
         "frames": [lo, hi], "fps": cap.fps, "sim_steps_per_frame": tr.steps,
         "image_size": [int(obs.shape[3]), int(obs.shape[2])], "seed": s.seed,
         "settings": {k: getattr(s, k) for k in s.__dataclass_fields__},

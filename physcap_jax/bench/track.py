@@ -152,6 +152,7 @@ def bench_track(methods=DEFAULT_METHODS, particles=DEFAULT_PARTICLES, views=DEFA
                        "motion_s": steady_m, "render_likelihood_s": steady_l,
                        "views": int(V), "width": WIDTH, "height": HEIGHT,
                        "sim_steps_per_frame": tr.steps,
+                       "devices": tr.devices,
                        "state_mb": _state_mb(tr.init(jax.random.PRNGKey(0))),
                        **machine_fields()}
                 if method == "physics":

@@ -272,6 +272,9 @@ def add_track_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cpu-devices", type=int, default=None, metavar="N",
                         help="JAX CPU devices to split the particles over (default: one per "
                              "core)")
+    parser.add_argument("--split", action="store_true",
+                        help="split the particles over the CPU devices (`physcap track "
+                             "--split`); default: one device")
 
 
 def track_table(rows: list[dict]) -> str:
@@ -295,7 +298,8 @@ def run_track(args) -> tuple[list[dict], str]:
         raise ValueError(f"--methods: expected physics, pf or apf, got {args.methods!r}")
     t0 = time.perf_counter()
     rows = btrack.bench_track(methods, args.particles, args.views, frames=args.frames,
-                              prior=args.prior, progress=sys.stderr)
+                              prior=args.prior, progress=sys.stderr,
+                              devices="auto" if args.split else None)
     print(json.dumps(rows, indent=1) if args.json else track_table(rows))
     best = max(rows, key=lambda r: r["per_s"])
     return rows, (f"bench track: {len(rows)} rows in {time.perf_counter() - t0:.0f} s; "

@@ -98,6 +98,10 @@ def register(sub, fmt) -> None:
                         "%(default)s)")
     t.add_argument("--no-video", action="store_true", help="do not write overlay.mp4")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--split", action="store_true",
+                   help="split the particles over the CPU devices (one per core) when they "
+                        "divide evenly: faster; each device draws its own random numbers, "
+                        "so the result differs from a one-device run of the same seed")
     t.set_defaults(handler=_track, check=_check)
 
 
@@ -118,7 +122,7 @@ def _track(args) -> str:
                       noise_scale=args.noise_scale, likelihood_scale=args.likelihood_scale,
                       root_magic=args.magic_root, knn_mode=args.knn_mode,
                       stance_balance=args.stance_balance,
-                      knn_w=args.knn_w)
+                      knn_w=args.knn_w, devices="auto" if args.split else None)
     what = r["method"] + (f" ({r['noise']})" if r["method"] == "physics" else
                           f" ({args.prior} prior)")
     tm = r["timing"]

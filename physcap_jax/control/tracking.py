@@ -57,7 +57,8 @@ from physcap_jax.sim.model import Control, Model, State, joint_angles
 
 __all__ = ["ALPHA_DOF", "ALPHA_MARKER", "TrackingCommand", "TrackingLayout", "TrackingParams",
            "correct_marker_targets", "default_tracking_params", "desired_velocities",
-           "marker_positions", "pose_from_state", "stance_targets", "tracking_control",
+           "marker_positions", "pose_from_state", "spd_solve", "stance_targets",
+           "tracking_control",
            "tracking_layout",
            "tracking_policy", "velocity_control", "wrap_angle"]
 
@@ -299,10 +300,35 @@ def desired_velocities(layout: TrackingLayout, params: TrackingParams, model: Mo
     jac = jnp.zeros((z0.shape[0], ang.shape[0]), q.dtype).at[:, idx].set(
         jax.jacfwd(z_of)(ang[idx]))
     w = params.marker_weight
-    lhs = jnp.eye(ang.shape[0], dtype=q.dtype) + w * jac.T @ jac
-    u = jnp.linalg.solve(lhs, v_dof + w * jac.T @ (v_m - z0))
+    # (I + w J^T J) u = rhs through the Woodbury identity: u = rhs - w J^T (I + w J J^T)^-1
+    # J rhs, a 6 x 6 positive definite solve instead of an nang x nang one, written out
+    # (`spd_solve`) rather than LAPACK's batched LU, whose thread-pool tasks deadlock when
+    # two CPU devices run it at once
+    rhs = v_dof + w * jac.T @ (v_m - z0)
+    small = jnp.eye(jac.shape[0], dtype=q.dtype) + w * jac @ jac.T
+    u = rhs - w * jac.T @ spd_solve(small, jac @ rhs)
     lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]  # eq. (4.9), velocity level
     return jnp.clip(u, jnp.minimum((lo - ang) / dt, 0.0), jnp.maximum((hi - ang) / dt, 0.0))
+
+
+def spd_solve(a, b):
+    """x with a x = b for a small symmetric positive definite a (n, n) and b (n,): a
+    Cholesky factorisation and two triangular solves unrolled over n in plain array
+    operations (no LAPACK call; vmaps to element-wise work over a batch)."""
+    n = a.shape[0]
+    low = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = a[j, j] - sum(low[j][k] * low[j][k] for k in range(j))
+        low[j][j] = jnp.sqrt(d)
+        for i in range(j + 1, n):
+            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
+    return jnp.stack(x)
 
 
 def velocity_control(model: Model, params: TrackingParams, angles, u, active, root_quat=None

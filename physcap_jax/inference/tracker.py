@@ -123,6 +123,7 @@ class Tracker:
     record: object
     timings: dict = field(default_factory=dict)
     compiled: tuple = ()  # (propagate, loglik, init, record), shared by equal configurations
+    devices: int = 1  # devices the particles are split over
 
     def update(self, key, particles, logw, t):
         """One frame: motion model (with resampling), then the likelihood."""
@@ -224,9 +225,9 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
         q0: (ndof,) initial pose; body: the scaled body model (`subject_from_init`).
         prior: training data (required for the physics method and the mocap prior).
         devices: None (one device, the default), "auto" (split the particles over every
-            local device when P divides evenly, with shard_map) or a list of devices. The
-            split physics motion model hangs on a 2-device CPU (observed, not yet
-            understood), hence off by default.
+            local device when P divides evenly, with shard_map) or a list of devices. Each
+            device draws its own random numbers (the key folded with the shard index), so
+            a split run differs from a one-device run of the same seed.
 
     Returns:
         The :class:`Tracker` (functions compile on first use, once per static
@@ -299,7 +300,8 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
         return ll_c(parts, t, obs)
 
     return Tracker(s, body, np.asarray(q0), float(fps), steps, obs, pm, init, propagate,
-                   loglik, record, compiled=(prop_c, ll_c, init_c, record))
+                   loglik, record, compiled=(prop_c, ll_c, init_c, record),
+                   devices=max(1, len(devs)))
 
 
 _COMPILED: dict = {}  # static configuration -> (propagate, loglik, init, record) programs
