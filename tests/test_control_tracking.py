@@ -97,6 +97,24 @@ def test_pass_one_least_squares_with_markers(world):
     assert np.linalg.norm(u0 - ref) > 0.1 * np.linalg.norm(ref)
 
 
+def test_woodbury_pass_one_equals_the_lu_solve(world):
+    """TrackingLayout.solve = "woodbury" (the split tracker's) gives the desired rates of
+    the default LU solve, with markers weighted in (w = 2) and pushed into the ground."""
+    import dataclasses
+
+    w, lay = world
+    p = default_tracking_params(marker_weight=2.0)
+    q = _pose(world, 2, 0.05)
+    q_d = _pose(world, 3, 0.05)
+    q_d[2] -= 0.05
+    args = (p, w.model, jnp.asarray(q, jnp.float32), jnp.asarray(0.1 * q, jnp.float32),
+            jnp.asarray(q_d, jnp.float32))
+    lu = np.asarray(desired_velocities(lay, *args))
+    wb = np.asarray(desired_velocities(dataclasses.replace(lay, solve="woodbury"), *args))
+    np.testing.assert_allclose(wb, lu, rtol=1e-4, atol=1e-4 * np.abs(lu).max())
+    assert np.abs(lu).max() > 1.0
+
+
 def test_limits_bound_the_desired_velocity(world):
     w, lay = world
     p = default_tracking_params(marker_weight=0.0)

@@ -89,6 +89,12 @@ class TrackingLayout:
         foot_part: per leg, the part whose height says the leg is on the ground.
         foot_rest_height: per leg, that part's centre-of-mass height above its lowest
             point in the rest pose (its height standing on flat ground).
+        solve: how pass 1 solves its system (I + w J^T J) u = r: "lu" (LAPACK's LU of
+            the nang x nang matrix, batched over the particles) or "woodbury" (the same
+            solution through a 6 x 6 positive definite system, `spd_solve`, no LAPACK
+            call). LAPACK's batched LU runs its batch on the CPU client's thread pool and
+            waits for it, which deadlocks when two CPU devices run it at once (the
+            tracker's split over devices uses "woodbury"); the two round differently.
     """
 
     kin: Kinematics
@@ -104,6 +110,7 @@ class TrackingLayout:
     hip_order: tuple = ("", "")
     foot_part: tuple = (-1, -1)
     foot_rest_height: tuple = (0.0, 0.0)
+    solve: str = "lu"
 
 
 def _bottom_point(part) -> np.ndarray:
@@ -300,13 +307,14 @@ def desired_velocities(layout: TrackingLayout, params: TrackingParams, model: Mo
     jac = jnp.zeros((z0.shape[0], ang.shape[0]), q.dtype).at[:, idx].set(
         jax.jacfwd(z_of)(ang[idx]))
     w = params.marker_weight
-    # (I + w J^T J) u = rhs through the Woodbury identity: u = rhs - w J^T (I + w J J^T)^-1
-    # J rhs, a 6 x 6 positive definite solve instead of an nang x nang one, written out
-    # (`spd_solve`) rather than LAPACK's batched LU, whose thread-pool tasks deadlock when
-    # two CPU devices run it at once
     rhs = v_dof + w * jac.T @ (v_m - z0)
-    small = jnp.eye(jac.shape[0], dtype=q.dtype) + w * jac @ jac.T
-    u = rhs - w * jac.T @ spd_solve(small, jac @ rhs)
+    if layout.solve == "woodbury":
+        # u = rhs - w J^T (I + w J J^T)^-1 J rhs: a 6 x 6 positive definite solve,
+        # written out (`spd_solve`)
+        small = jnp.eye(jac.shape[0], dtype=q.dtype) + w * jac @ jac.T
+        u = rhs - w * jac.T @ spd_solve(small, jac @ rhs)
+    else:
+        u = jnp.linalg.solve(jnp.eye(ang.shape[0], dtype=q.dtype) + w * jac.T @ jac, rhs)
     lo, hi = model.dof_limits[:, 0], model.dof_limits[:, 1]  # eq. (4.9), velocity level
     return jnp.clip(u, jnp.minimum((lo - ang) / dt, 0.0), jnp.maximum((hi - ang) / dt, 0.0))
 

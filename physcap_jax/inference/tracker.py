@@ -272,7 +272,10 @@ def build_tracker(settings: TrackSettings, masks, cameras, fps: float, q0, body,
     key = (dataclasses.replace(s, seed=0), _body_key(body), float(fps),
            tuple(str(d) for d in devs), db is None)
     if s.method == "physics":
-        pm = PhysicsModel(model, tracking_layout(body), check, db,
+        # several devices: pass 1 without LAPACK's batched LU (TrackingLayout.solve)
+        layout = dataclasses.replace(tracking_layout(body),
+                                     solve="woodbury" if devs else "lu")
+        pm = PhysicsModel(model, layout, check, db,
                           default_tracking_params(root_magic=s.root_magic,
                                                   stance_balance=s.stance_balance),
                           sigma, steps,
