@@ -50,7 +50,7 @@ from physcap_jax.bench.machine import machine_fields
 from physcap_jax.bench.sim import SCENARIOS, _batched_inputs, _world, typed_overrides
 from physcap_jax.sim import compile as sim_compile
 from physcap_jax.sim.solver import solve
-from physcap_jax.sim.step import _post_solve, _pre_solve, step
+from physcap_jax.sim.step import _last, _post_solve, _pre_solve, step
 
 __all__ = ["count_launches", "main", "profile"]
 
@@ -115,10 +115,6 @@ def _scan(body, nsteps):
         return jax.lax.scan(it, carry, None, length=nsteps)[0]
 
     return run
-
-
-def _last(x):
-    return jnp.moveaxis(x, 0, -1)
 
 
 def _maybe_vmap(f, one):

@@ -354,8 +354,8 @@ class SolverOptions:
     # its sweeps (faster: docs/performance.md). inf (the default) pins none. Off by default
     # because the 16 sweeps do not converge: during an impact a separating slot a few cm
     # away can take an impulse that a pinned one does not, and a chaotic motion then
-    # diverges (a 0.3 m drop: 8 of 64 worlds differ after 5 s at 0.1 m; standing worlds
-    # keep their bits)
+    # diverges (scripts/contact_skip_report.py: 0.3 m drops differ, standing worlds keep
+    # their bits)
     contact_skip: float = float("inf")
     limit_projection: float = 0.2
     sweep_unroll: int = 1  # sweeps per iteration of the compiled loop (static; speed only)
